@@ -2,6 +2,6 @@
 
 from __future__ import annotations
 
-from analysis.errors import AnalysisError
+from preshape.analysis.errors import AnalysisError
 
 __all__ = ["AnalysisError"]

@@ -19,10 +19,10 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from analysis import completion as comp
-from analysis import detection as det
-from analysis.errors import AnalysisError
-from analysis.loading import (
+from preshape.analysis import completion as comp
+from preshape.analysis import detection as det
+from preshape.analysis.errors import AnalysisError
+from preshape.analysis.loading import (
     ReplayRun,
     StudyTables,
     configuration_names,
@@ -30,9 +30,9 @@ from analysis.loading import (
     load_tables,
     read_frames,
 )
-from analysis.mixed_model import fit_mixed_model
-from analysis.paired import holm, paired_test, task_paired_tests, wilcoxon_floor
-from analysis.provenance import provenance
+from preshape.analysis.mixed_model import fit_mixed_model
+from preshape.analysis.paired import holm, paired_test, task_paired_tests, wilcoxon_floor
+from preshape.analysis.provenance import provenance
 from preshape.io import atomic_write_json, atomic_write_text, contained, relative_to
 
 __all__ = [

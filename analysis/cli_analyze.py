@@ -7,7 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
-from analysis.errors import AnalysisError
+from preshape.analysis.errors import AnalysisError
 
 __all__ = ["add_arguments", "run"]
 
@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the analysis; print a one-line summary."""
-    from analysis.analyze import analyze
+    from preshape.analysis.analyze import analyze
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:

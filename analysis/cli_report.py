@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from analysis.errors import AnalysisError
+from preshape.analysis.errors import AnalysisError
 
 __all__ = ["add_arguments", "run"]
 
@@ -27,8 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Draw the figures and/or write the report; print a one-line summary."""
-    from analysis.figures import draw_figures
-    from analysis.report import write_report
+    from preshape.analysis.figures import draw_figures
+    from preshape.analysis.report import write_report
 
     try:
         if not (args.tables / "trials.parquet").is_file():

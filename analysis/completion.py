@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from analysis.errors import AnalysisError
+from preshape.analysis.errors import AnalysisError
 
 __all__ = [
     "COMPLETION_COLUMNS",

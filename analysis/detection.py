@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from analysis.errors import AnalysisError
+from preshape.analysis.errors import AnalysisError
 
 __all__ = [
     "Detection",

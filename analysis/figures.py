@@ -20,10 +20,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from analysis.errors import AnalysisError
-from analysis.loading import read_frames
-from analysis.style import COLORS, MODE_COLORS, figure_style, save_figure
-from analysis.within import cousineau_morey_se
+from preshape.analysis.errors import AnalysisError
+from preshape.analysis.loading import read_frames
+from preshape.analysis.style import COLORS, MODE_COLORS, figure_style, save_figure
+from preshape.analysis.within import cousineau_morey_se
 from preshape.io import atomic_write_json, contained
 from preshape.tables import obs_columns
 

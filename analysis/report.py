@@ -14,10 +14,19 @@ from decimal import ROUND_HALF_UP, Decimal
 from pathlib import Path
 from typing import Any
 
-from analysis.document import Banner, Block, Figure, Heading, Paragraph, Table, to_html, to_markdown
-from analysis.errors import AnalysisError
-from analysis.figures import FigureInfo, read_manifest
-from analysis.paper_reported import (
+from preshape.analysis.document import (
+    Banner,
+    Block,
+    Figure,
+    Heading,
+    Paragraph,
+    Table,
+    to_html,
+    to_markdown,
+)
+from preshape.analysis.errors import AnalysisError
+from preshape.analysis.figures import FigureInfo, read_manifest
+from preshape.analysis.paper_reported import (
     PAPER_REPORTED_OVERALL_SAVING_PCT,
     PAPER_REPORTED_SAVING_PCT,
     PAPER_SOURCE,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from analysis.errors import AnalysisError
+from preshape.analysis.errors import AnalysisError
 
 __all__ = ["cousineau_morey_se"]
 

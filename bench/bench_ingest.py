@@ -36,8 +36,8 @@ def generate(path: Path) -> int:
     """Write the benchmark log; return its message count."""
     from scipy.spatial.transform import Rotation
 
-    from datasets.recording import LogWriter
-    from model import GraspConfigurations
+    from preshape.datasets.recording import LogWriter
+    from preshape.model import GraspConfigurations
 
     rng = np.random.default_rng(0)
     conf = GraspConfigurations.from_desired_frames(
@@ -140,8 +140,8 @@ def baseline(path: Path) -> dict[str, float]:
 
 def ingest(path: Path, out: Path) -> dict[str, float]:
     """The whole ingest into ``out``."""
-    from ingest.run import ingest_paths
-    from ingest.topicmap import load_topic_map
+    from preshape.ingest.run import ingest_paths
+    from preshape.ingest.topicmap import load_topic_map
 
     start = time.perf_counter()
     cpu = time.process_time()

@@ -33,7 +33,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np
 from hmmlearn.hmm import GaussianHMM as RefHMM
 
-from model import GaussianHMM, paper_transmat
+from preshape.model import GaussianHMM, paper_transmat
 
 RATE_HZ = 450.0
 DURATION_S = 10.0

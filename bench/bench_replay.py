@@ -37,10 +37,10 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from model import GaussianHMM, GraspConfigurations, exp_map  # noqa: E402
-from replay import Engine, EngineConfig, OpenLoopTrial  # noqa: E402
-from replay.omni import MASTER_TO_WMRA  # noqa: E402
-from replay.wmra import WMRA  # noqa: E402
+from preshape.model import GaussianHMM, GraspConfigurations, exp_map  # noqa: E402
+from preshape.replay import Engine, EngineConfig, OpenLoopTrial  # noqa: E402
+from preshape.replay.omni import MASTER_TO_WMRA  # noqa: E402
+from preshape.replay.wmra import WMRA  # noqa: E402
 
 RATE_HZ = 450.0
 SINGLE_FRAMES = 4_500

@@ -26,13 +26,13 @@ import tempfile
 import time
 from pathlib import Path
 
-from datasets.sweep import parse_sweep
-from datasets.sweep.cli import population_fields
-from datasets.sweep.closed_loop import run_closed_loop_task
-from datasets.sweep.execute import execute
-from datasets.sweep.results import rows_table
-from datasets.sweep.runner import prepare, run_sweep
-from datasets.sweep.tasks import Task, plan_tasks
+from preshape.sweeps import parse_sweep
+from preshape.sweeps.cli import population_fields
+from preshape.sweeps.closed_loop import run_closed_loop_task
+from preshape.sweeps.execute import execute
+from preshape.sweeps.results import rows_table
+from preshape.sweeps.runner import prepare, run_sweep
+from preshape.sweeps.tasks import Task, plan_tasks
 
 SWEEP = """
 [sweep]

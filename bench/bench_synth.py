@@ -12,9 +12,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from datasets import load_study
-from datasets.synth import prepare, synthesize
-from replay.executors import EngineFactory, run_trials
+from preshape.datasets import load_study
+from preshape.datasets.synth import prepare, synthesize
+from preshape.replay.executors import EngineFactory, run_trials
 
 BASELINE_TRIALS = 6
 

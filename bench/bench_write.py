@@ -32,8 +32,8 @@ from rosbags.rosbag1 import Writer as Bag1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Bag2Writer
 
-from datasets.recording import LogWriter, msgs
-from model import GraspConfigurations
+from preshape.datasets.recording import LogWriter, msgs
+from preshape.model import GraspConfigurations
 
 RATE_HZ = 450.0
 TF_EVERY = 15  # 30 Hz

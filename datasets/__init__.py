@@ -3,9 +3,9 @@ writers that record a run as MCAP / ROS 1 bag / ROS 2 bag."""
 
 from __future__ import annotations
 
-from datasets.errors import DatasetError
-from datasets.scene import Grasp, Scene, SceneObject, load_scene
-from datasets.study import Study, TrialSpec, load_study
+from preshape.datasets.errors import DatasetError
+from preshape.datasets.scene import Grasp, Scene, SceneObject, load_scene
+from preshape.datasets.study import Study, TrialSpec, load_study
 
 __all__ = [
     "DatasetError",

@@ -45,9 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``preshape synth``; returns the exit code."""
-    from datasets.errors import DatasetError
-    from datasets.study import load_study
-    from datasets.synth import synthesize
+    from preshape.datasets.errors import DatasetError
+    from preshape.datasets.study import load_study
+    from preshape.datasets.synth import synthesize
 
     try:
         study = load_study(args.study)

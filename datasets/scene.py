@@ -31,10 +31,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from datasets.errors import DatasetError
-from datasets.tomlfields import Fields, read_toml, resolve_named
-from model import GraspConfigurations, ModelError
-from replay.urdf import rpy_to_matrix
+from preshape.datasets.errors import DatasetError
+from preshape.datasets.tomlfields import Fields, read_toml, resolve_named
+from preshape.model import GraspConfigurations, ModelError
+from preshape.replay.urdf import rpy_to_matrix
 
 __all__ = ["SCENES_DIR", "Grasp", "Scene", "SceneObject", "load_scene", "rpy_to_matrix"]
 

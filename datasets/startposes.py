@@ -21,9 +21,9 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from datasets.errors import DatasetError
-from datasets.operator.rowmath import exp_map, log_map, matmul, matmul_t, norm3
-from replay.wmra import WMRA
+from preshape.datasets.errors import DatasetError
+from preshape.datasets.operator.rowmath import exp_map, log_map, matmul, matmul_t, norm3
+from preshape.replay.wmra import WMRA
 
 __all__ = ["ik_resolved_rate", "random_rotation_vectors", "sample_start_poses"]
 

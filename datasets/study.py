@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from datasets.errors import DatasetError
-from datasets.scene import Scene, load_scene
-from datasets.tomlfields import Fields, read_toml, resolve_named
-from model import GraspConfigurations
+from preshape.datasets.errors import DatasetError
+from preshape.datasets.scene import Scene, load_scene
+from preshape.datasets.tomlfields import Fields, read_toml, resolve_named
+from preshape.model import GraspConfigurations
 
 __all__ = [
     "FORMATS",

@@ -34,9 +34,9 @@ from typing import Any
 import numpy as np
 
 import preshape
-from datasets.errors import DatasetError
-from datasets.operator.model import OperatorSettings, OperatorTrial, SimulatedOperators
-from datasets.operator.params import (
+from preshape.datasets.errors import DatasetError
+from preshape.datasets.operator.model import OperatorSettings, OperatorTrial, SimulatedOperators
+from preshape.datasets.operator.params import (
     SUBJECT_STREAM,
     SubjectParams,
     draw_subject,
@@ -44,15 +44,15 @@ from datasets.operator.params import (
     subject_rng,
     trial_streams,
 )
-from datasets.startposes import sample_start_poses
-from datasets.study import Study, TrialSpec
-from datasets.trial_log import TOPICS, TrialTimes, record_trial
-from model import GaussianHMM, GraspConfigurations
+from preshape.datasets.startposes import sample_start_poses
+from preshape.datasets.study import Study, TrialSpec
+from preshape.datasets.trial_log import TOPICS, TrialTimes, record_trial
 from preshape.io import atomic_dir, atomic_write_json, atomic_write_text, contained
-from replay.executors import EngineFactory, run_trials
-from replay.omni import MASTER_TO_WMRA
-from replay.types import ClosedLoopTrial, EngineConfig, TrialResult
-from replay.wmra import WMRA
+from preshape.model import GaussianHMM, GraspConfigurations
+from preshape.replay.executors import EngineFactory, run_trials
+from preshape.replay.omni import MASTER_TO_WMRA
+from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
+from preshape.replay.wmra import WMRA
 
 __all__ = [
     "SESSION_BASE_NS",
@@ -459,7 +459,7 @@ def record(
     progress: Progress | None = None,
 ) -> dict[str, int]:
     """Write every trial of ``run`` into ``out`` (which must exist); returns per-topic counts."""
-    from datasets.recording import LogWriter
+    from preshape.datasets.recording import LogWriter
 
     out = Path(out).resolve()  # contained() resolves, so relative_to needs the same form
     study, conf = run.study, run.configurations
@@ -603,7 +603,7 @@ def synthesize(
     """
     from tqdm import tqdm
 
-    from datasets.recording import FORMATS
+    from preshape.datasets.recording import FORMATS
 
     fmt = fmt or study.format
     layout = layout or study.layout

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from datasets.errors import DatasetError
+from preshape.datasets.errors import DatasetError
 
 __all__ = ["Fields", "read_toml", "resolve_named"]
 

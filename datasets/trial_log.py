@@ -17,14 +17,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from model.rotations import matrix_to_quat
+from preshape.model.rotations import matrix_to_quat
 
 if TYPE_CHECKING:
-    from datasets.recording import LogWriter
-    from datasets.study import TrialSpec
-    from model import GraspConfigurations
-    from replay.types import TrialResult
-    from replay.wmra import WMRA
+    from preshape.datasets.recording import LogWriter
+    from preshape.datasets.study import TrialSpec
+    from preshape.model import GraspConfigurations
+    from preshape.replay.types import TrialResult
+    from preshape.replay.wmra import WMRA
 
 __all__ = ["ARM_JOINTS", "TOPICS", "TrialTimes", "frame_times_ns", "record_trial", "tf_frames"]
 

@@ -32,6 +32,6 @@ to 1 mHz): 450 for the synthetic logs, 100 for the real Geomagic recording.
 
 from __future__ import annotations
 
-from ingest.errors import IngestError
+from preshape.ingest.errors import IngestError
 
 __all__ = ["IngestError"]

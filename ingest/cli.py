@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ingest.errors import IngestError
+from preshape.ingest.errors import IngestError
 
 __all__ = ["add_arguments", "run"]
 
@@ -34,8 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the ingest; return the exit code."""
-    from ingest.run import ingest_paths
-    from ingest.topicmap import load_topic_map
+    from preshape.ingest.run import ingest_paths
+    from preshape.ingest.topicmap import load_topic_map
 
     try:
         topic_map = load_topic_map(args.topic_map)

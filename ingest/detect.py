@@ -17,7 +17,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ingest.errors import IngestError
+from preshape.ingest.errors import IngestError
 
 __all__ = ["LogSource", "Problem", "detect_file", "discover", "sniff"]
 

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from rosbags.interfaces import Nodetype
 
-from ingest.errors import IngestError
+from preshape.ingest.errors import IngestError
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence

@@ -26,9 +26,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pyarrow as pa
 
-from model import GraspConfigurations
-from model.observations import observations
-from model.rotations import quat_to_matrix
+from preshape.model import GraspConfigurations
+from preshape.model.observations import observations
+from preshape.model.rotations import quat_to_matrix
 from preshape.tables import frames_schema, obs_columns
 
 if TYPE_CHECKING:

@@ -20,26 +20,26 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ingest.errors import IngestError
-from ingest.fastpath import FieldPath, decode_fields, is_string_array, resolve_path
-from ingest.frames import AlignedStream
-from ingest.quality import order_and_flag, value_flags
-from ingest.readers.base import library_errors
-from ingest.readers.mcap_reader import McapReader
-from ingest.readers.rosbag_readers import Ros1Reader, Ros2Reader, ros2_metadata
-from ingest.typestores import TypeRegistry, normalize_type
-from model import GraspConfigurations
-from model.errors import ModelError
-from model.rotations import quat_to_matrix
+from preshape.ingest.errors import IngestError
+from preshape.ingest.fastpath import FieldPath, decode_fields, is_string_array, resolve_path
+from preshape.ingest.frames import AlignedStream
+from preshape.ingest.quality import order_and_flag, value_flags
+from preshape.ingest.readers.base import library_errors
+from preshape.ingest.readers.mcap_reader import McapReader
+from preshape.ingest.readers.rosbag_readers import Ros1Reader, Ros2Reader, ros2_metadata
+from preshape.ingest.typestores import TypeRegistry, normalize_type
+from preshape.model import GraspConfigurations
+from preshape.model.errors import ModelError
+from preshape.model.rotations import quat_to_matrix
 
 if TYPE_CHECKING:
     from collections.abc import Callable
     from pathlib import Path
 
-    from ingest.detect import LogSource
-    from ingest.parts import PartWriter
-    from ingest.readers.base import Channel, LogReader
-    from ingest.topicmap import StreamSpec, TopicMap
+    from preshape.ingest.detect import LogSource
+    from preshape.ingest.parts import PartWriter
+    from preshape.ingest.readers.base import Channel, LogReader
+    from preshape.ingest.topicmap import StreamSpec, TopicMap
 
 __all__ = ["CHUNK", "LogResult", "TrialMeta", "ingest_log", "open_reader"]
 

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ingest.frames import estimate_rate_hz, iter_frames
+from preshape.ingest.frames import estimate_rate_hz, iter_frames
 from preshape.tables import CONFIGURATIONS, EVENTS, TRIALS
 
 if TYPE_CHECKING:
@@ -23,8 +23,8 @@ if TYPE_CHECKING:
 
     import numpy as np
 
-    from ingest.frames import AlignedStream
-    from ingest.logfile import TrialMeta, _LogIngest
+    from preshape.ingest.frames import AlignedStream
+    from preshape.ingest.logfile import TrialMeta, _LogIngest
 
 __all__ = ["PartWriter"]
 

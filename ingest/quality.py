@@ -17,7 +17,7 @@ import numpy as np
 if TYPE_CHECKING:
     from numpy.typing import NDArray
 
-    from ingest.topicmap import QualitySettings, StreamSpec
+    from preshape.ingest.topicmap import QualitySettings, StreamSpec
 
 __all__ = ["order_and_flag", "value_flags"]
 

@@ -26,17 +26,17 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from ingest.detect import LogSource, Problem, discover
-from ingest.errors import IngestError
-from ingest.logfile import LogResult, ingest_log
-from ingest.parts import PartWriter
+from preshape.ingest.detect import LogSource, Problem, discover
+from preshape.ingest.errors import IngestError
+from preshape.ingest.logfile import LogResult, ingest_log
+from preshape.ingest.parts import PartWriter
 from preshape.io import atomic_path, atomic_write_json, file_sha256
 from preshape.tables import CONFIGURATIONS, EVENTS, INGEST_REPORT, TRIALS, frames_schema
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from ingest.topicmap import TopicMap
+    from preshape.ingest.topicmap import TopicMap
 
 __all__ = ["INGEST_VERSION", "IngestSummary", "ingest_paths"]
 

@@ -31,9 +31,9 @@ import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from ingest.errors import IngestError
-from ingest.fastpath import FieldPath, parse_path
-from ingest.typestores import normalize_type
+from preshape.ingest.errors import IngestError
+from preshape.ingest.fastpath import FieldPath, parse_path
+from preshape.ingest.typestores import normalize_type
 
 __all__ = ["BUILTIN_DIR", "STREAMS", "QualitySettings", "StreamSpec", "TopicMap", "load_topic_map"]
 

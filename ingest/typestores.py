@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 from rosbags.interfaces import Nodetype
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
-from ingest.errors import IngestError
+from preshape.ingest.errors import IngestError
 
 if TYPE_CHECKING:
     from rosbags.interfaces.typing import Typesdict

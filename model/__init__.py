@@ -4,12 +4,12 @@ scaling law (eqs. 9–13). numpy and scipy only; no I/O beyond the model's own J
 
 from __future__ import annotations
 
-from model.configurations import GraspConfigurations
-from model.errors import ModelError
-from model.hmm import GaussianHMM, paper_transmat
-from model.observations import observations
-from model.online import OnlineDecoder
-from model.rotations import (
+from preshape.model.configurations import GraspConfigurations
+from preshape.model.errors import ModelError
+from preshape.model.hmm import GaussianHMM, paper_transmat
+from preshape.model.observations import observations
+from preshape.model.online import OnlineDecoder
+from preshape.model.rotations import (
     exp_map,
     matrix_to_quat,
     quat_to_matrix,
@@ -18,7 +18,7 @@ from model.rotations import (
     slerp,
     triad,
 )
-from model.scaling import scale_angular_velocity
+from preshape.model.scaling import scale_angular_velocity
 
 __all__ = [
     "GaussianHMM",

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from model.errors import ModelError
+from preshape.model.errors import ModelError
 
 __all__ = ["as_float_array"]
 

@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from model.errors import ModelError
+from preshape.model.errors import ModelError
 
 if TYPE_CHECKING:
-    from model.hmm import GaussianHMM
+    from preshape.model.hmm import GaussianHMM
 
 __all__ = ["baum_welch"]
 
@@ -84,7 +84,7 @@ def baum_welch(
         ModelError: invalid options or sequences, or a re-estimated covariance that is not
             positive definite.
     """
-    from model.hmm import GaussianHMM
+    from preshape.model.hmm import GaussianHMM
 
     if not update or set(update) - set("stmc"):
         raise ModelError(f"update: expected letters from 'stmc', got {update!r}")

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from model.errors import ModelError
-from model.hmm import GaussianHMM
+from preshape.model.errors import ModelError
+from preshape.model.hmm import GaussianHMM
 
 __all__ = ["AGREEMENT_TOL", "add_arguments", "compare_models", "run", "train"]
 

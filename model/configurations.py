@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from model.arrays import as_float_array
-from model.errors import ModelError
-from model.rotations import matrix_to_quat, quat_to_matrix
+from preshape.model.arrays import as_float_array
+from preshape.model.errors import ModelError
+from preshape.model.rotations import matrix_to_quat, quat_to_matrix
 
 __all__ = ["GraspConfigurations"]
 

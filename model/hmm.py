@@ -39,14 +39,14 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from model.arrays import as_float_array
-from model.emission import GaussianEmission
-from model.errors import ModelError
+from preshape.model.arrays import as_float_array
+from preshape.model.emission import GaussianEmission
+from preshape.model.errors import ModelError
 
 if TYPE_CHECKING:
     import os
 
-    from model.online import OnlineDecoder
+    from preshape.model.online import OnlineDecoder
 
 __all__ = ["FORMAT", "VERSION", "GaussianHMM", "paper_transmat"]
 
@@ -418,7 +418,7 @@ class GaussianHMM:
         The paper's "alternatively, A can be estimated by training". See
         :func:`model.baum_welch.baum_welch` for the arguments; returns a new model.
         """
-        from model.baum_welch import baum_welch
+        from preshape.model.baum_welch import baum_welch
 
         return baum_welch(self, sequences, n_iter=n_iter, tol=tol, update=update, ridge=ridge)
 
@@ -503,7 +503,7 @@ class GaussianHMM:
             threshold: posterior probability the filter decoder needs to change state.
             batch: None for one trial (``step``, ``run``), or B trials (``step_batch``).
         """
-        from model.online import OnlineDecoder
+        from preshape.model.online import OnlineDecoder
 
         return OnlineDecoder(
             self, window=window, rule=rule, decoder=decoder, threshold=threshold, batch=batch

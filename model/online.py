@@ -44,11 +44,11 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from model.arrays import as_float_array
-from model.errors import ModelError
+from preshape.model.arrays import as_float_array
+from preshape.model.errors import ModelError
 
 if TYPE_CHECKING:
-    from model.hmm import GaussianHMM
+    from preshape.model.hmm import GaussianHMM
 
 __all__ = ["OnlineDecoder"]
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from model.arrays import as_float_array
-from model.errors import ModelError
+from preshape.model.arrays import as_float_array
+from preshape.model.errors import ModelError
 
 __all__ = [
     "exp_map",

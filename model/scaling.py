@@ -21,8 +21,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from model.arrays import as_float_array
-from model.errors import ModelError
+from preshape.model.arrays import as_float_array
+from preshape.model.errors import ModelError
 
 __all__ = ["scale_angular_velocity"]
 

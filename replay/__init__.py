@@ -11,14 +11,14 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from replay.errors import ReplayError
+from preshape.replay.errors import ReplayError
 
 if TYPE_CHECKING:
-    from replay.engine import Engine
-    from replay.executors import EngineFactory, iter_trials, run_trials
-    from replay.omni import MASTER_TO_WMRA, Omni
-    from replay.seeds import trial_rng, trial_seed_sequence
-    from replay.types import (
+    from preshape.replay.engine import Engine
+    from preshape.replay.executors import EngineFactory, iter_trials, run_trials
+    from preshape.replay.omni import MASTER_TO_WMRA, Omni
+    from preshape.replay.seeds import trial_rng, trial_seed_sequence
+    from preshape.replay.types import (
         BatchOperator,
         ClosedLoopTrial,
         EngineConfig,
@@ -28,28 +28,28 @@ if TYPE_CHECKING:
         OperatorView,
         TrialResult,
     )
-    from replay.wmra import WMRA, StepInfo
+    from preshape.replay.wmra import WMRA, StepInfo
 
 #: public name -> module that defines it
 _EXPORTS: dict[str, str] = {
-    "Engine": "replay.engine",
-    "EngineFactory": "replay.executors",
-    "iter_trials": "replay.executors",
-    "run_trials": "replay.executors",
-    "MASTER_TO_WMRA": "replay.omni",
-    "Omni": "replay.omni",
-    "trial_rng": "replay.seeds",
-    "trial_seed_sequence": "replay.seeds",
-    "BatchOperator": "replay.types",
-    "ClosedLoopTrial": "replay.types",
-    "EngineConfig": "replay.types",
-    "LoggedTrial": "replay.types",
-    "MasterCommand": "replay.types",
-    "OpenLoopTrial": "replay.types",
-    "OperatorView": "replay.types",
-    "TrialResult": "replay.types",
-    "WMRA": "replay.wmra",
-    "StepInfo": "replay.wmra",
+    "Engine": "preshape.replay.engine",
+    "EngineFactory": "preshape.replay.executors",
+    "iter_trials": "preshape.replay.executors",
+    "run_trials": "preshape.replay.executors",
+    "MASTER_TO_WMRA": "preshape.replay.omni",
+    "Omni": "preshape.replay.omni",
+    "trial_rng": "preshape.replay.seeds",
+    "trial_seed_sequence": "preshape.replay.seeds",
+    "BatchOperator": "preshape.replay.types",
+    "ClosedLoopTrial": "preshape.replay.types",
+    "EngineConfig": "preshape.replay.types",
+    "LoggedTrial": "preshape.replay.types",
+    "MasterCommand": "preshape.replay.types",
+    "OpenLoopTrial": "preshape.replay.types",
+    "OperatorView": "preshape.replay.types",
+    "TrialResult": "preshape.replay.types",
+    "WMRA": "preshape.replay.wmra",
+    "StepInfo": "preshape.replay.wmra",
 }
 
 __all__ = [

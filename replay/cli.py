@@ -25,13 +25,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from replay.errors import ReplayError
-from replay.executors import EXECUTORS, EngineFactory, iter_trials
-from replay.types import DECODERS, SCALING_MODES, EngineConfig, TrialResult
+from preshape.replay.errors import ReplayError
+from preshape.replay.executors import EXECUTORS, EngineFactory, iter_trials
+from preshape.replay.types import DECODERS, SCALING_MODES, EngineConfig, TrialResult
 
 if TYPE_CHECKING:
-    from model import GaussianHMM, GraspConfigurations
-    from replay.tables_io import TableTrial
+    from preshape.model import GaussianHMM, GraspConfigurations
+    from preshape.replay.tables_io import TableTrial
 
 __all__ = ["add_arguments", "detection_summary", "run"]
 
@@ -90,7 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _load_model(path: Path, transmat_diag: float | None) -> GaussianHMM:
-    from model import GaussianHMM, ModelError
+    from preshape.model import GaussianHMM, ModelError
 
     try:
         hmm = GaussianHMM.load(path)
@@ -111,7 +111,7 @@ def _scene_configurations(scene: str | None) -> GraspConfigurations | None:
     if scene is None:
         return None
     try:
-        from datasets import load_scene
+        from preshape.datasets import load_scene
     except ImportError as exc:  # the composition root's optional dependency
         raise ReplayError(f"--scene needs the datasets package ({exc})") from None
     try:
@@ -179,7 +179,7 @@ def detection_summary(
 def _print_summary(
     res: TrialResult, tt: TableTrial, out: Path, mcap: Path | None, rate_hz: float
 ) -> None:
-    from replay.figure import target_index_over_time
+    from preshape.replay.figure import target_index_over_time
 
     info = tt.info
     names = tt.configurations.names
@@ -237,11 +237,11 @@ def _write_mcap(
     path: Path, res: TrialResult, tt: TableTrial, hmm: GaussianHMM, config: EngineConfig
 ) -> None:
     try:
-        from datasets.recording import LogWriter
+        from preshape.datasets.recording import LogWriter
     except ImportError as exc:
         raise ReplayError(f"--out-mcap needs datasets.recording ({exc})") from None
-    from model import matrix_to_quat
-    from replay.wmra import WMRA
+    from preshape.model import matrix_to_quat
+    from preshape.replay.wmra import WMRA
 
     f = res.frames
     t0 = int(tt.info.get("t_start_ns") or 0)
@@ -326,9 +326,9 @@ def _meta(
 def _replay(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from replay.figure import trial_figure
-    from replay.runs import write_run
-    from replay.tables_io import load_trials, to_control_rate
+    from preshape.replay.figure import trial_figure
+    from preshape.replay.runs import write_run
+    from preshape.replay.tables_io import load_trials, to_control_rate
 
     if bool(args.trial_id) == bool(args.all):
         raise ReplayError("give either a TRIAL_ID or --all")
@@ -377,7 +377,7 @@ def _replay(args: argparse.Namespace) -> int:
 
         def extra(tmp: Path, _rows: list[TrialResult]) -> None:
             if res.status == "ok":
-                from replay.wmra import W0
+                from preshape.replay.wmra import W0
 
                 trial_figure(res, tt.configurations, tt.info, tmp / f"{res.trial_id}.png", w0=W0)
 

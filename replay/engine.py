@@ -35,17 +35,17 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from model import matrix_to_quat, observations, quat_to_matrix, scale_angular_velocity
-from replay.errors import ReplayError
-from replay.frame_math import (
+from preshape.model import matrix_to_quat, observations, quat_to_matrix, scale_angular_velocity
+from preshape.replay.errors import ReplayError
+from preshape.replay.frame_math import (
     master_twist_mm,
     quat_angle,
     rotation_increment_rows,
     rotation_to_quat,
 )
-from replay.kernel import RECORD_FIELDS, FrameKernel
-from replay.omni import MASTER_TO_WMRA
-from replay.types import (
+from preshape.replay.kernel import RECORD_FIELDS, FrameKernel
+from preshape.replay.omni import MASTER_TO_WMRA
+from preshape.replay.types import (
     BatchOperator,
     ClosedLoopTrial,
     EngineConfig,
@@ -55,10 +55,10 @@ from replay.types import (
     OperatorView,
     TrialResult,
 )
-from replay.wmra import WMRA
+from preshape.replay.wmra import WMRA
 
 if TYPE_CHECKING:
-    from model import GaussianHMM, GraspConfigurations
+    from preshape.model import GaussianHMM, GraspConfigurations
 
 __all__ = ["Engine"]
 

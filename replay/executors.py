@@ -21,12 +21,18 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from replay.errors import ReplayError
-from replay.types import BatchOperator, ClosedLoopTrial, EngineConfig, OpenLoopTrial, TrialResult
+from preshape.replay.errors import ReplayError
+from preshape.replay.types import (
+    BatchOperator,
+    ClosedLoopTrial,
+    EngineConfig,
+    OpenLoopTrial,
+    TrialResult,
+)
 
 if TYPE_CHECKING:
-    from model import GaussianHMM, GraspConfigurations
-    from replay.engine import Engine
+    from preshape.model import GaussianHMM, GraspConfigurations
+    from preshape.replay.engine import Engine
 
 __all__ = ["EXECUTORS", "EngineFactory", "iter_trials", "run_chunk", "run_trials"]
 
@@ -67,8 +73,8 @@ class EngineFactory:
 
     def __call__(self) -> Engine:
         """Build the engine (the model re-read from JSON, as every worker does)."""
-        from model import GaussianHMM, GraspConfigurations
-        from replay.engine import Engine
+        from preshape.model import GaussianHMM, GraspConfigurations
+        from preshape.replay.engine import Engine
 
         hmm = None if self.hmm_json is None else GaussianHMM.from_json(self.hmm_json)
         return Engine(

@@ -14,12 +14,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from model import matrix_to_quat
-from replay.frame_math import quat_angle
+from preshape.model import matrix_to_quat
+from preshape.replay.frame_math import quat_angle
 
 if TYPE_CHECKING:
-    from model import GraspConfigurations
-    from replay.types import TrialResult
+    from preshape.model import GraspConfigurations
+    from preshape.replay.types import TrialResult
 
 __all__ = ["target_index_over_time", "trial_figure"]
 

@@ -41,12 +41,12 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from replay.errors import ReplayError
+from preshape.replay.errors import ReplayError
 
 if TYPE_CHECKING:
-    from model import GaussianHMM
-    from replay.types import EngineConfig
-    from replay.wmra import WMRA
+    from preshape.model import GaussianHMM
+    from preshape.replay.types import EngineConfig
+    from preshape.replay.wmra import WMRA
 
 Array = NDArray[np.float64]
 

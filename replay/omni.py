@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from replay.errors import ReplayError
-from replay.frame_math import master_twist_si
-from replay.urdf import UrdfJoint, read_chain
+from preshape.replay.errors import ReplayError
+from preshape.replay.frame_math import master_twist_si
+from preshape.replay.urdf import UrdfJoint, read_chain
 
 __all__ = [
     "DEFAULT_URDF",

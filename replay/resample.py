@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from model.rotations import slerp
-from replay.errors import ReplayError
+from preshape.model.rotations import slerp
+from preshape.replay.errors import ReplayError
 
 __all__ = [
     "control_clock",

@@ -23,9 +23,9 @@ import pyarrow.parquet as pq
 
 from preshape import __version__
 from preshape.io import atomic_dir
+from preshape.replay.errors import ReplayError
+from preshape.replay.types import TrialResult
 from preshape.tables import REPLAY_TRIALS, replay_frames_schema
-from replay.errors import ReplayError
-from replay.types import TrialResult
 
 __all__ = ["RunSummary", "frames_table", "git_revision", "read_run_meta", "write_run"]
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from replay.errors import ReplayError
+from preshape.replay.errors import ReplayError
 
 __all__ = ["trial_rng", "trial_seed_sequence"]
 

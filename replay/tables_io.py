@@ -24,12 +24,12 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
-from model import GraspConfigurations, ModelError, quat_to_matrix
-from replay.errors import ReplayError
-from replay.types import LoggedTrial, OpenLoopTrial
+from preshape.model import GraspConfigurations, ModelError, quat_to_matrix
+from preshape.replay.errors import ReplayError
+from preshape.replay.types import LoggedTrial, OpenLoopTrial
 
 if TYPE_CHECKING:
-    from replay.omni import Omni
+    from preshape.replay.omni import Omni
 
 __all__ = [
     "TableTrial",
@@ -175,7 +175,7 @@ def _stylus_from_joints(
             "the stylus orientation cannot be derived"
         )
     if omni is None:
-        from replay.omni import Omni
+        from preshape.replay.omni import Omni
 
         omni = Omni()
     return np.asarray(omni.stylus_rotation(joints), dtype=np.float64)
@@ -242,7 +242,7 @@ def load_trials(
         ends = np.concatenate([change, [len(ids)]])
         bounds = {ids[s]: slice(int(s), int(e)) for s, e in zip(starts, ends, strict=True)}
     if ready_pose is None:
-        from replay.wmra import WMRA
+        from preshape.replay.wmra import WMRA
 
         ready_pose = WMRA().ready_pose
     out = []
@@ -352,8 +352,13 @@ def to_control_rate(tt: TableTrial, rate_hz: float) -> TableTrial:
     Raises:
         ReplayError: the trial's timestamps do not increase (named by the stream).
     """
-    from model import matrix_to_quat
-    from replay.resample import control_clock, resample_hold, resample_linear, resample_slerp
+    from preshape.model import matrix_to_quat
+    from preshape.replay.resample import (
+        control_clock,
+        resample_hold,
+        resample_linear,
+        resample_slerp,
+    )
 
     if bool(tt.info.get("has_arm", True)) or rate_hz == tt.rate_hz:
         return tt

@@ -16,7 +16,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from replay.errors import ReplayError
+from preshape.replay.errors import ReplayError
 
 __all__ = [
     "DECODERS",

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from replay.errors import ReplayError
+from preshape.replay.errors import ReplayError
 
 __all__ = ["UrdfJoint", "read_chain", "rpy_to_matrix"]
 

@@ -26,7 +26,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from replay.errors import ReplayError
+from preshape.replay.errors import ReplayError
 
 __all__ = [
     "ALPHA_DEG",

@@ -16,7 +16,7 @@ REPO = Path(__file__).resolve().parent.parent
 pytestmark = [
     pytest.mark.slow,
     pytest.mark.skipif(
-        importlib.util.find_spec("datasets.cli") is None,
+        importlib.util.find_spec("preshape.datasets.cli") is None,
         reason="`preshape synth` (datasets.cli) is not in this build yet",
     ),
 ]

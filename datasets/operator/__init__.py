@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from datasets.operator.model import OperatorSettings, OperatorTrial, SimulatedOperators
-from datasets.operator.params import (
+from preshape.datasets.operator.model import OperatorSettings, OperatorTrial, SimulatedOperators
+from preshape.datasets.operator.params import (
     SUBJECT_STREAM,
     SubjectParams,
     TrialParams,

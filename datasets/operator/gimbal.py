@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from replay.urdf import read_chain
+from preshape.replay.urdf import read_chain
 
 __all__ = ["GIMBAL_JOINT_LIMITS_RAD", "half_ranges", "limits_from_urdf"]
 

@@ -119,11 +119,19 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from datasets.operator.gimbal import half_ranges
-from datasets.operator.params import SubjectParams, TrialParams
-from datasets.operator.rowmath import dot3, exp_map, log_map, matmul, matmul_t, matvec, norm3
-from datasets.operator.streams import RowStreams
-from replay.types import MasterCommand, OperatorView
+from preshape.datasets.operator.gimbal import half_ranges
+from preshape.datasets.operator.params import SubjectParams, TrialParams
+from preshape.datasets.operator.rowmath import (
+    dot3,
+    exp_map,
+    log_map,
+    matmul,
+    matmul_t,
+    matvec,
+    norm3,
+)
+from preshape.datasets.operator.streams import RowStreams
+from preshape.replay.types import MasterCommand, OperatorView
 
 __all__ = ["OperatorSettings", "OperatorTrial", "SimulatedOperators"]
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from replay.seeds import trial_rng
+from preshape.replay.seeds import trial_rng
 
 __all__ = [
     "SUBJECT_STREAM",

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from datasets.errors import DatasetError
+from preshape.datasets.errors import DatasetError
 
 __all__ = ["RowStreams"]
 

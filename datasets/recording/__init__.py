@@ -7,8 +7,8 @@ ROS 1 encodings and writes them in log-time order; ``msgs`` registers the projec
 
 from __future__ import annotations
 
-from datasets.recording import msgs
-from datasets.recording.containers import METADATA_TOPIC
-from datasets.recording.writer import FORMATS, LogWriter
+from preshape.datasets.recording import msgs
+from preshape.datasets.recording.containers import METADATA_TOPIC
+from preshape.datasets.recording.writer import FORMATS, LogWriter
 
 __all__ = ["FORMATS", "METADATA_TOPIC", "LogWriter", "msgs"]

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import lz4.frame
 import numpy as np
 
-from datasets.errors import DatasetError
+from preshape.datasets.errors import DatasetError
 
 if TYPE_CHECKING:
     from collections.abc import Callable

@@ -25,13 +25,13 @@ from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 from rosbags.typesys.msg import denormalize_msgtype
 from ruamel.yaml import YAML
 
-from datasets.errors import DatasetError
-from datasets.recording import msgs
-from datasets.recording.bag1_file import Bag1File
-from datasets.recording.bag1_file import message_record_dtype as bag1_record_dtype
-from datasets.recording.mcap_file import McapFile
-from datasets.recording.mcap_file import message_record_dtype as mcap_record_dtype
-from datasets.recording.rosbag2_storage import Rosbag2Writer
+from preshape.datasets.errors import DatasetError
+from preshape.datasets.recording import msgs
+from preshape.datasets.recording.bag1_file import Bag1File
+from preshape.datasets.recording.bag1_file import message_record_dtype as bag1_record_dtype
+from preshape.datasets.recording.mcap_file import McapFile
+from preshape.datasets.recording.mcap_file import message_record_dtype as mcap_record_dtype
+from preshape.datasets.recording.rosbag2_storage import Rosbag2Writer
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray

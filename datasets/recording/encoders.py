@@ -13,8 +13,8 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from datasets.errors import DatasetError
-from datasets.recording.rows import Encoding, RowBuilder, numeric
+from preshape.datasets.errors import DatasetError
+from preshape.datasets.recording.rows import Encoding, RowBuilder, numeric
 
 __all__ = [
     "encode_bool",

@@ -40,7 +40,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from datasets.errors import DatasetError
+from preshape.datasets.errors import DatasetError
 
 if TYPE_CHECKING:
     from collections.abc import Callable

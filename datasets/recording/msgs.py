@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from datasets.errors import DatasetError
+from preshape.datasets.errors import DatasetError
 
 if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore

@@ -21,8 +21,8 @@ from rosbags.rosbag2 import Writer as Bag2Writer
 from rosbags.rosbag2.enums import CompressionMode
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 
-from datasets.errors import DatasetError
-from datasets.recording.mcap_file import McapFile
+from preshape.datasets.errors import DatasetError
+from preshape.datasets.recording.mcap_file import McapFile
 
 if TYPE_CHECKING:
     from pathlib import Path

@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from datasets.errors import DatasetError
+from preshape.datasets.errors import DatasetError
 
 __all__ = ["CDR_HEADER", "Encoding", "RowBuilder", "numeric", "split_stamp"]
 

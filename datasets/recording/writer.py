@@ -39,9 +39,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from datasets.errors import DatasetError
-from datasets.recording import encoders, msgs
-from datasets.recording.containers import (
+from preshape.datasets.errors import DatasetError
+from preshape.datasets.recording import encoders, msgs
+from preshape.datasets.recording.containers import (
     METADATA_TOPIC,
     Bag1Backend,
     Bag2Backend,
@@ -49,7 +49,7 @@ from datasets.recording.containers import (
     McapBackend,
     metadata_message,
 )
-from datasets.recording.rows import numeric
+from preshape.datasets.recording.rows import numeric
 
 if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
@@ -57,8 +57,8 @@ if TYPE_CHECKING:
 
     from numpy.typing import ArrayLike, NDArray
 
-    from datasets.recording.containers import Backend
-    from model import GraspConfigurations
+    from preshape.datasets.recording.containers import Backend
+    from preshape.model import GraspConfigurations
 
 __all__ = ["FORMATS", "LogWriter"]
 

@@ -7,9 +7,9 @@ Each yields batches of raw messages in file order and says what the container de
 
 from __future__ import annotations
 
-from ingest.readers.base import BATCH, Batch, Channel, LogReader, library_errors
-from ingest.readers.mcap_reader import McapReader
-from ingest.readers.rosbag_readers import Ros1Reader, Ros2Reader, ros2_metadata
+from preshape.ingest.readers.base import BATCH, Batch, Channel, LogReader, library_errors
+from preshape.ingest.readers.mcap_reader import McapReader
+from preshape.ingest.readers.rosbag_readers import Ros1Reader, Ros2Reader, ros2_metadata
 
 __all__ = [
     "BATCH",

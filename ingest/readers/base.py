@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ingest.errors import IngestError
+from preshape.ingest.errors import IngestError
 
 if TYPE_CHECKING:
     from collections.abc import Iterator

@@ -35,9 +35,9 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Chunk, Metadata, Statistics
 
-from ingest.errors import IngestError
-from ingest.readers.base import BATCH, Batch, Channel, LogReader
-from ingest.typestores import normalize_type
+from preshape.ingest.errors import IngestError
+from preshape.ingest.readers.base import BATCH, Batch, Channel, LogReader
+from preshape.ingest.typestores import normalize_type
 
 if TYPE_CHECKING:
     from collections.abc import Iterator

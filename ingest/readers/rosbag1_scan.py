@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import lz4.frame
 
-from ingest.typestores import normalize_type
+from preshape.ingest.typestores import normalize_type
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator

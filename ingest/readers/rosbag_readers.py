@@ -20,10 +20,10 @@ from rosbags.interfaces import MessageDefinitionFormat
 from rosbags.rosbag1 import Reader as Reader1
 from rosbags.rosbag2 import Reader as Reader2
 
-from ingest.errors import IngestError
-from ingest.readers.base import Channel, LogReader, library_errors
-from ingest.readers.rosbag1_scan import BagScan
-from ingest.typestores import normalize_type
+from preshape.ingest.errors import IngestError
+from preshape.ingest.readers.base import Channel, LogReader, library_errors
+from preshape.ingest.readers.rosbag1_scan import BagScan
+from preshape.ingest.typestores import normalize_type
 
 if TYPE_CHECKING:
     from collections.abc import Iterator, Sequence

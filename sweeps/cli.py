@@ -1,0 +1,124 @@
+"""``preshape sweep``: run a parameter sweep locally or on Dask, resume it, report on it.
+
+Examples::
+
+    preshape sweep sweeps/specs/paper_neighbourhood.toml            # LocalCluster, all CPUs
+    preshape sweep sweeps/specs/smoke.toml --workers 2
+    preshape sweep SWEEP.toml --scheduler tcp://HOST:8786              # an existing cluster
+    preshape sweep SWEEP.toml --status                                 # progress, no run
+    preshape sweep SWEEP.toml --report-only                            # figures from what is done
+
+Results go to ``data/sweeps/<name>/`` (``--out``), the report to ``reports/sweeps/<name>/``
+(``--report-dir``). Re-running the same command resumes: finished (point, trial) rows are kept.
+The client prepares everything once (the study's HMM, start poses) and ships a small context;
+workers of an existing cluster (``--scheduler``, e.g. started by dask-jobqueue on SLURM) need the
+same installation of this project and, for open-loop sweeps, the tables at the same path.
+Exit code: 0 when every trial succeeded, 1 when some failed (recorded, see ``--status``), 2 on
+invalid input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["add_arguments", "population_fields", "run"]
+
+
+def population_fields() -> frozenset[str]:
+    """Field names of the synthetic operator population (``population.<field>`` overrides)."""
+    from preshape.sweeps.closed_loop import population_field_names
+
+    return population_field_names()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``preshape sweep``."""
+    parser.add_argument("sweep", type=Path, help="the sweep file (TOML)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="results directory (default data/sweeps/<name>)"
+    )
+    parser.add_argument(
+        "--report-dir",
+        type=Path,
+        default=None,
+        help="report directory (default reports/sweeps/<name>)",
+    )
+    parser.add_argument(
+        "--executor",
+        choices=("dask", "sequential"),
+        default="dask",
+        help="dask (default: a LocalCluster, or --scheduler) or sequential (one process)",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, help="LocalCluster workers (default: one per CPU)"
+    )
+    parser.add_argument(
+        "--scheduler", default=None, help="address of an existing Dask scheduler, tcp://HOST:PORT"
+    )
+    parser.add_argument("--status", action="store_true", help="report progress and exit")
+    parser.add_argument(
+        "--report-only", action="store_true", help="write the report from the results so far"
+    )
+    parser.add_argument("--no-report", action="store_true", help="do not write the report")
+    parser.add_argument(
+        "--stop-after", type=int, default=None, help="stop after K tasks (resume later)"
+    )
+    parser.add_argument(
+        "--retry-failed", action="store_true", help="redo the tasks that recorded failed trials"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _report(out: Path, report_dir: Path) -> str:
+    from preshape.sweeps.report import write_sweep_report
+
+    return str(write_sweep_report(out, report_dir))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``preshape sweep``; exit code 0 on success, 1 if trials failed, 2 on bad input."""
+    from preshape.analysis.errors import AnalysisError
+    from preshape.datasets.errors import DatasetError
+    from preshape.model.errors import ModelError
+    from preshape.replay.errors import ReplayError
+    from preshape.sweeps.results import sweep_status
+    from preshape.sweeps.spec import load_sweep
+
+    prog = "preshape sweep"
+    try:
+        spec = load_sweep(args.sweep, population_fields=population_fields())
+        out = args.out or Path("data") / "sweeps" / spec.name
+        report_dir = args.report_dir or Path("reports") / "sweeps" / spec.name
+        if args.status:
+            print(sweep_status(out).summary())
+            return 0
+        if args.report_only:
+            print(f"report: {_report(out, report_dir)}")
+            return 0
+        if args.workers is not None and args.workers < 1:
+            print(f"{prog}: --workers must be >= 1", file=sys.stderr)
+            return 2
+        from preshape.sweeps.runner import prepare, run_sweep
+
+        plan = prepare(spec, out=out, log=lambda m: print(m, file=sys.stderr))
+        summary = run_sweep(
+            plan,
+            out,
+            executor=args.executor,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            stop_after=args.stop_after,
+            retry_failed=args.retry_failed,
+            progress=not args.no_progress,
+        )
+        status = sweep_status(out)
+        print(summary.summary(spec.name))
+        print(status.summary())
+        if status.complete and not args.no_report:
+            print(f"report: {_report(out, report_dir)}")
+    except (DatasetError, ModelError, ReplayError, AnalysisError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    return 1 if status.trials_failed else 0

@@ -1,0 +1,418 @@
+"""Closed-loop sweeps: simulated subjects of a study, assisted and unassisted, at every point.
+
+Trial ``i`` of a point is trial ``i % trials_per_subject`` of simulated subject
+``i // trials_per_subject``. Its task cycles through the study's configurations, then the
+changes of intention to the next configuration (when the study has changes): with the tripod,
+knob, plate, knob_to_plate, plate_to_knob. Everything random about the trial comes from the
+sweep seed and its index alone:
+
+- the subject: ``draw_subject(subject_rng(seed, subject))`` (``datasets.operator.params``),
+  each field then multiplied by the point's ``population.<field>`` factor (1 = the study's
+  population; e.g. ``population.mapping_sd = 2`` doubles every subject's direction error,
+  ``population.peak_speed = 0.5`` halves their speed), so subjects keep their spread;
+- its start pose, trial variation and event draws: ``trial_streams(seed, i)``.
+
+The assisted run and its unassisted twin use the same subject, start pose and streams (common
+random numbers), in one lockstep batch, so the per-trial saving isolates the assistance; and
+every point uses the same trials, so differences between points are paired too.
+
+The operators, their task knowledge and the start poses are those of ``preshape synth``
+(``datasets.synth.OperatorFactory``, ``operator_settings``; ``datasets.startposes`` with both
+goals of a change trial reachable), the time-out being the sweep's. The HMM's emissions are
+those ``preshape synth`` fits (eqs. 7–8) on the study's own training trials (or come from
+``model`` in the sweep file); each point then uses A of eq. 6 with its own diagonal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from preshape.model.configurations import GraspConfigurations
+from preshape.model.errors import ModelError
+from preshape.model.hmm import GaussianHMM
+from preshape.sweeps.errors import SweepError
+from preshape.sweeps.metrics import closed_loop_metrics, target_per_frame
+from preshape.sweeps.results import rows_table
+from preshape.sweeps.setting import (
+    code_fingerprint,
+    engine_config,
+    hmm_for_point,
+    parse_hmm,
+)
+from preshape.sweeps.spec import SweepSpec
+from preshape.sweeps.tasks import Task
+
+__all__ = [
+    "population_field_names",
+    "prepare_closed_loop",
+    "run_closed_loop_task",
+    "sweep_tasks",
+    "train_study_hmm",
+]
+
+
+def population_field_names() -> frozenset[str]:
+    """The subject parameters a sweep may scale (``population.<field>`` factors)."""
+    from preshape.datasets.operator.params import SubjectParams
+
+    return frozenset(f.name for f in dataclasses.fields(SubjectParams))
+
+
+def sweep_tasks(study: Any) -> list[tuple[int, int]]:
+    """The (target, change_to) cycle of a simulated subject's trials (−1: no change)."""
+    n = len(study.configurations)
+    tasks = [(k, -1) for k in range(n)]
+    if study.compare_changes > 0:
+        tasks += [(k, (k + 1) % n) for k in range(n)]
+    return tasks
+
+
+def _task_name(names: Sequence[str], target: int, change_to: int) -> str:
+    return names[target] if change_to < 0 else f"{names[target]}_to_{names[change_to]}"
+
+
+def _study_ref(study: Any) -> str:
+    """How workers find the study: its name when it is one of the package's studies (so a
+    cluster's own installation resolves it), else its absolute path."""
+    from preshape.datasets.study import STUDIES_DIR
+
+    path = Path(study.path).resolve()
+    if path.parent == STUDIES_DIR.resolve():
+        return path.stem
+    return str(path)
+
+
+@functools.lru_cache(maxsize=4)
+def _study(ref: str) -> tuple[Any, GraspConfigurations]:
+    from preshape.datasets.study import load_study
+
+    study = load_study(ref)
+    return study, study.grasp_configurations()
+
+
+def _subject(seed: int, subject: int, factors: Mapping[str, float]) -> Any:
+    from preshape.datasets.operator.params import draw_subject, subject_rng
+
+    params = draw_subject(subject_rng(seed, subject))
+    if not factors:
+        return params
+    return dataclasses.replace(
+        params, **{k: getattr(params, k) * float(v) for k, v in factors.items()}
+    )
+
+
+def _start_poses(
+    study: Any,
+    conf: GraspConfigurations,
+    seed: int,
+    indices: Sequence[int],
+    targets: Sequence[int],
+    seconds: Sequence[int],
+    ranges_deg: Sequence[tuple[float, float]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Start poses as ``preshape synth`` samples them: from each trial's ``start`` stream, with
+    both goals of a change-of-intention trial reachable (``datasets.startposes``).
+
+    Returns:
+        ``(q0 (B, 7), start_error_rad (B,))``.
+    """
+    from preshape.datasets.operator.params import trial_streams
+    from preshape.datasets.startposes import sample_start_poses
+    from preshape.replay.wmra import WMRA
+
+    if not indices:
+        return np.zeros((0, 7)), np.zeros(0)
+    first, second = np.asarray(targets, np.int64), np.asarray(seconds, np.int64)
+    return sample_start_poses(
+        WMRA(table="2014"),
+        conf.desired_rotations[first],
+        conf.desired_positions_m[first],
+        list(ranges_deg),
+        [trial_streams(seed, i).start for i in indices],
+        min_manipulability=study.min_manipulability,
+        min_joint_margin_deg=study.min_joint_margin_deg,
+        trial_ids=[str(i) for i in indices],
+        also_R=conf.desired_rotations[second],
+        also_p_m=conf.desired_positions_m[second],
+    )
+
+
+def _run(
+    engine: Any,
+    study: Any,
+    conf: GraspConfigurations,
+    *,
+    seed: int,
+    rows: Mapping[str, tuple[int, int, int, bool, int]],
+    subjects: Sequence[Any],
+    q0: Mapping[str, np.ndarray],
+    max_duration_s: float,
+) -> list[Any]:
+    """Run closed-loop trials in one lockstep batch with the study's simulated operators.
+
+    Args:
+        rows: trial id → (trial index, target, change_to, assist_available, subject index), in
+            the batch's order (``datasets.synth.OperatorFactory``'s rows).
+        subjects: the subjects' parameters, by subject index.
+        q0: trial id → start pose.
+    """
+    from preshape.datasets.synth import OperatorFactory, operator_settings
+    from preshape.replay.types import ClosedLoopTrial
+
+    settings = dataclasses.replace(operator_settings(study), max_duration_s=max_duration_s)
+    factory = OperatorFactory(
+        seed=seed,
+        rows=dict(rows),
+        subjects=tuple(subjects),
+        change_fraction=study.change_fraction_removed,
+        desired_rotations=np.array(conf.desired_rotations),
+        names=tuple(conf.names),
+        settings=settings,
+    )
+    trials = [
+        ClosedLoopTrial(
+            trial_id=tid,
+            trial_index=index,
+            seed=seed,
+            q0=q0[tid],
+            assist_available=assist,
+            max_duration_s=max_duration_s,
+        )
+        for tid, (index, _, _, assist, _) in rows.items()
+    ]
+    return engine.run_closed_loop(trials, factory(trials))
+
+
+def train_study_hmm(study: Any, *, log: Callable[[str], None] | None = None) -> GaussianHMM:
+    """The study's HMM as ``preshape synth`` fits it (eqs. 7–8, A per the study file).
+
+    Its training trials run unassisted without recognition (``Engine(hmm=None)``) with the
+    study's seed, subjects and start poses, and ``datasets.synth.fit_study_hmm`` fits the model;
+    the engine being batch-independent, this is the model the study's synthetic logs carry.
+    """
+    from preshape.datasets.operator.params import draw_subject, subject_rng
+    from preshape.datasets.synth import fit_study_hmm
+    from preshape.replay.engine import Engine
+    from preshape.replay.types import EngineConfig
+
+    conf = study.grasp_configurations()
+    specs = [s for s in study.trials() if s.phase == "train"]
+    if log:
+        log(f"sweep: fitting the HMM of study {study.name!r} on {len(specs)} simulated trials")
+    targets = [conf.index(s.target) for s in specs]
+    q0, _ = _start_poses(
+        study,
+        conf,
+        study.seed,
+        [s.trial_index for s in specs],
+        targets,
+        [conf.index(s.change_to or s.target) for s in specs],
+        [study.range_deg(s.start_kind) for s in specs],
+    )
+    subjects = [draw_subject(subject_rng(study.seed, k)) for k in range(study.n_subjects)]
+    rows = {
+        s.trial_id: (
+            s.trial_index,
+            conf.index(s.target),
+            -1 if s.change_to is None else conf.index(s.change_to),
+            s.assist_available,
+            s.subject_index,
+        )
+        for s in specs
+    }
+    engine = Engine(
+        None, conf, EngineConfig(rate_hz=study.control_hz, max_duration_s=study.max_duration_s)
+    )
+    results = _run(
+        engine,
+        study,
+        conf,
+        seed=study.seed,
+        rows=rows,
+        subjects=subjects,
+        q0={s.trial_id: q0[k] for k, s in enumerate(specs)},
+        max_duration_s=study.max_duration_s,
+    )
+    return fit_study_hmm(study, conf, {r.trial_id: r for r in results}, specs)
+
+
+def prepare_closed_loop(
+    spec: SweepSpec, *, out: str | Path | None = None, log: Callable[[str], None] | None = None
+) -> tuple[dict[str, Any], dict[str, Any], int, list[int]]:
+    """Base (for the hashes), task context, trials per point and task order of a closed-loop
+    sweep.
+
+    The order sorts trials by start error (similar errors take similar times), so a lockstep
+    batch wastes few frames on rows that have already ended; results do not depend on it.
+
+    The study's HMM is fitted once and kept as ``<out>/study_hmm.json`` (refitted when the
+    study changes); start poses are sampled here once for all trials, since every point uses
+    the same ones.
+    """
+    from preshape.datasets.study import load_study
+    from preshape.io import atomic_write_text, contained
+
+    if spec.study is None:
+        raise SweepError(f"{spec.path}: a closed-loop sweep needs [sweep] study")
+    study = load_study(spec.study)
+    conf = study.grasp_configurations()
+    if spec.model is not None:
+        hmm = GaussianHMM.load(spec.model)
+    else:
+        cache = contained(out, "study_hmm.json") if out is not None else None
+        study_key = _study_key(study)
+        hmm = None
+        if cache is not None and cache.is_file():
+            try:
+                cached = GaussianHMM.from_json(cache.read_bytes(), source=str(cache))
+            except ModelError:
+                cached = None  # a damaged cache is refitted, not trusted
+            if cached is not None and cached.training_.get("sweep_study_key") == study_key:
+                hmm = cached
+        if hmm is None:
+            fitted = train_study_hmm(study, log=log)
+            hmm = GaussianHMM(
+                fitted.startprob_,
+                fitted.transmat_,
+                fitted.means_,
+                fitted.covars_,
+                names=fitted.names,
+                ridge=fitted.ridge_,
+                n_train=fitted.n_train_,
+                transmat_source=fitted.transmat_source_,
+                training={**fitted.training_, "sweep_study_key": study_key},
+            )
+            if cache is not None:
+                atomic_write_text(cache, hmm.to_json())
+    if hmm.names != conf.names:
+        raise SweepError(
+            f"{spec.path}: the model's states {list(hmm.names)} are not the study's "
+            f"configurations {list(conf.names)}"
+        )
+    n = spec.trials_per_point
+    tasks = sweep_tasks(study)
+    targets = [tasks[i % spec.trials_per_subject % len(tasks)][0] for i in range(n)]
+    changes = [tasks[i % spec.trials_per_subject % len(tasks)][1] for i in range(n)]
+    max_duration_s = spec.max_duration_s or study.max_duration_s
+    if log:
+        log(f"sweep: sampling start poses of {n} trials")
+    q0, start_error = _start_poses(
+        study,
+        conf,
+        spec.seed,
+        list(range(n)),
+        targets,
+        [t if c < 0 else c for t, c in zip(targets, changes, strict=True)],
+        [study.range_deg("random")] * n,
+    )
+    base = {
+        "kind": "closed-loop",
+        "seed": spec.seed,
+        "study": study.to_dict(),
+        "hmm": hmm.sha256(),
+        "trials_per_subject": spec.trials_per_subject,
+        "max_duration_s": max_duration_s,
+        "code": code_fingerprint("closed-loop"),
+    }
+    context = {
+        "kind": "closed-loop",
+        "seed": spec.seed,
+        "study": _study_ref(study),
+        "hmm_json": hmm.to_json(),
+        "trials_per_subject": spec.trials_per_subject,
+        "max_duration_s": max_duration_s,
+        "targets": targets,
+        "changes": changes,
+        "q0": q0.tolist(),
+    }
+    order = sorted(range(n), key=lambda i: (float(start_error[i]), i))
+    return base, context, n, order
+
+
+def _study_key(study: Any) -> str:
+    """What the fitted HMM depends on: the study and the code that simulates its trials."""
+    import hashlib
+
+    from preshape.sweeps.points import canonical_json
+
+    doc = {"study": study.to_dict(), "code": code_fingerprint("closed-loop")}
+    return hashlib.sha256(canonical_json(doc).encode("utf-8")).hexdigest()
+
+
+def run_closed_loop_task(context: Mapping[str, Any], task: Task) -> pa.Table:
+    """Run one task's trials assisted and unassisted in one lockstep batch; one row each."""
+    from preshape.replay.engine import Engine
+
+    study, conf = _study(context["study"])
+    seed = int(context["seed"])
+    tps = int(context["trials_per_subject"])
+    max_duration_s = float(context["max_duration_s"])
+    params = task.point.params
+    hmm = hmm_for_point(parse_hmm(context["hmm_json"]), params)
+    engine = Engine(
+        hmm, conf, engine_config(params, rate_hz=study.control_hz, max_duration_s=max_duration_s)
+    )
+    idx = list(task.trials)
+    B = len(idx)
+    subj_index = [i // tps for i in idx]
+    n_subjects = max(subj_index) + 1
+    subjects = [_subject(seed, k, task.point.population) for k in range(n_subjects)]
+    targets = [int(context["targets"][i]) for i in idx]
+    changes = [int(context["changes"][i]) for i in idx]
+    ids = [f"S{s + 1:02d}-sweep-{i % tps:03d}" for s, i in zip(subj_index, idx, strict=True)]
+    rows_in: dict[str, tuple[int, int, int, bool, int]] = {}
+    q0: dict[str, np.ndarray] = {}
+    for assist in (True, False):  # the assisted runs, then their unassisted twins
+        for b, i in enumerate(idx):
+            tid = f"{ids[b]}-{'assisted' if assist else 'unassisted'}"
+            rows_in[tid] = (i, targets[b], changes[b], assist, subj_index[b])
+            q0[tid] = np.asarray(context["q0"][i], dtype=np.float64)
+    results = _run(
+        engine,
+        study,
+        conf,
+        seed=seed,
+        rows=rows_in,
+        subjects=subjects,
+        q0=q0,
+        max_duration_s=max_duration_s,
+    )
+    names = conf.names
+    rows: list[dict[str, Any]] = []
+    for b, i in enumerate(idx):
+        a, u = results[b], results[B + b]
+        row: dict[str, Any] = {
+            "point_hash": task.point.hash,
+            "trial": i,
+            "kind": "closed-loop",
+            "trial_id": ids[b],
+            "subject": subj_index[b],
+            "seed": seed,
+            "task": _task_name(names, targets[b], changes[b]),
+        }
+        bad = [r for r in (a, u) if r.status != "ok"]
+        if bad:
+            row.update(status="failed", error="; ".join(str(r.error) for r in bad))
+            rows.append(row)
+            continue
+        changes_at = [(t, names.index(g)) for t, e, g in a.events if e == "intention_change"]
+        target = target_per_frame(a.n_frames, study.control_hz, targets[b], changes_at)
+        row.update(
+            status="ok",
+            completed_assisted=bool(a.completed),
+            duration_assisted_s=float(a.duration_s),
+            completed_unassisted=bool(u.completed),
+            duration_unassisted_s=float(u.duration_s),
+            saving=1.0 - a.duration_s / u.duration_s,
+            n_frames=a.n_frames,
+            **closed_loop_metrics(a.frames, target, conf.desired_rotations, study.control_hz),
+        )
+        rows.append(row)
+    return rows_table(rows)

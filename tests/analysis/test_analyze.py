@@ -1,0 +1,167 @@
+"""``preshape analyze`` on a hand-built study: outputs, exclusions, time-outs, determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from preshape.cli import main
+from tests.analysis.fixtures import random_study_specs, write_study
+
+
+@pytest.fixture(scope="module")
+def analysed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, list[str]]:
+    root = tmp_path_factory.mktemp("analyze")
+    specs = random_study_specs(n_subjects=4)
+    test_idx = [i for i, s in enumerate(specs) if s.phase == "test"]
+    cmp_idx = [i for i, s in enumerate(specs) if s.phase == "compare"]
+    specs[test_idx[0]] = dataclasses.replace(
+        specs[test_idx[0]], replay_status="failed", replay_error="arm left its joint limits"
+    )
+    specs[test_idx[1]] = dataclasses.replace(
+        specs[test_idx[1]], intention=[1 - specs[test_idx[1]].intention[-1]] * 40
+    )  # never detected
+    specs[cmp_idx[0]] = dataclasses.replace(
+        specs[cmp_idx[0]], completed=False, duration_s=60.0, quality_flags="timeout"
+    )
+    w = write_study(root, specs)
+    out = root / "reports"
+    argv = ["analyze", "--tables", str(w.tables), "--replay", str(w.replay), "--out", str(out)]
+    assert main([*argv, "--no-progress"]) == 0
+    return out, json.loads((out / "stats.json").read_text()), w.trial_ids
+
+
+def test_outputs_exist_with_the_documented_columns(analysed: tuple[Path, dict, list[str]]) -> None:
+    out, _, _ = analysed
+    ct = pd.read_csv(out / "tables" / "completion_times.csv")
+    assert list(ct.columns) == ["subject", "task", "mode", "trial_id", "duration_s", "completed"]
+    dt = pd.read_csv(out / "tables" / "detection.csv")
+    for c in ["subject", "configuration", "trial_id", "frames_to_detection",
+              "frames_to_stable_detection", "censored"]:  # fmt: skip
+        assert c in dt.columns
+    sv = pd.read_csv(out / "tables" / "savings.csv")
+    assert set(sv["analysis"]) == {"primary", "excluding_incomplete"}
+
+
+def test_failed_replays_are_excluded_and_listed_never_detected_are_censored(
+    analysed: tuple[Path, dict, list[str]],
+) -> None:
+    out, stats, ids = analysed
+    dt = pd.read_csv(out / "tables" / "detection.csv")
+    test_ids = [t for t in ids if "-test-" in t]
+    assert test_ids[0] not in set(dt["trial_id"])
+    listed = {r["trial_id"]: r["reason"] for r in stats["excluded_trials"]}
+    assert "arm left its joint limits" in listed[test_ids[0]]
+    row = dt.set_index("trial_id").loc[test_ids[1]]
+    assert bool(row["censored"])
+    assert row["frames_to_detection"] == 40
+    assert stats["detection"]["n_censored"] == 1
+    assert stats["detection"]["n_trials"] == len(test_ids) - 1
+
+
+def test_timed_out_trials_stay_in_the_primary_and_leave_the_sensitivity_analysis(
+    analysed: tuple[Path, dict, list[str]],
+) -> None:
+    out, stats, ids = analysed
+    ct = pd.read_csv(out / "tables" / "completion_times.csv")
+    first_compare = next(t for t in ids if "-compare-" in t)
+    assert not ct.set_index("trial_id").loc[first_compare, "completed"]
+    prim, sens = stats["completion"]["primary"], stats["completion"]["excluding_incomplete"]
+    assert prim["n_trials"] == sens["n_trials"] + 1
+    assert prim["n_incomplete"] == 1
+    # Recompute the primary savings from the CSV by the paper's rule.
+    tasks = stats["study"]["tasks"]
+    m = ct.groupby(["task", "subject", "mode"])["duration_s"].mean().unstack()
+    per_task = ((m["unassisted"] - m["assisted"]) / m["unassisted"]).groupby("task").mean()
+    for t in tasks:
+        assert prim["savings"]["per_task"][t]["mean"] == pytest.approx(per_task[t], rel=1e-12)
+    assert prim["savings"]["overall"]["mean"] == pytest.approx(per_task[tasks].mean(), rel=1e-12)
+    assert any(r["trial_id"] == first_compare for r in stats["flagged_trials"])
+    assert stats["completion"]["wilcoxon_p_floor"] == pytest.approx(2 / 2**4)
+
+
+def test_stats_json_keys_are_named_after_tasks_and_tests(
+    analysed: tuple[Path, dict, list[str]],
+) -> None:
+    _, stats, _ = analysed
+    prim = stats["completion"]["primary"]
+    tasks = ["knob", "plate", "plate_to_knob", "knob_to_plate"]
+    assert stats["study"]["tasks"] == tasks
+    assert set(prim["mixed_model"]["tasks"]) == set(tasks)
+    assert set(prim["paired_t"]) == set(tasks)
+    assert prim["paired_t"]["knob"]["df"] == 3
+    assert "knob_vs_plate" in stats["detection"]["comparison"]
+    assert stats["detection"]["window_frames"] == 100  # from run.json's engine config
+    assert stats["study"]["synthetic"] is True
+    assert stats["provenance"]["config_sha256"]
+    assert np.isfinite(prim["mixed_model"]["overall"]["saving"])
+
+
+def test_analysis_is_byte_identical_on_a_second_run(
+    analysed: tuple[Path, dict, list[str]], tmp_path: Path
+) -> None:
+    out, stats, _ = analysed
+    tables = out.parent / "tables"
+    replay = out.parent / "replay"
+    again = tmp_path / "again"
+    argv = ["analyze", "--tables", str(tables), "--replay", str(replay), "--out", str(again)]
+    assert main([*argv, "--no-progress"]) == 0
+    # Paths stored in stats.json are relative to the output directory, so compare the rest.
+    a = json.loads((again / "stats.json").read_text())
+    for s in (a, stats):
+        s["study"].pop("tables")
+        s["study"].pop("replay")
+    assert a == stats
+    for name in ["completion_times", "detection", "savings", "recognition", "change_detection"]:
+        assert (again / "tables" / f"{name}.csv").read_bytes() == (
+            out / "tables" / f"{name}.csv"
+        ).read_bytes()
+
+
+@pytest.mark.parametrize("drop", ["compare", "test"])
+def test_a_study_without_a_phase_is_analysed_with_what_it_has(tmp_path: Path, drop: str) -> None:
+    specs = [s for s in random_study_specs(n_subjects=2) if s.phase != drop]
+    w = write_study(tmp_path, specs)
+    out = tmp_path / "reports"
+    argv = ["analyze", "--tables", str(w.tables), "--replay", str(w.replay), "--out", str(out)]
+    assert main([*argv, "--no-progress"]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    if drop == "compare":
+        assert stats["study"]["tasks"] == []
+        assert stats["completion"]["primary"]["n_trials"] == 0
+        assert stats["detection"]["n_trials"] > 0
+    else:
+        assert stats["detection"]["n_trials"] == 0
+        assert stats["detection"]["comparison"] == {}
+        assert stats["completion"]["primary"]["n_trials"] > 0
+
+
+def test_failed_logs_are_listed_and_cached_ones_are_not(tmp_path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from preshape import tables as T
+
+    w = write_study(tmp_path, random_study_specs(n_subjects=2))
+    rows = {
+        "file": ["a.mcap", "b.mcap", "c.mcap", "d.mcap"],
+        "format": ["mcap"] * 4,
+        "status": ["ok", "skipped", "failed", "skipped"],
+        "error": [None, None, "truncated chunk", "truncated chunk"],
+        "topic": [None] * 4, "declared": [None] * 4, "read": [None] * 4,
+        "flags": [""] * 4, "sha256": ["0" * 64] * 4,
+    }  # fmt: skip
+    pq.write_table(
+        pa.Table.from_pydict(rows, schema=T.INGEST_REPORT), w.tables / "ingest_report.parquet"
+    )
+    out = tmp_path / "reports"
+    argv = ["analyze", "--tables", str(w.tables), "--replay", str(w.replay), "--out", str(out)]
+    assert main([*argv, "--no-progress"]) == 0
+    failed = json.loads((out / "stats.json").read_text())["failed_files"]
+    assert [f["file"] for f in failed] == ["c.mcap", "d.mcap"]
+    assert failed[0]["error"] == "truncated chunk"

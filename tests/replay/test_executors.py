@@ -1,0 +1,135 @@
+"""Executors: the same bits from every executor and worker count, failures isolated."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from preshape.replay import (
+    EngineConfig,
+    EngineFactory,
+    ReplayError,
+    iter_trials,
+    run_trials,
+    trial_rng,
+    trial_seed_sequence,
+)
+from tests.replay import kit
+
+
+@pytest.fixture(scope="module")
+def factory():
+    conf = kit.configurations()
+    return EngineFactory.from_parts(kit.hmm(conf), conf, EngineConfig())
+
+
+@pytest.fixture(scope="module")
+def trials():
+    axes = [[1.0, 0.2, -0.3], [-0.5, 1.0, 0.1], [0.2, -0.3, 1.0], [0.7, 0.7, 0.0], [0, 1.0, 1.0]]
+    out = [
+        kit.open_loop_trial(f"S02-test-{i:03d}", 90 + 25 * i, axes[i], clutch_every=30 * (i % 2))
+        for i in range(5)
+    ]
+    R = out[2].master_R.copy()
+    R[40] = np.nan  # a broken log: this trial must fail alone
+    out[2] = dataclasses.replace(out[2], master_R=R)
+    return out
+
+
+def _same(a, b):
+    assert [r.trial_id for r in a] == [r.trial_id for r in b]
+    for x, y in zip(a, b, strict=True):
+        assert (x.status, x.error, x.n_frames, x.divergence) == (
+            y.status,
+            y.error,
+            y.n_frames,
+            y.divergence,
+        )
+        assert kit.frames_equal_bitwise(x.frames, y.frames) == []
+
+
+@pytest.fixture(scope="module")
+def sequential(factory, trials):
+    return run_trials(factory, trials, chunk_size=2)
+
+
+def test_failing_trial_is_recorded_and_the_others_finish(sequential, factory, trials):
+    assert [r.status for r in sequential] == ["ok", "ok", "failed", "ok", "ok"]
+    bad = sequential[2]
+    assert bad.trial_id == "S02-test-002"
+    assert "ReplayError" in bad.error
+    assert "master_R" in bad.error
+    assert "frame 40" in bad.error
+    assert bad.n_frames == 0
+    assert bad.frames == {}
+    # the chunk mate of the bad trial gives the numbers it gives in any other batch
+    good = run_trials(factory, [trials[3]], chunk_size=1)
+    _same([sequential[3]], good)
+    assert sequential[3].n_frames == trials[3].n_frames
+
+
+def test_chunk_size_and_order_do_not_change_results(sequential, factory, trials):
+    _same(run_trials(factory, trials, chunk_size=32), sequential)
+    reordered = run_trials(factory, trials[::-1], chunk_size=3)
+    _same(reordered[::-1], sequential)
+
+
+def test_processes_executor_gives_the_same_bits(sequential, factory, trials):
+    seen = []
+    res = run_trials(
+        factory, trials, executor="processes", workers=2, chunk_size=2, progress=seen.append
+    )
+    _same(res, sequential)
+    assert sum(seen) == len(trials)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_dask_executor_gives_the_same_bits(sequential, factory, trials, workers):
+    res = run_trials(factory, trials, executor="dask", workers=workers, chunk_size=2)
+    _same(res, sequential)
+
+
+def test_closed_loop_through_processes_equals_sequential(factory):
+    trials = kit.closed_loop_trials(3, max_duration_s=1.0)
+    kw = {"operator_factory": kit.proportional_operator_factory, "chunk_size": 2}
+    seq = run_trials(factory, trials, **kw)
+    par = run_trials(factory, trials, executor="processes", workers=2, **kw)
+    _same(par, seq)
+    assert all(r.replay_mode == "closed-loop" and r.status == "ok" for r in seq)
+    assert seq[0].events[0] == (0.0, "start", "knob")
+    assert seq[1].events[0] == (0.0, "start", "plate")
+
+
+def test_iter_trials_streams_in_input_order(factory, trials):
+    ids = [r.trial_id for r in iter_trials(factory, trials, chunk_size=1)]
+    assert ids == [t.trial_id for t in trials]
+
+
+def test_invalid_arguments_are_refused(factory, trials):
+    with pytest.raises(ReplayError, match="executor"):
+        run_trials(factory, trials, executor="threads")
+    with pytest.raises(ReplayError, match="operator_factory"):
+        run_trials(factory, kit.closed_loop_trials(1))
+    with pytest.raises(ReplayError, match="duplicate"):
+        run_trials(factory, [trials[0], trials[0]])
+    with pytest.raises(ReplayError, match="all open-loop or all closed-loop"):
+        run_trials(factory, [trials[0], *kit.closed_loop_trials(1)])
+
+
+def test_engine_factory_rebuilds_the_same_engine(factory):
+    eng = factory()
+    assert eng.hmm.sha256() == factory().hmm.sha256()
+    assert eng.config == EngineConfig()
+
+
+def test_trial_seeds_are_spawned_from_the_study_seed():
+    ss = trial_seed_sequence(2026, 17)
+    assert ss.entropy == 2026
+    assert ss.spawn_key == (17,)
+    ref = np.random.default_rng(np.random.SeedSequence(2026, spawn_key=(17,))).normal(size=4)
+    np.testing.assert_array_equal(trial_rng(2026, 17).normal(size=4), ref)
+    assert not np.array_equal(trial_rng(2026, 18).normal(size=4), ref)
+    with pytest.raises(ReplayError, match="trial_index"):
+        trial_seed_sequence(1, -1)
