@@ -24,7 +24,7 @@ EXECUTOR ?= sequential
 WORKERS ?= 2
 HOLDOUT ?=
 
-.PHONY: help setup test lint format bench clean analysis data tables model replay stats figures report replay-trial
+.PHONY: help setup test lint typecheck format bench clean analysis data tables model replay stats figures report replay-trial
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
@@ -37,14 +37,26 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP) ## create .venv and install the project with its test extra (redone when pyproject.toml changes)
 
-test: $(STAMP) ## run ruff and the test suite
+test: $(STAMP) ## run ruff, mypy and the test suite
 	$(BIN)/ruff check --quiet .
 	$(BIN)/ruff format --check --quiet .
+	@$(MAKE) --no-print-directory typecheck
 	$(BIN)/python -m pytest -q -p no:cacheprovider
 
-lint: $(STAMP) ## ruff check and format check
+lint: $(STAMP) ## ruff check and format check, then mypy
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	@$(MAKE) --no-print-directory typecheck
+
+# mypy does not follow setuptools' package-dir mapping, so it checks a tree of links laid out as
+# the installed package: build/typecheck/preshape/{core's files, model, replay, ...}.
+TYPECHECK_TREE := build/typecheck
+STAGES := model replay ingest datasets analysis sweeps
+typecheck: $(STAMP) ## mypy over the package, as it is installed (preshape.*)
+	@rm -rf $(TYPECHECK_TREE)/preshape && mkdir -p $(TYPECHECK_TREE)/preshape
+	@for f in core/*.py; do ln -s ../../../$$f $(TYPECHECK_TREE)/preshape/; done
+	@for d in $(STAGES); do ln -s ../../../$$d $(TYPECHECK_TREE)/preshape/$$d; done
+	cd $(TYPECHECK_TREE) && ../../$(BIN)/mypy --config-file ../../pyproject.toml -p preshape
 
 format: $(STAMP) ## apply ruff's fixes and formatter
 	$(BIN)/ruff check --fix .

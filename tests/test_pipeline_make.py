@@ -135,15 +135,15 @@ def test_changed_code_redoes_the_stages_it_computes(stubbed: Path) -> None:
     assert _make(stubbed, "analysis") == STAGES
     _age(stubbed / "data")
     _age(stubbed / "reports")
-    (stubbed / "src" / "preshape.analysis.py").touch()
+    (stubbed / "src" / "analysis.py").touch()
     assert _make(stubbed, "analysis") == ["analyze", "report", "report"]
     _age(stubbed / "data")
     _age(stubbed / "reports")
-    (stubbed / "src" / "preshape.ingest.py").touch()
+    (stubbed / "src" / "ingest.py").touch()
     assert _make(stubbed, "analysis") == STAGES[1:]
     _age(stubbed / "data")
     _age(stubbed / "reports")
-    (stubbed / "src" / "preshape.datasets.py").touch()
+    (stubbed / "src" / "datasets.py").touch()
     assert _make(stubbed, "analysis") == STAGES
 
 

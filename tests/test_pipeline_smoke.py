@@ -3,7 +3,6 @@ in a temporary directory, through the ``preshape`` command (``preshape.cli.main`
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -13,13 +12,7 @@ import pytest
 from preshape.cli import main
 
 REPO = Path(__file__).resolve().parent.parent
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(
-        importlib.util.find_spec("preshape.datasets.cli") is None,
-        reason="`preshape synth` (datasets.cli) is not in this build yet",
-    ),
-]
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

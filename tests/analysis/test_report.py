@@ -133,9 +133,16 @@ def test_the_papers_numbers_are_never_used_in_a_computation() -> None:
     # Only the report module may import the paper's reported values (for its own column).
     for path in sorted((REPO / "analysis").glob("*.py")):
         tree = ast.parse(path.read_text())
-        imported = {
-            n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module
-        } | {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        imported = (
+            {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+            | {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+            | {
+                f"{n.module}.{a.name}"
+                for n in ast.walk(tree)
+                if isinstance(n, ast.ImportFrom) and n.module
+                for a in n.names
+            }
+        )
         if "preshape.analysis.paper_reported" in imported:
             assert path.name == "report.py", path
 
