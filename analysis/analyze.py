@@ -13,7 +13,7 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NotRequired
 
 import numpy as np
 import pandas as pd
@@ -31,7 +31,13 @@ from preshape.analysis.loading import (
     read_frames,
 )
 from preshape.analysis.mixed_model import fit_mixed_model
-from preshape.analysis.paired import holm, paired_test, task_paired_tests, wilcoxon_floor
+from preshape.analysis.paired import (
+    PairedTest,
+    holm,
+    paired_test,
+    task_paired_tests,
+    wilcoxon_floor,
+)
 from preshape.analysis.provenance import provenance
 from preshape.io import atomic_write_json, atomic_write_text, contained, relative_to
 
@@ -162,7 +168,7 @@ def _failed_files(tables: StudyTables) -> list[dict[str, object]]:
 
 def _recognition(
     trials: pd.DataFrame, frames: pd.DataFrame, names: Sequence[str], rate: float
-) -> tuple[pd.DataFrame, dict[str, object]]:
+) -> tuple[pd.DataFrame, dict[str, dict[str, object]]]:
     """Recognition curves: test trials since start (per target), change trials since the change."""
     info = trials.set_index("trial_id")
     intent = dict(det.iter_trials(frames, "intention"))
@@ -213,9 +219,18 @@ def _recognition(
     return table, summary
 
 
+class ConfigurationComparison(PairedTest):
+    """Two replay configurations compared: the paired test on subject mean frames to detection."""
+
+    subjects: list[str]
+    mean_a_frames: float | None
+    mean_b_frames: float | None
+    p_holm: NotRequired[float | None]  # set once every pair's p is known
+
+
 def _detection_comparison(
     table: pd.DataFrame, names: Sequence[str]
-) -> dict[str, dict[str, object]]:
+) -> dict[str, ConfigurationComparison]:
     """Configurations compared across subjects: paired tests on subject mean frames (detected)."""
     if table.empty:
         return {}
@@ -225,17 +240,18 @@ def _detection_comparison(
         .mean()
         .unstack("configuration")
     )
-    out: dict[str, dict[str, object]] = {}
+    out: dict[str, ConfigurationComparison] = {}
     present = [n for n in names if n in means.columns]
     for i, a in enumerate(present):
         for b in present[i + 1 :]:
             pair = means[[a, b]].dropna().sort_index()
-            res = paired_test(pair[a].to_numpy(float), pair[b].to_numpy(float))
-            res["subjects"] = [str(s) for s in pair.index]
-            res["mean_a_frames"] = float(pair[a].mean()) if len(pair) else None
-            res["mean_b_frames"] = float(pair[b].mean()) if len(pair) else None
-            out[f"{a}_vs_{b}"] = res
-    for key, p in zip(out, holm([out[k]["p"] for k in out]), strict=True):  # type: ignore[misc]
+            out[f"{a}_vs_{b}"] = {
+                **paired_test(pair[a].to_numpy(float), pair[b].to_numpy(float)),
+                "subjects": [str(s) for s in pair.index],
+                "mean_a_frames": float(pair[a].mean()) if len(pair) else None,
+                "mean_b_frames": float(pair[b].mean()) if len(pair) else None,
+            }
+    for key, p in zip(out, holm([out[k]["p"] for k in out]), strict=True):
         out[key]["p_holm"] = p
     return out
 

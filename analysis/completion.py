@@ -122,7 +122,9 @@ def _mean_ci(x: np.ndarray, level: float = 0.95) -> dict[str, float | int | None
     }
 
 
-def task_savings(per_subject: pd.DataFrame, tasks: Sequence[str]) -> dict[str, dict[str, object]]:
+def task_savings(
+    per_subject: pd.DataFrame, tasks: Sequence[str]
+) -> dict[str, dict[str, float | int | None]]:
     """Per task: the mean saving over subjects with its t-based 95 % CI over subjects."""
     return {
         task: _mean_ci(per_subject.loc[per_subject["task"] == task, "saving"].to_numpy(float))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -108,8 +109,12 @@ def false_switches(intention: NDArray[np.integer], truth: NDArray[np.integer]) -
     return int(at.size), int(np.count_nonzero(false))
 
 
-def iter_trials(frames: pd.DataFrame, column: str) -> Iterator[tuple[str, NDArray[np.generic]]]:
-    """Yield (trial_id, values of ``column``) per trial of a frames table sorted by trial, frame."""
+def iter_trials(frames: pd.DataFrame, column: str) -> Iterator[tuple[str, NDArray[Any]]]:
+    """Yield (trial_id, values of ``column``) per trial of a frames table sorted by trial, frame.
+
+    The values keep the column's dtype (integer ``intention``, float ``t_s``), which depends on
+    ``column`` and so is not known to the type checker.
+    """
     ids = frames["trial_id"].to_numpy()
     values = frames[column].to_numpy()
     if ids.size == 0:

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 from scipy import stats as sps
-from statsmodels.regression.mixed_linear_model import MixedLM
+from statsmodels.regression.mixed_linear_model import MixedLM, MixedLMResults
 from statsmodels.tools.sm_exceptions import ConvergenceWarning
 
 __all__ = ["BOUNDARY_TOL", "fit_mixed_model"]
@@ -52,7 +52,7 @@ def _design(data: pd.DataFrame, tasks: Sequence[str]) -> tuple[np.ndarray, list[
 
 def _fit_one(
     y: np.ndarray, X: np.ndarray, groups: np.ndarray, Z: np.ndarray, method: list[str]
-) -> tuple[object | None, list[str], str | None]:
+) -> tuple[MixedLMResults | None, list[str], str | None]:
     """One optimiser: (result or None, its convergence warnings, the failure if it raised)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -66,7 +66,7 @@ def _fit_one(
 
 def _fit(
     y: np.ndarray, X: np.ndarray, groups: np.ndarray, Z: np.ndarray
-) -> tuple[object | None, str | None]:
+) -> tuple[MixedLMResults | None, str | None]:
     """Fit one MixedLM; return (result, problem) where problem says why it is not acceptable.
 
     The optimisers of :data:`_METHODS` are tried in turn (one may raise on a singular step
@@ -158,7 +158,8 @@ def fit_mixed_model(completion: pd.DataFrame, tasks: Sequence[str]) -> dict[str,
     ones = np.ones_like(assisted)
     result, problem = _fit(y, X, groups, np.column_stack([ones, assisted]))
     out["random_effects"] = "intercept+mode slope"
-    if problem is not None:
+    # _fit returns no result only together with a problem; testing both lets the checker see it.
+    if result is None or problem is not None:
         log.warning(
             "mixed model with a random mode slope rejected (%s); falling back to a random "
             "intercept per subject",
@@ -174,8 +175,8 @@ def fit_mixed_model(completion: pd.DataFrame, tasks: Sequence[str]) -> dict[str,
             # A random intercept with variance ~0 is still a valid (GLS = OLS) fit.
             out["fallback_warning"] = problem2
     k = X.shape[1]
-    beta = np.asarray(result.fe_params, dtype=np.float64)  # type: ignore[union-attr]
-    cov = np.asarray(result.cov_params(), dtype=np.float64)[:k, :k]  # type: ignore[union-attr]
+    beta = np.asarray(result.fe_params, dtype=np.float64)
+    cov = np.asarray(result.cov_params(), dtype=np.float64)[:k, :k]
     df = n_subj - 1
     n_t = len(tasks)
     per_task = {}
@@ -201,9 +202,9 @@ def fit_mixed_model(completion: pd.DataFrame, tasks: Sequence[str]) -> dict[str,
             "df2": df,
             "p": float(sps.f.sf(F, n_t - 1, df)),
         }
-    cov_re = np.atleast_2d(np.asarray(result.cov_re, dtype=np.float64))  # type: ignore[union-attr]
+    cov_re = np.atleast_2d(np.asarray(result.cov_re, dtype=np.float64))
     out["variance_components"] = {
-        "residual": float(result.scale),  # type: ignore[union-attr]
+        "residual": float(result.scale),
         "intercept": float(cov_re[0, 0]),
         "mode_slope": float(cov_re[1, 1]) if cov_re.shape[0] > 1 else None,
         "intercept_slope_cov": float(cov_re[0, 1]) if cov_re.shape[0] > 1 else None,

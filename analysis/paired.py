@@ -16,6 +16,7 @@ assisted. On the differences d_i (assisted − unassisted):
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NotRequired, TypedDict
 
 import numpy as np
 import pandas as pd
@@ -26,6 +27,8 @@ from statsmodels.stats.power import TTestPower
 __all__ = [
     "ALPHA",
     "POWER",
+    "PairedTest",
+    "TaskPairedTest",
     "holm",
     "min_detectable_dz",
     "n_needed",
@@ -38,6 +41,37 @@ __all__ = [
 
 ALPHA = 0.05
 POWER = 0.80
+
+
+class PairedTest(TypedDict):
+    """The result of :func:`paired_test`; None where the statistic is not defined at this n."""
+
+    n: int
+    mean_diff: float | None
+    sd_diff: float | None
+    t: float | None
+    df: int | None
+    p: float | None
+    ci_low: float | None
+    ci_high: float | None
+    d_z: float | None
+    wilcoxon_statistic: float | None
+    wilcoxon_p: float | None
+    wilcoxon_p_floor: float | None
+    wilcoxon_method: str | None
+    min_detectable_dz: float | None
+    n_needed_80: int | None
+
+
+class TaskPairedTest(PairedTest):
+    """One task's entry of :func:`task_paired_tests`: the test, its subjects and the savings."""
+
+    subjects: list[str]
+    time_ratio: float | None
+    saving: float | None
+    saving_ci_low: float | None
+    saving_ci_high: float | None
+    p_holm: NotRequired[float | None]  # set once every task's p is known
 
 
 def wilcoxon_floor(n: int) -> float:
@@ -120,7 +154,7 @@ def holm(pvalues: Sequence[float | None]) -> list[float | None]:
     return out
 
 
-def paired_test(after: np.ndarray, before: np.ndarray, level: float = 0.95) -> dict[str, object]:
+def paired_test(after: np.ndarray, before: np.ndarray, level: float = 0.95) -> PairedTest:
     """Paired t, d_z, exact Wilcoxon and power on the differences ``after − before``.
 
     Returns:
@@ -132,7 +166,7 @@ def paired_test(after: np.ndarray, before: np.ndarray, level: float = 0.95) -> d
     before = np.asarray(before, dtype=np.float64)
     d = after - before
     n = int(d.size)
-    out: dict[str, object] = {
+    out: PairedTest = {
         "n": n,
         "mean_diff": float(d.mean()) if n else None,
         "sd_diff": None, "t": None, "df": n - 1 if n else None, "p": None,
@@ -149,14 +183,13 @@ def paired_test(after: np.ndarray, before: np.ndarray, level: float = 0.95) -> d
         res = sps.ttest_rel(after, before)
         se = sd / np.sqrt(n)
         q = float(sps.t.ppf(0.5 + level / 2, n - 1))
-        out.update(
-            t=float(res.statistic),
-            p=float(res.pvalue),
-            ci_low=float(d.mean() - q * se),
-            ci_high=float(d.mean() + q * se),
-            d_z=float(d.mean() / sd),
-        )
-        out["n_needed_80"] = n_needed(out["d_z"])  # type: ignore[arg-type]
+        d_z = float(d.mean() / sd)
+        out["t"] = float(res.statistic)
+        out["p"] = float(res.pvalue)
+        out["ci_low"] = float(d.mean() - q * se)
+        out["ci_high"] = float(d.mean() + q * se)
+        out["d_z"] = d_z
+        out["n_needed_80"] = n_needed(d_z)
     if np.any(d != 0):
         nz = d[d != 0]
         ties = np.unique(np.abs(nz)).size < nz.size
@@ -172,9 +205,9 @@ def paired_test(after: np.ndarray, before: np.ndarray, level: float = 0.95) -> d
             method = "asymptotic"
             label = "asymptotic (ties)"
         w = sps.wilcoxon(after, before, method=method, zero_method="wilcox")
-        out.update(
-            wilcoxon_statistic=float(w.statistic), wilcoxon_p=float(w.pvalue), wilcoxon_method=label
-        )
+        out["wilcoxon_statistic"] = float(w.statistic)
+        out["wilcoxon_p"] = float(w.pvalue)
+        out["wilcoxon_method"] = label
     return out
 
 
@@ -187,28 +220,27 @@ def subject_mean_log_times(completion: pd.DataFrame) -> pd.DataFrame:
     return wide.reindex(columns=["unassisted", "assisted"]).reset_index()
 
 
-def task_paired_tests(
-    completion: pd.DataFrame, tasks: Sequence[str]
-) -> dict[str, dict[str, object]]:
+def task_paired_tests(completion: pd.DataFrame, tasks: Sequence[str]) -> dict[str, TaskPairedTest]:
     """Per task: the paired test on subject mean log times, with Holm across tasks and savings.
 
     Subjects lacking one of the two modes in a task are left out of that task's test.
     """
     means = subject_mean_log_times(completion)
-    results: dict[str, dict[str, object]] = {}
+    results: dict[str, TaskPairedTest] = {}
     for task in tasks:
         g = means[means["task"] == task].dropna(subset=["unassisted", "assisted"])
         g = g.sort_values("subject")
         res = paired_test(g["assisted"].to_numpy(float), g["unassisted"].to_numpy(float))
-        res["subjects"] = [str(s) for s in g["subject"]]
-        md = res["mean_diff"]
-        res["time_ratio"] = float(np.exp(md)) if md is not None else None  # type: ignore[arg-type]
-        res["saving"] = 1.0 - float(np.exp(md)) if md is not None else None  # type: ignore[arg-type]
-        lo, hi = res["ci_low"], res["ci_high"]
-        res["saving_ci_low"] = 1.0 - float(np.exp(hi)) if hi is not None else None  # type: ignore[arg-type]
-        res["saving_ci_high"] = 1.0 - float(np.exp(lo)) if lo is not None else None  # type: ignore[arg-type]
-        results[task] = res
-    adjusted = holm([results[t]["p"] for t in tasks])  # type: ignore[misc]
+        md, lo, hi = res["mean_diff"], res["ci_low"], res["ci_high"]
+        results[task] = {
+            **res,
+            "subjects": [str(s) for s in g["subject"]],
+            "time_ratio": float(np.exp(md)) if md is not None else None,
+            "saving": 1.0 - float(np.exp(md)) if md is not None else None,
+            "saving_ci_low": 1.0 - float(np.exp(hi)) if hi is not None else None,
+            "saving_ci_high": 1.0 - float(np.exp(lo)) if lo is not None else None,
+        }
+    adjusted = holm([results[t]["p"] for t in tasks])
     for task, p in zip(tasks, adjusted, strict=True):
         results[task]["p_holm"] = p
     return results

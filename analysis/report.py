@@ -267,7 +267,7 @@ def _statistics(stats: dict[str, Any], key: str, title: str, intro: str) -> list
              _ci_pct(r.get("saving_ci_low"), r.get("saving_ci_high")), w,
              str(r["n_needed_80"]) if r.get("n_needed_80") is not None else NA]
         )  # fmt: skip
-    any_task = next(iter(block["paired_t"].values()), {})
+    any_task: dict[str, Any] = next(iter(block["paired_t"].values()), {})
     floor = any_task.get("wilcoxon_p_floor")
     mdz = any_task.get("min_detectable_dz")
     n = any_task.get("n")

@@ -12,18 +12,20 @@ import io
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt
+from matplotlib.rcsetup import cycler
 
 from preshape.io import atomic_write_bytes
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
+    from matplotlib.typing import RcKeyType
 
 __all__ = ["COLORS", "DPI", "MODE_COLORS", "RC", "figure_style", "save_figure"]
 
@@ -33,7 +35,7 @@ DPI = 150
 COLORS = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#F0E442", "#000000")
 MODE_COLORS = {"unassisted": "#999999", "assisted": "#0072B2"}
 
-RC: dict[str, object] = {
+RC: dict[RcKeyType, Any] = {
     "backend": "Agg",
     "font.family": "DejaVu Sans",
     "font.size": 8.0,
@@ -56,7 +58,7 @@ RC: dict[str, object] = {
     "pdf.fonttype": 3,  # glyph procedures: no TrueType subsetting (6x faster, same look)
     "svg.hashsalt": "preshape",
     "path.simplify": False,
-    "axes.prop_cycle": matplotlib.cycler(color=list(COLORS)),
+    "axes.prop_cycle": cycler(color=list(COLORS)),
 }
 
 
