@@ -54,6 +54,17 @@ def contained(root: str | os.PathLike[str], *parts: str) -> Path:
     return target
 
 
+def _umask() -> int:
+    """The process umask, read without changing it where Linux's /proc allows (thread-safe)."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text(encoding="ascii").splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it onto ``path`` only on success."""
@@ -62,6 +73,7 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path
     fd, tmp_name = tempfile.mkstemp(
         prefix=f".{final.name}.", suffix=suffix + ".tmp", dir=final.parent
     )
+    os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600: give outputs the user's usual mode
     os.close(fd)
     tmp = Path(tmp_name)
     try:
@@ -86,6 +98,7 @@ def atomic_dir(path: str | os.PathLike[str]) -> Iterator[Path]:
         raise OutputPathError(f"{final} exists and is not a directory; refusing to replace it")
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700: the user's usual mode
     try:
         yield tmp
         if final.exists():
