@@ -11,6 +11,7 @@ their ``std_msgs/Header`` differ (ROS 1 has ``seq``).
 from __future__ import annotations
 
 import functools
+from collections import OrderedDict
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -54,8 +55,13 @@ def project_types(root: Path = MSG_ROOT) -> Typesdict:
     return types
 
 
+@functools.lru_cache(maxsize=256)
 def _parse_definition(text: str, encoding: str, msgtype: str) -> Typesdict:
-    """Types of one embedded definition (``ros2msg``/``ros1msg``/``msg`` or ``ros2idl``)."""
+    """Types of one embedded definition (``ros2msg``/``ros1msg``/``msg`` or ``ros2idl``).
+
+    Cached: a study's many logs embed the same few definitions, and parsing them is most of a
+    small log's cost. Callers only read the result.
+    """
     if encoding in {"ros2idl", "idl"}:
         sep = "=" * 80 + "\n"
         types: Typesdict = {}
@@ -69,6 +75,27 @@ def _parse_definition(text: str, encoding: str, msgtype: str) -> Typesdict:
     return get_types_from_msg(text, msgtype)
 
 
+#: (type name, definition text, its encoding, ROS 2 fallback on) of one TypeRegistry.add call
+_AddKey = tuple[str, str, str, bool]
+
+#: Typestores by (encoding, the add() calls that built them), shared across the logs of one
+#: process, so that logs carrying the same definitions parse, register and compile them once.
+_POOL: OrderedDict[tuple[str, tuple[_AddKey, ...]], Typestore] = OrderedDict()
+_POOL_SIZE = 64
+
+
+def _empty_store() -> Typestore:
+    return get_typestore(Stores.EMPTY)
+
+
+def _copy_store(store: Typestore) -> Typestore:
+    """A new store with the same types (its compiled (de)serialisers are made again lazily)."""
+    copy = _empty_store()
+    if store.fielddefs:
+        copy.register(dict(store.fielddefs))
+    return copy
+
+
 class TypeRegistry:
     """Two rosbags typestores (CDR and ROS 1), filled as a log's channels are discovered.
 
@@ -79,10 +106,9 @@ class TypeRegistry:
     """
 
     def __init__(self, *, fallback_ros2: bool = True) -> None:
-        self.stores: dict[str, Typestore] = {
-            "cdr": get_typestore(Stores.EMPTY),
-            "ros1": get_typestore(Stores.EMPTY),
-        }
+        self.stores: dict[str, Typestore] = {"cdr": _empty_store(), "ros1": _empty_store()}
+        #: per encoding, every add() that changed the store so far: the key of its state
+        self._history: dict[str, tuple[_AddKey, ...]] = {"cdr": (), "ros1": ()}
         self._fallback_ros2 = fallback_ros2
 
     def store(self, encoding: str) -> Typestore:
@@ -115,11 +141,24 @@ class TypeRegistry:
         store = self.stores.get(encoding)
         if store is None:
             return False
+        fallback = encoding == "cdr" and self._fallback_ros2
+        key: _AddKey = (msgtype, definition or "", definition_encoding, fallback)
+        if not definition and (msgtype in store.fielddefs or not fallback):
+            return msgtype in store.fielddefs
+        history = (*self._history[encoding], key)
+        pooled = _POOL.get((encoding, history))
+        if pooled is not None:
+            _POOL.move_to_end((encoding, history))
+            self.stores[encoding], self._history[encoding] = pooled, history
+            return msgtype in pooled.fielddefs
+        # A pooled store is shared by every log whose definitions arrived in the same order,
+        # so it is never changed: the new state is a copy of the old one plus this definition.
+        store = _copy_store(store)
         try:
             if definition:
                 new = _parse_definition(definition, definition_encoding, msgtype)
                 store.register({k: v for k, v in new.items() if k not in store.fielddefs})
-            if msgtype not in store.fielddefs and encoding == "cdr" and self._fallback_ros2:
+            if msgtype not in store.fielddefs and fallback:
                 self._register_fallback(store, msgtype)
         except IngestError:
             raise
@@ -128,6 +167,10 @@ class TypeRegistry:
                 f"message definition of {msgtype} ({definition_encoding or 'none'}) "
                 f"cannot be used: {type(exc).__name__}: {exc}"
             ) from exc
+        self.stores[encoding], self._history[encoding] = store, history
+        _POOL[(encoding, history)] = store
+        while len(_POOL) > _POOL_SIZE:
+            _POOL.popitem(last=False)
         return msgtype in store.fielddefs
 
     @staticmethod
