@@ -174,11 +174,17 @@ def sample_start_poses(
     margin = np.deg2rad(min_joint_margin_deg)
     floor = wmra.w0 if min_path_manipulability is None else float(min_path_manipulability)
     ready = np.asarray(wmra.ready_pose, dtype=np.float64)
+    # the way from the start to the goal(s) must be clear of singularities and limits
+    goals: list[tuple[Array, Array]] = [(R_goal, p_goal_m)]
+    if also_R is not None:
+        if also_p_m is None:
+            raise DatasetError("start poses: a second goal's orientations without its positions")
+        goals.append((also_R, also_p_m))
     for _ in range(ROUNDS):
         if pending.size == 0:
             break
         rv = np.concatenate(
-            [random_rotation_vectors(rngs[b], CANDIDATES, *ranges_deg[b]) for b in pending]
+            [random_rotation_vectors(rngs[b], CANDIDATES, *ranges_deg[b]) for b in pending.tolist()]
         )
         rows = np.repeat(pending, CANDIDATES)
         R_c = matmul(exp_map(rv), R_goal[rows])
@@ -186,8 +192,6 @@ def sample_start_poses(
         m = np.minimum(q - wmra.q_min, wmra.q_max - q).min(axis=1)
         ok &= m >= margin
         ok &= wmra.manipulability(q) >= min_manipulability
-        # the way from the start to the goal(s) must be clear of singularities and limits
-        goals = [(R_goal, p_goal_m)] + ([(also_R, also_p_m)] if also_R is not None else [])
         for R_g, p_g in goals:
             test = np.flatnonzero(ok)
             if test.size == 0:
@@ -197,7 +201,7 @@ def sample_start_poses(
             )
             ok[test] = reached & (w_min >= floor) & (m_min >= margin)
         ok2 = ok.reshape(len(pending), CANDIDATES)
-        found = ok2.any(axis=1)
+        found: NDArray[np.bool_] = np.any(ok2, axis=1)  # ndarray.any's stub allows a scalar
         first = ok2.argmax(axis=1)
         for i, b in enumerate(pending):
             if found[i]:
@@ -206,7 +210,7 @@ def sample_start_poses(
                 err[b] = norm3(rv[k])
         pending = pending[~found]
     if pending.size:
-        names = [trial_ids[b] if trial_ids else str(b) for b in pending]
+        names = [trial_ids[b] if trial_ids else str(b) for b in pending.tolist()]
         raise DatasetError(
             f"start poses: no reachable start found for trial(s) {names} within "
             f"{CANDIDATES * ROUNDS} candidates; widen start_poses ranges or lower "

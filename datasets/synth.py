@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
@@ -189,6 +189,14 @@ def _run_phase(
     executor: str,
     workers: int | None,
     chunk_size: int | None,
+class _ExecutorOptions(TypedDict):
+    """How :func:`_run_phase` runs its trials; the same for both phases of a study."""
+
+    executor: str
+    workers: int | None
+    chunk_size: int | None
+
+
     progress: Progress | None,
 ) -> dict[str, TrialResult]:
     if not specs:
@@ -237,7 +245,7 @@ def fit_study_hmm(
     return GaussianHMM.fit_labelled(
         sequences,
         labels,
-        transmat=study.hmm_transmat,  # type: ignore[arg-type]
+        transmat=study.hmm_transmat,
         ridge=study.hmm_ridge,
         names=list(configurations.names),
     )
@@ -365,7 +373,7 @@ def simulate(
     t_begin = time.perf_counter()
     prep = prepare(study, engine_overrides=engine_overrides)
     specs, conf, cfg = prep.specs, prep.configurations, prep.engine_config
-    opts = {"executor": executor, "workers": workers, "chunk_size": chunk_size}
+    opts: _ExecutorOptions = {"executor": executor, "workers": workers, "chunk_size": chunk_size}
     train_specs = [s for s in specs if s.phase == "train"]
     results = _run_phase(
         EngineFactory.from_parts(None, conf, cfg),
@@ -373,7 +381,7 @@ def simulate(
         prep,
         study,
         progress=progress,
-        **opts,  # type: ignore[arg-type]
+        **opts,
     )
     hmm = fit_study_hmm(study, conf, results, train_specs)
     results |= _run_phase(
@@ -382,7 +390,7 @@ def simulate(
         prep,
         study,
         progress=progress,
-        **opts,  # type: ignore[arg-type]
+        **opts,
     )
     return SynthRun(
         study=study,

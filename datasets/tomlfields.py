@@ -6,6 +6,7 @@ One place for the checks every file kind needs, so each error names the file and
 
 from __future__ import annotations
 
+import builtins
 import math
 import tomllib
 from pathlib import Path
@@ -98,7 +99,11 @@ class Fields:
             raise DatasetError(f"{self.where}.{key}: expected {expected}, got {v!r}")
         return v
 
-    def int(self, key: str, default: int | None = None, minimum: int = 0) -> int:
+    # The getters named str, int and float shadow the builtins in the rest of the class body,
+    # so the annotations below spell them builtins.str, builtins.int, builtins.float.
+    def int(
+        self, key: builtins.str, default: builtins.int | None = None, minimum: builtins.int = 0
+    ) -> builtins.int:
         """An integer (not a bool) of at least ``minimum``."""
         expected = f"an integer >= {minimum}"
         v = self.get(key, default, expected)
@@ -106,7 +111,9 @@ class Fields:
             raise DatasetError(f"{self.where}.{key}: expected {expected}, got {v!r}")
         return v
 
-    def float(self, key: str, default: float | None = None, positive: bool = True) -> float:
+    def float(
+        self, key: builtins.str, default: builtins.float | None = None, positive: bool = True
+    ) -> builtins.float:
         """A finite number, by default also > 0."""
         expected = "a positive number" if positive else "a finite number"
         v = self.get(key, default, expected)
@@ -115,8 +122,12 @@ class Fields:
         return float(v)
 
     def range(
-        self, key: str, lo: float, hi: float, default: list[float] | None = None
-    ) -> tuple[float, float]:
+        self,
+        key: builtins.str,
+        lo: builtins.float,
+        hi: builtins.float,
+        default: list[builtins.float] | None = None,
+    ) -> tuple[builtins.float, builtins.float]:
         """``[low, high]`` with ``lo <= low <= high <= hi``."""
         expected = f"[low, high] with {lo} <= low <= high <= {hi}"
         v = self.get(key, default, expected)
@@ -129,7 +140,7 @@ class Fields:
             raise DatasetError(f"{self.where}.{key}: expected {expected}, got {v!r}")
         return float(v[0]), float(v[1])
 
-    def vec3(self, key: str) -> NDArray[np.float64]:
+    def vec3(self, key: builtins.str) -> NDArray[np.float64]:
         """A required list of 3 finite numbers."""
         v = self.get(key, None, "3 numbers")
         if (
@@ -141,11 +152,13 @@ class Fields:
             raise DatasetError(f"{self.where}.{key}: expected 3 finite numbers, got {v!r}")
         return np.array([float(x) for x in v])
 
-    def sub(self, key: str, allowed: set[str]) -> Fields:
+    def sub(self, key: builtins.str, allowed: set[builtins.str]) -> Fields:
         """The sub-table ``key`` (empty when absent)."""
         return Fields(self.t.get(key, {}), f"{self.where}.{key}", allowed)
 
-    def tables(self, key: str, allowed: set[str], what: str) -> list[Fields]:
+    def tables(
+        self, key: builtins.str, allowed: set[builtins.str], what: builtins.str
+    ) -> list[Fields]:
         """A required, non-empty array of tables (``[[key]]``), each checked like a table.
 
         Args:

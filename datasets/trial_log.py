@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
 
@@ -87,6 +87,20 @@ def _link_transforms(wmra: WMRA, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return p_rel, matrix_to_quat(R_rel)
 
 
+class _TrialFields(TypedDict):
+    """The trial fields each ``/trial/event`` repeats (``LogWriter.write_trial_event``)."""
+
+    trial_id: str
+    study: str
+    subject: str
+    phase: str
+    mode: str
+    change_to: str
+    start_kind: str
+    trial_index: int
+    seed: int
+
+
 def _detail(**fields: object) -> str:
     return json.dumps(fields, sort_keys=True, separators=(",", ":"))
 
@@ -120,7 +134,7 @@ def record_trial(
         tf_hz: ``/tf`` rate.
         start_error_deg: orientation error of the start pose to the first goal.
     """
-    base = {
+    base: _TrialFields = {
         "trial_id": spec.trial_id,
         "study": study_name,
         "subject": spec.subject,

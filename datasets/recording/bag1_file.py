@@ -173,9 +173,10 @@ class Bag1File:
         size = len(self._chunk)
         if size == 0:
             return
-        cids = np.concatenate([x[0] for x in self._chunk_index]) if self._chunk_index else []
-        times = np.concatenate([x[1] for x in self._chunk_index]) if self._chunk_index else []
-        offs = np.concatenate([x[2] for x in self._chunk_index]) if self._chunk_index else []
+        none = np.empty(0, dtype=np.int64)
+        cids = np.concatenate([x[0] for x in self._chunk_index]) if self._chunk_index else none
+        times = np.concatenate([x[1] for x in self._chunk_index]) if self._chunk_index else none
+        offs = np.concatenate([x[2] for x in self._chunk_index]) if self._chunk_index else none
         pos = self._fh.tell()
         data = self._compress(bytes(self._chunk))
         self._fh.write(
@@ -184,15 +185,14 @@ class Bag1File:
         self._fh.write(_u32(len(data)) + data)
         per_conn: list[tuple[int, int]] = []
         if len(cids):
-            cids = np.asarray(cids)
             # rosbags keeps the connections of a chunk in order of first appearance
             uniq, first_at = np.unique(cids, return_index=True)
             for cid in uniq[np.argsort(first_at)].tolist():
                 mask = cids == cid
                 entries = np.empty(int(mask.sum()), dtype=_INDEX_ENTRY)
-                t = np.asarray(times)[mask]
+                t = times[mask]
                 entries["sec"], entries["nsec"] = np.divmod(t, _NS)
-                entries["offset"] = np.asarray(offs)[mask]
+                entries["offset"] = offs[mask]
                 header = _header(
                     [("ver", _u32(1)), ("conn", _u32(cid)), ("count", _u32(len(entries)))],
                     _OP_IDXDATA,

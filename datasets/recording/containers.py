@@ -232,8 +232,8 @@ class McapBackend:
     def finish(
         self, metadata: dict[str, dict[str, str]], attachments: dict[str, bytes], t0_ns: int
     ) -> None:
-        for name, data in metadata.items():
-            self._file.add_metadata(name, data)
+        for name, fields in metadata.items():
+            self._file.add_metadata(name, fields)
         for name, data in attachments.items():
             media = "application/json" if name.endswith(".json") else "application/octet-stream"
             self._file.add_attachment(name, media, data, t0_ns)

@@ -26,7 +26,9 @@ __all__ = [
 ]
 
 
-def _matrix(values: ArrayLike | None, n: int, field: str, dtype: type = np.float64) -> NDArray:
+def _matrix(
+    values: ArrayLike | None, n: int, field: str, dtype: type[np.floating] = np.float64
+) -> NDArray[np.floating]:
     """``values`` as an (n, k) array; None is an empty sequence (k = 0)."""
     if values is None:
         return np.zeros((n, 0), dtype=dtype)

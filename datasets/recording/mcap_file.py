@@ -323,20 +323,20 @@ class McapFile:
             return
 
         summary_start = self._tell()
-        summary = RecordBuilder()
+        section = RecordBuilder()
         offsets: list[SummaryOffset] = []
 
         def group(opcode: Opcode, records: list) -> None:
             if not records:
                 return
-            begin = summary.count
+            begin = section.count
             for record in records:
-                record.write(summary)
+                record.write(section)
             offsets.append(
                 SummaryOffset(
                     group_opcode=opcode,
                     group_start=summary_start + begin,
-                    group_length=summary.count - begin,
+                    group_length=section.count - begin,
                 )
             )
 
@@ -357,10 +357,10 @@ class McapFile:
         group(Opcode.CHUNK_INDEX, self._chunk_indexes)
         group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
         group(Opcode.METADATA_INDEX, self._metadata_indexes)
-        summary_offset_start = summary_start + summary.count
+        summary_offset_start = summary_start + section.count
         for offset in offsets:
-            offset.write(summary)
-        summary_data = summary.end()
+            offset.write(section)
+        summary_data = section.end()
 
         summary_crc = zlib.crc32(summary_data)
         summary_crc = zlib.crc32(
