@@ -66,8 +66,7 @@ class GaussianEmission:
         self._two: list[tuple[float, ...]] | None = None
         if n == 2 and d == 2:
             self._two = [
-                (r0[0][0], r0[1], r1[0][0], r1[0][1], r1[1], c)
-                for (r0, r1), c in self._rows  # type: ignore[misc]
+                (r0[0][0], r0[1], r1[0][0], r1[0][1], r1[1], c) for (r0, r1), c in self._rows
             ]
 
     def log_density(self, obs: Array) -> Array:

@@ -34,7 +34,7 @@ import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -48,7 +48,7 @@ if TYPE_CHECKING:
 
     from preshape.model.online import OnlineDecoder
 
-__all__ = ["FORMAT", "VERSION", "GaussianHMM", "paper_transmat"]
+__all__ = ["FORMAT", "VERSION", "GaussianHMM", "HMMKernelArrays", "paper_transmat"]
 
 Array = NDArray[np.float64]
 
@@ -78,6 +78,29 @@ def _logsumexp(a: Array, axis: int) -> Array:
     with np.errstate(divide="ignore"):
         out = np.log(np.sum(np.exp(a - m), axis=axis, keepdims=True)) + m
     return np.squeeze(out, axis=axis)
+
+
+class HMMKernelArrays(NamedTuple):
+    """The arrays one online decoding step reads, for a compiled frame step (``replay.kernel``).
+
+    Fresh contiguous float64 copies, so a kernel can hold them while the model is replaced.
+
+    Attributes:
+        log_startprob: (N,) log π (eq. 2).
+        log_transmat: (N, N) log A (eq. 3), −inf where a_ij = 0.
+        transmat: (N, N) A itself (the filter decoder's prediction sums probabilities).
+        wt: (D, D·N) the emission's W_j columns: wt[k, r·N + j] = W_j[r, k] (eq. 5, see
+            :class:`~model.emission.GaussianEmission`).
+        bias: (D·N,) (W_j μ_j)_r at r·N + j.
+        lognorm: (N,) c_j, so log b_j(o) = c_j − Σ_r (Σ_{k ≤ r} o_k W_j[r, k] − (W_j μ_j)_r)².
+    """
+
+    log_startprob: Array
+    log_transmat: Array
+    transmat: Array
+    wt: Array
+    bias: Array
+    lognorm: Array
 
 
 class GaussianHMM:
@@ -507,6 +530,26 @@ class GaussianHMM:
 
         return OnlineDecoder(
             self, window=window, rule=rule, decoder=decoder, threshold=threshold, batch=batch
+        )
+
+    def kernel_arrays(self) -> HMMKernelArrays:
+        """The model in the form a compiled online step reads (see :class:`HMMKernelArrays`).
+
+        The same numbers the numpy decoder uses (its emission's precomputed W_j, W_j μ_j and
+        c_j, the logs of π and A), so both evaluate eq. 5 and the recursions from equal inputs.
+        """
+        em = self._emission
+
+        def copy(a: Array) -> Array:
+            return np.array(a, dtype=np.float64, order="C", copy=True)
+
+        return HMMKernelArrays(
+            log_startprob=copy(self._log_startprob),
+            log_transmat=copy(self._log_transmat),
+            transmat=copy(self.transmat_),
+            wt=copy(em.wt),
+            bias=copy(em.bias),
+            lognorm=copy(em.lognorm),
         )
 
     # ---- serialisation --------------------------------------------------------------------

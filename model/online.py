@@ -39,6 +39,7 @@ bit-identical to a single decoder fed the same frames.
 from __future__ import annotations
 
 import operator
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -50,10 +51,71 @@ from preshape.model.errors import ModelError
 if TYPE_CHECKING:
     from preshape.model.hmm import GaussianHMM
 
-__all__ = ["OnlineDecoder"]
+__all__ = ["OnlineDecoder", "windowed_intention"]
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+
+
+def windowed_intention(
+    counts: Sequence[int] | IntArray,
+    last: Sequence[int] | IntArray,
+    prev: int,
+    seen: int,
+    window: int,
+    mean_rule: bool,
+) -> int:
+    """The windowed intention of one trial from its window's counts (the module docstring).
+
+    This is the one implementation of the rule: the online decoder calls it (scalar and
+    batched paths), and the compiled frame step (``replay.kernel``) compiles this very
+    function with numba. It therefore uses only integer arithmetic, indexing and ``len`` on
+    its sequences (lists or int64 arrays), nothing numba would read differently.
+
+    Args:
+        counts: (N + 1,) frames of each online state in the window; entry N counts the frames
+            whose state is −1 (undecided filter frames and the empty slots of the warm-up).
+        last: (N + 1,) frame number at which each state was last seen (−1: never).
+        prev: the previous intention (−1 undecided).
+        seen: frames seen so far, this one included.
+        window: W.
+        mean_rule: True for ``rule="mean"``, False for ``rule="majority"``.
+
+    Returns:
+        The intention, −1 while undecided.
+    """
+    W = window
+    if seen < W:
+        return -1
+    n = len(counts) - 1
+    base = seen - W  # the frame number of the oldest frame in the window
+    if not mean_rule:
+        # key = count·2W + W if it is the previous intention + position in the window: the
+        # majority, ties to the previous intention, then to the state seen most recently
+        best = -1
+        best_key = 0
+        for j in range(n):
+            key = counts[j] * (2 * W) + (W if j == prev else 0) + (last[j] - base)
+            if best < 0 or key > best_key:
+                best = j
+                best_key = key
+        return best if counts[best] > 0 else -1
+    tot = W - counts[n]
+    if tot <= 0:
+        return -1
+    two_s = 0
+    for j in range(n):
+        two_s += j * counts[j]
+    two_s = 2 * two_s
+    if two_s % tot == 0 and (two_s // tot) % 2 == 1:
+        # the mean is an exact half: a tie between its two neighbours
+        lo = (two_s // tot - 1) // 2
+        hi = lo + 1
+        # a neighbour not in the window counts as never seen (-1)
+        k_lo = (2 * W if lo == prev else 0) + max(last[lo] - base, -1)
+        k_hi = (2 * W if hi == prev else 0) + max(last[hi] - base, -1)
+        return hi if k_hi > k_lo else lo
+    return (two_s + tot) // (2 * tot)
 
 
 class OnlineDecoder:
@@ -104,10 +166,10 @@ class OnlineDecoder:
         self._log_pi = hmm._log_startprob
         self._log_A = hmm._log_transmat
         self._A = hmm.transmat_
-        self._arange_n = np.arange(self._n)
         # pure-Python copies for the single-trial Viterbi path
         self._log_pi_list: list[float] = self._log_pi.tolist()
         self._log_A_cols: list[list[float]] = self._log_A.T.tolist()
+        self._batch: int | None = None
         self.reset(batch=batch, _init=True)
 
     # ---- state ----------------------------------------------------------------------------
@@ -301,34 +363,9 @@ class OnlineDecoder:
             # the counts are unchanged, or only the intention gained a frame: it stays
             intention = prev
         else:
-            intention = self._scalar_intention(prev, seen - W)
+            intention = windowed_intention(counts, self._s_last, prev, seen, W, self.rule == "mean")
         self._s_intention = intention
         return state, intention
-
-    def _scalar_intention(self, prev: int, base: int) -> int:
-        """The window rule from the counts (see the module docstring); ``base`` is the frame
-        number of the oldest frame in the window."""
-        n, W = self._n, self.window
-        counts, last = self._s_counts, self._s_last
-        if self.rule == "majority":
-            best, best_key = -1, -1
-            for j in range(n):
-                key = counts[j] * 2 * W + (W if j == prev else 0) + (last[j] - base)
-                if best == -1 or key > best_key:
-                    best, best_key = j, key
-            return best if counts[best] > 0 else -1
-        tot = W - counts[n]
-        if tot == 0:
-            return -1
-        two_s = 2 * sum(j * counts[j] for j in range(n))
-        if two_s % tot == 0 and (two_s // tot) % 2 == 1:
-            lo = (two_s // tot - 1) // 2
-            hi = lo + 1
-            # a neighbour not in the window counts as never seen (-1)
-            k_lo = (2 * W if lo == prev else 0) + max(last[lo] - base, -1)
-            k_hi = (2 * W if hi == prev else 0) + max(last[hi] - base, -1)
-            return hi if k_hi > k_lo else lo
-        return (two_s + tot) // (2 * tot)
 
     # ---- batches --------------------------------------------------------------------------
 
@@ -379,7 +416,7 @@ class OnlineDecoder:
         scores = self._scores if full else self._scores[idx]
         started = self._started if full else self._started[idx]
         all_started = self._all_started if full else bool(started.all())
-        ar = self._ar if full else np.arange(idx.size)
+        ar = self._ar if idx is None else np.arange(idx.size)
         base = self._base if full else ar * (n + 1)
         logb = self._emission.log_density(obs)
         if self.decoder == "viterbi":
@@ -424,7 +461,8 @@ class OnlineDecoder:
         counts_flat = counts.reshape(-1)
         if uniform:
             p_col = self._t % W
-            counts_flat[base + ring[:, p_col]] -= 1
+            old = ring[:, p_col].copy()
+            counts_flat[base + old] -= 1
             counts_flat[base + code] += 1
             ring[:, p_col] = code
             last.reshape(-1)[base + code] = self._t
@@ -434,7 +472,8 @@ class OnlineDecoder:
         else:
             pos = self._pos if full else self._pos[idx]
             seen = self._seen if full else self._seen[idx]
-            counts_flat[base + ring[ar, pos]] -= 1
+            old = ring[ar, pos]
+            counts_flat[base + old] -= 1
             counts_flat[base + code] += 1
             ring[ar, pos] = code
             last.reshape(-1)[base + code] = seen
@@ -444,38 +483,27 @@ class OnlineDecoder:
         prev = self._intention if full else self._intention[idx]
         if uniform and self._t < W:
             intention = np.full(ar.size, -1, dtype=np.int64)
-        elif self.rule == "majority":
-            # key = count·2W + last seen + W if it was the intention: the argmax is the
-            # majority, ties to the previous intention, then to the most recently seen
-            key = counts * (2 * W)
-            key += last
-            prev_code = (
-                prev
-                if (uniform and self._t > W and code is state)
-                else (np.where(prev < 0, n, prev))
-            )
-            key.reshape(-1)[base + prev_code] += W
-            best = key[:, :n].argmax(axis=1)
-            if uniform and code is state:
-                intention = best
-            else:
-                ok = (seen >= W) & (counts_flat[base + best] > 0)
-                intention = np.where(ok, best, -1)
         else:
-            c = counts[:, :n]
-            rel = last[:, :n] - np.reshape(np.asarray(seen) - W, (-1, 1))
-            tot_c = W - counts[:, n]
-            safe = np.maximum(tot_c, 1)
-            two_s = 2 * (c * self._arange_n).sum(axis=1)
-            nearest = (two_s + safe) // (2 * safe)
-            half = (two_s % safe == 0) & ((two_s // safe) % 2 == 1)
-            lo = np.clip((two_s // safe - 1) // 2, 0, n - 1)
-            hi = np.clip(lo + 1, 0, n - 1)
-            # a neighbour not in the window counts as never seen (-1)
-            k_lo = (lo == prev) * (2 * W) + np.maximum(rel[ar, lo], -1)
-            k_hi = (hi == prev) * (2 * W) + np.maximum(rel[ar, hi], -1)
-            chosen = np.where(half, np.where(k_hi > k_lo, hi, lo), nearest)
-            intention = np.where((np.asarray(seen) >= W) & (tot_c > 0), chosen, -1)
+            # the rule (windowed_intention) for the rows whose window may have changed it:
+            # with the same counts (the frame dropped equals the frame added), or, for the
+            # majority, one more frame for the intention, the previous intention stays
+            seen_rows = np.broadcast_to(np.asarray(seen, dtype=np.int64), (ar.size,))
+            keep = (prev >= 0) & (old == code)
+            if self.rule == "majority":
+                keep |= (prev >= 0) & (code == prev)
+            intention = np.where(keep, prev, -1)
+            rows = np.flatnonzero(~keep & (seen_rows >= W))
+            if rows.size:
+                mean_rule = self.rule == "mean"
+                for r, c_r, l_r, p_r, s_r in zip(
+                    rows.tolist(),
+                    counts[rows].tolist(),
+                    last[rows].tolist(),
+                    prev[rows].tolist(),
+                    seen_rows[rows].tolist(),
+                    strict=True,
+                ):
+                    intention[r] = windowed_intention(c_r, l_r, p_r, s_r, W, mean_rule)
         if full:
             self._scores = scores
             self._state = state
@@ -487,6 +515,7 @@ class OnlineDecoder:
                 self._started[:] = True
                 self._all_started = True
         else:
+            assert pos is not None  # a subset of rows is never the uniform case
             self._scores[idx] = scores
             self._state[idx] = state
             self._ring[idx] = ring

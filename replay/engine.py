@@ -35,16 +35,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from preshape.model import matrix_to_quat, observations, quat_to_matrix, scale_angular_velocity
+from preshape.model import matrix_to_quat, quat_to_matrix
 from preshape.replay.errors import ReplayError
-from preshape.replay.frame_math import (
-    master_twist_mm,
-    quat_angle,
-    rotation_increment_rows,
-    rotation_to_quat,
-)
-from preshape.replay.kernel import RECORD_FIELDS, FrameKernel
+from preshape.replay.frame_math import master_twist_mm, quat_angle, rotation_to_quat
+from preshape.replay.kernel import RECORD_FIELDS, FrameKernel, KernelState
 from preshape.replay.omni import MASTER_TO_WMRA
+from preshape.replay.reference import ReferenceState
 from preshape.replay.types import (
     BatchOperator,
     ClosedLoopTrial,
@@ -75,29 +71,30 @@ class _Layout:
     """Column offsets of the per-frame float record (one row per trial and frame)."""
 
     def __init__(self, n: int) -> None:
-        widths = [
-            ("q", 7),
-            ("gripper_R", 9),
-            ("gripper_p", 3),
-            ("obs", n),
-            ("omega_i", 3),
-            ("omega_d", 3),
-            ("omega_new", 3),
-            ("damping", 1),
-            ("manipulability", 1),
-            ("margin", 1),
-            ("master_p", 3),
-            ("master_q", 4),
-            ("log_scores", n),
-            ("weights", 7),
-            ("gripper_q", 4),  # filled once per block after the run (one vectorised call)
-        ]
-        self.order = [name for name, _ in widths]
+        widths = {
+            "q": 7,
+            "gripper_R": 9,
+            "gripper_p": 3,
+            "obs": n,
+            "omega_i": 3,
+            "omega_d": 3,
+            "omega_new": 3,
+            "damping": 1,
+            "manipulability": 1,
+            "margin": 1,
+            "master_p": 3,
+            "master_q": 4,
+            "log_scores": n,
+            "weights": 7,
+            "gripper_q": 4,  # the last field: derived from gripper_R, not by the frame's step
+        }
+        #: the kernel's field order is the record's (one order for both frame steps)
+        self.order = list(RECORD_FIELDS)
         self.slices: dict[str, slice] = {}
         start = 0
-        for name, width in widths:
-            self.slices[name] = slice(start, start + width)
-            start += width
+        for name in self.order:
+            self.slices[name] = slice(start, start + widths[name])
+            start += widths[name]
         self.width = start
         #: columns written frame by frame (everything before gripper_q)
         self.frame_width = self.slices["gripper_q"].start
@@ -194,7 +191,8 @@ class Engine:
         configurations: the grasp configurations (the HMM's states, in state order).
         config: control rate, intention window and scaling parameters.
         compiled: run the frame loop in the compiled kernel (:mod:`replay.kernel`, the
-            default); False runs the numpy reference path (same laws, agrees to rounding).
+            default); False runs the numpy reference path (:mod:`replay.reference`: the same
+            laws, agreeing to rounding).
 
     Raises:
         ReplayError: the HMM's number of states or features does not match the configurations.
@@ -220,12 +218,13 @@ class Engine:
                     f"the {n} grasp configurations {list(configurations.names)} "
                     "(one state and one observation per configuration)"
                 )
-        self.wmra = WMRA(table=self.config.wmra_table)
+        self.wmra = WMRA(
+            table=self.config.wmra_table,
+            rate_clamp=self.config.wmra_rate_clamp,  # type: ignore[arg-type]
+        )
         self._C = np.ascontiguousarray(configurations.alignment_vectors, dtype=np.float64)
         self._R_desired = np.ascontiguousarray(configurations.desired_rotations, dtype=np.float64)
         self._M = np.asarray(MASTER_TO_WMRA, dtype=np.float64)
-        self._q_min_c = np.asarray(self.wmra.q_min, dtype=np.float64)[:, None]
-        self._q_max_c = np.asarray(self.wmra.q_max, dtype=np.float64)[:, None]
         self._layout = _Layout(n)
         self._kernel = (
             FrameKernel(
@@ -559,7 +558,12 @@ class Engine:
 
 
 class _BatchState:
-    """The evolving state of B trials: joint angles, previous master pose, online decoder."""
+    """B trials in flight: their frame step (compiled or reference) and their record.
+
+    The step is a :class:`~replay.kernel.KernelState` (compiled) or a
+    :class:`~replay.reference.ReferenceState` (numpy); both update the trials in place and
+    show the operator the pose of q_t and the intention displayed after the previous frame.
+    """
 
     def __init__(
         self,
@@ -570,62 +574,34 @@ class _BatchState:
         *,
         trial_major: bool = False,
     ) -> None:
-        cfg = engine.config
-        B = q0.shape[0]
         self.engine = engine
-        self.B = B
-        # joint angles batch-last (7, B), the layout WMRA.step_batch_last works in
-        self.qt = np.ascontiguousarray(np.asarray(q0, dtype=np.float64).T)
-        # |∂H/∂q| of the previous step (7, B): the weighted-least-norm switch compares with it
-        self.grad_prev: Array | None = None
-        self.available = available
-        self.n = engine.n_configurations
-        self.recorder = _Recorder(B, engine._layout, expected_frames, trial_major=trial_major)
-        self.intention = np.full(B, -1, dtype=np.int64)
-        self.assist_active = np.zeros(B, dtype=bool)
-        self.kernel = None if engine._kernel is None else engine._kernel.new_state(q0, available)
-        if self.kernel is not None:
-            # the kernel state's arrays are updated in place: the operator's view reads them
-            self.intention = self.kernel.intention
-            self.assist_active = self.kernel.assist_active
-            self._pose = (self.kernel.Rg, self.kernel.pg)
-            self.decoder = None
-            return
-        self.decoder = (
-            None
-            if engine.hmm is None
-            else engine.hmm.online(
-                window=int(cfg.window),
-                rule=cfg.rule,
-                decoder=cfg.decoder,
-                threshold=cfg.filter_threshold,
-                # one trial: the decoder's scalar path (bit-identical to a batch row, faster)
-                batch=None if B == 1 else B,
+        self.B = q0.shape[0]
+        self.recorder = _Recorder(self.B, engine._layout, expected_frames, trial_major=trial_major)
+        self.kernel: KernelState | None = None
+        self.step: KernelState | ReferenceState
+        if engine._kernel is not None:
+            self.kernel = self.step = engine._kernel.new_state(q0, available)
+        else:
+            self.step = ReferenceState(
+                engine.wmra,
+                engine.hmm,
+                engine._C,
+                engine._R_desired,
+                engine.config,
+                q0,
+                available,
+                record_fields=engine._layout.order[:-1],
             )
-        )
-        self._no_state = np.full(B, -1, dtype=np.int64)
-        self._nan_scores = np.full((B, self.n), np.nan)
-        self._nan3 = np.full((B, 3), np.nan)
-        self._nan4 = np.full((B, 4), np.nan)
-        self._pose = self._fk(self.qt)
-
-    def _fk(self, qt: Array) -> tuple[Array, Array]:
-        """Gripper orientation (B, 3, 3) and position (B, 3) (mm) of joint angles (7, B).
-
-        ``pose_batch_last`` keeps its kinematic chain for the next ``step_batch_last`` from the
-        same joint angles, so each frame runs the chain once.
-        """
-        return self.engine.wmra.pose_batch_last(qt)
 
     def view(self, t: int, active: NDArray[np.bool_]) -> OperatorView:
         """What the operator sees at frame t (the pose of q_t, the last displayed intention)."""
-        R_g, p_g = self._pose
+        R_g, p_g = self.step.pose
         return OperatorView(
             t_s=np.full(self.B, t / self.engine.config.rate_hz),
             gripper_R=R_g.copy(),
             gripper_p_m=p_g / _MM_PER_M,
-            intention=self.intention.copy(),
-            assist_active=self.assist_active.copy(),
+            intention=self.step.intention.copy(),
+            assist_active=self.step.assist_active.copy(),
             active=active.copy(),
         )
 
@@ -652,118 +628,10 @@ class _BatchState:
             toggle: (B,) the user's assistance toggle.
             active: (B,) trials still running.
         """
-        eng = self.engine
-        cfg = eng.config
         rec_f, rec_i, rec_b = self.recorder.row(t)
-        if self.kernel is not None:
-            self.kernel.frame(
-                t, omega_i, v_mm, master_p, master_q, clutch, toggle, active, rec_f, rec_i, rec_b
-            )
-            return
-        full = bool(active.all())
-        # ended trials drop out of the arithmetic: every quantity below is row-wise, so the
-        # running rows give the same bits whether or not the others are computed with them
-        rows = None if full else np.flatnonzero(active)
-        if rows is not None and rows.size == 0:
-            return
-
-        def take(x: np.ndarray) -> np.ndarray:
-            return x if rows is None else x[rows]
-
-        R_g_all, p_g_all = self._pose
-        R_g, p_g = take(R_g_all), take(p_g_all)
-        n_rows = R_g.shape[0]
-        # eq. 1 on the current gripper z-axis, then one online HMM step
-        obs = observations(R_g[:, :, 2], eng._C)
-        if self.decoder is not None and self.B > 1:
-            if rows is None:
-                states, intention = self.decoder.step_batch(obs, active)
-                log_scores = self.decoder.log_scores
-            else:
-                obs_all = np.full((self.B, self.n), np.nan)  # inactive rows are ignored
-                obs_all[rows] = obs
-                states, intention = self.decoder.step_batch(obs_all, active)
-                states, intention = states[rows], intention[rows]
-                log_scores = self.decoder.log_scores[rows]
-        elif self.decoder is not None:
-            s1, i1 = self.decoder.step(obs[0])
-            states = np.array([s1], dtype=np.int64)
-            intention = np.array([i1], dtype=np.int64)
-            log_scores = self.decoder.log_scores
-        else:
-            states = intention = self._no_state[:n_rows]
-            log_scores = self._nan_scores[:n_rows]
-        omega_i = take(omega_i)
-        toggle, clutch = take(toggle), take(clutch)
-        # assistance: assisted trial, toggle on, intention decided
-        decided = intention >= 0
-        assist = toggle & take(self.available) & decided
-        omega_new = omega_i
-        if decided.any():
-            R_des = eng._R_desired[np.where(decided, intention, 0)]
-            omega_d = rotation_increment_rows(R_g, R_des)  # eq. 10 toward the desired frame
-            if assist.any():
-                scaled = scale_angular_velocity(  # eqs. 11–13
-                    omega_i, omega_d, cfg.s_up, cfg.s_down, mode=cfg.scaling_mode
-                )
-                omega_new = np.where(assist[:, None], scaled, omega_i)
-            omega_d = np.where(decided[:, None], omega_d, np.nan)
-        else:
-            omega_d = self._nan3[:n_rows]
-        xdot_t = np.concatenate([take(v_mm).T, omega_new.T])
-        qt = self.qt if rows is None else self.qt[:, rows]
-        grad_prev = self.grad_prev
-        if grad_prev is not None and rows is not None:
-            grad_prev = grad_prev[:, rows]
-        q_new, info = eng.wmra.step_batch_last(qt, xdot_t, cfg.dt, grad_prev=grad_prev)
-        # record frame t: the pose before the step, and what the frame commanded (one copy)
-        margin = np.minimum(qt - eng._q_min_c, eng._q_max_c - qt).min(axis=0)
-        parts = {
-            "q": qt.T,
-            "gripper_R": R_g.reshape(n_rows, 9),
-            "gripper_p": p_g,
-            "obs": obs,
-            "omega_i": omega_i,
-            "omega_d": omega_d,
-            "omega_new": omega_new,
-            "damping": info.damping.reshape(n_rows, 1),
-            "manipulability": info.manipulability.reshape(n_rows, 1),
-            "margin": margin.reshape(n_rows, 1),
-            "master_p": take(master_p),
-            "master_q": self._nan4[:n_rows] if master_q is None else take(master_q),
-            "log_scores": log_scores,
-            "weights": info.weights.T,
-        }
-        columns = [parts[name] for name in eng._layout.order[:-1]]
-        width = eng._layout.frame_width
-        if rows is None:
-            np.concatenate(columns, axis=1, out=rec_f[:, :width])
-            rec_i[:, 0] = states
-            rec_i[:, 1] = intention
-            rec_b[:, 0] = toggle
-            rec_b[:, 1] = assist
-            rec_b[:, 2] = clutch
-            self.qt = q_new
-            self.grad_prev = info.grad_abs
-            self.intention = intention
-            self.assist_active = assist
-            self._pose = self._fk(self.qt)
-            return
-        rec_f[rows, :width] = np.concatenate(columns, axis=1)
-        rec_i[rows, 0] = states
-        rec_i[rows, 1] = intention
-        rec_b[rows, 0] = toggle
-        rec_b[rows, 1] = assist
-        rec_b[rows, 2] = clutch
-        self.qt[:, rows] = q_new
-        if self.grad_prev is None:
-            self.grad_prev = np.zeros_like(self.qt)  # the WMRA's "no previous step"
-        self.grad_prev[:, rows] = info.grad_abs
-        self.intention[rows] = intention
-        self.assist_active[rows] = assist
-        R_new, p_new = self._fk(q_new)
-        R_g_all[rows] = R_new
-        p_g_all[rows] = p_new
+        self.step.frame(
+            t, omega_i, v_mm, master_p, master_q, clutch, toggle, active, rec_f, rec_i, rec_b
+        )
 
 
 def _check_command(

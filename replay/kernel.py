@@ -35,13 +35,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from preshape.model.hmm import HMMKernelArrays
+from preshape.model.online import windowed_intention
 from preshape.replay.errors import ReplayError
+from preshape.replay.wmra import ArmConstants
 
 if TYPE_CHECKING:
     from preshape.model import GaussianHMM
@@ -49,26 +52,126 @@ if TYPE_CHECKING:
     from preshape.replay.wmra import WMRA
 
 Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 __all__ = [
     "ARM_ROWS",
     "DECODER_CODES",
-    "RATE_CLAMP_CODES",
     "RECORD_FIELDS",
-    "RULE_CODES",
     "FrameKernel",
+    "KernelConstants",
     "KernelState",
+    "Scratch",
+    "TrialArrays",
     "chain_batch",
     "frame_batch",
     "open_loop_batch",
 ]
 
-#: codes of the options, as the kernels take them
+#: codes of the decoder option, as the kernels take it
 DECODER_CODES = {"none": 0, "viterbi": 1, "filter": 2}
-RULE_CODES = {"majority": 0, "mean": 1}
-RATE_CLAMP_CODES = {"scale": 0, "per_joint": 1}
-#: rows of the (7, 7) ``arm`` table the kernels read
+#: rows of the (7, 7) ``ArmConstants.table`` the kernels read
 ARM_ROWS = ("d_mm", "neg_s_sign", "s_sign", "neg_sigma", "q_min", "q_max", "quarter_range2")
+
+
+class KernelConstants(NamedTuple):
+    """Everything the frame step reads and never writes: one engine's arm, model and options.
+
+    numba takes a ``NamedTuple`` as a typed record, so the kernels read these fields by name.
+
+    Attributes:
+        offsets: (len(RECORD_FIELDS),) start column of each record field, in that order.
+        arm: the arm (``WMRA.kernel_constants()``).
+        dt: control period (s).
+        C: (N, 3) alignment vectors C_j of eq. 1.
+        R_des: (N, 3, 3) the configurations' desired gripper frames.
+        s_up: factor along ω_d (eq. 12).
+        s_down: factor across ω_d (eq. 12).
+        toward: ``scaling_mode="toward"`` (no gain when turning away from ω_d).
+        decoder: ``DECODER_CODES`` of the decoder (0: no model, states and intentions −1).
+        mean_rule: ``rule="mean"`` (else the majority).
+        window: W of the windowed intention.
+        threshold: the filter decoder's posterior threshold.
+        model: the HMM (``GaussianHMM.kernel_arrays()``; zeros when there is no model).
+    """
+
+    offsets: IntArray
+    arm: ArmConstants
+    dt: float
+    C: Array
+    R_des: Array
+    s_up: float
+    s_down: float
+    toward: bool
+    decoder: int
+    mean_rule: bool
+    window: int
+    threshold: float
+    model: HMMKernelArrays
+
+
+class TrialArrays(NamedTuple):
+    """The state of B trials, one row per trial, updated in place by the kernels.
+
+    Attributes:
+        q: (B, 7) joint angles q_t (rad).
+        gprev: (B, 7) |∂H/∂q| of the previous step (the weighted-least-norm switch).
+        Rg: (B, 3, 3) gripper orientation of q_t.
+        pg: (B, 3) gripper position of q_t (mm).
+        J: (B, 6, 7) Jacobian [v; ω] of q_t.
+        scores: (B, N) normalised log δ (Viterbi) or log posterior (filter).
+        started: (B,) the decoder has seen a frame.
+        dstate: (B,) the online state (−1 undecided).
+        ring: (B, W) the window's codes (state, or N for −1), a ring buffer.
+        counts: (B, N + 1) frames of each code in the window.
+        last: (B, N + 1) frame at which each code was last seen (−1 never).
+        pos: (B,) the ring's next slot.
+        seen: (B,) frames decoded.
+        intention: (B,) the windowed intention (−1 undecided).
+        assist_active: (B,) the scaling was applied in the last frame.
+    """
+
+    q: Array
+    gprev: Array
+    Rg: Array
+    pg: Array
+    J: Array
+    scores: Array
+    started: BoolArray
+    dstate: IntArray
+    ring: IntArray
+    counts: IntArray
+    last: IntArray
+    pos: IntArray
+    seen: IntArray
+    intention: IntArray
+    assist_active: BoolArray
+
+
+class Scratch(NamedTuple):
+    """Work arrays of one trial's frame, allocated once per kernel call (not per frame)."""
+
+    cols: Array  # (17, 3) frame columns e_z, x_0, y_0, x_1, y_1, ...
+    D: Array  # (3, 7) offsets d_k z_k
+    r: Array  # (3, 7) lever arms
+    M: Array  # (7, 6) the augmented system [A | b], transposed
+    M0: Array  # (7, 6) its copy before elimination
+    f: Array  # (5,) multipliers
+    y: Array  # (6,) solution
+    qdot: Array  # (7,) q̇
+    winv: Array  # (7,) W⁻¹
+    logb: Array  # (N,) log b_j(o)
+    new: Array  # (N,) new scores
+    obs: Array  # (N,) observation
+    wd: Array  # (3,) ω_d
+    xd: Array  # (6,) ẋ
+    q_new: Array  # (7,) q_{t+1}
+    weights: Array  # (7,) weights
+    grad_abs: Array  # (7,) |∂H/∂q|
+    mq: Array  # (4,) stylus quaternion
+    Jw: Array  # (6, 7) J W⁻¹
+
 
 _N = 7
 _JIT = {"fastmath": False, "error_model": "numpy", "nogil": True}
@@ -105,14 +208,14 @@ def _nan_max(a, b):  # pragma: no cover - compiled
 
 
 @_jit(_HOT)
-def _chain(q, arm, Rg, pg, J, sc):  # pragma: no cover - compiled
+def _chain(q, table, Rg, pg, J, sc):  # pragma: no cover - compiled
     """Gripper pose (Rg 3×3, pg mm) and Jacobian J (6×7, [v; ω]) of one trial's q (7,).
 
     The recursion and the order of every product and sum of ``WMRA._kinematics``: frame
     columns e_z, x_0, y_0, x_1, y_1, ... (``cols``), joint i maps (cols[2i], cols[2i+1]) to
     (x_{i+1}, y_{i+1}); z_{k+1} = −σ_k y_k; lever arms summed from the tool inward.
     """
-    cols, D, r = sc[0], sc[1], sc[2]
+    cols, D, r = sc.cols, sc.D, sc.r
     for c in range(3):
         cols[0, c] = 0.0
         cols[1, c] = 0.0
@@ -125,9 +228,9 @@ def _chain(q, arm, Rg, pg, J, sc):  # pragma: no cover - compiled
         t2 = -2.0 / (t * t + 1.0)
         neg_sin = t * t2
         cos_q = t * neg_sin + 1.0
-        k00 = neg_sin * arm[1, i]
+        k00 = neg_sin * table[1, i]
         k01 = cos_q
-        k10 = cos_q * arm[2, i]
+        k10 = cos_q * table[2, i]
         k11 = neg_sin
         for c in range(3):
             a = cols[2 * i, c]
@@ -137,9 +240,9 @@ def _chain(q, arm, Rg, pg, J, sc):  # pragma: no cover - compiled
     # joint axes z_k (rows 3-5 of J) and offsets D = d_k z_k
     for k in range(_N):
         for c in range(3):
-            z = cols[2 + 2 * k, c] * arm[3, k]
+            z = cols[2 + 2 * k, c] * table[3, k]
             J[3 + c, k] = z
-            D[c, k] = z * arm[0, k]
+            D[c, k] = z * table[0, k]
     # lever arms r_k = Σ_{i ≥ k} d_i z_i, from the tool inward
     for c in range(3):
         r[c, _N - 1] = D[c, _N - 1]
@@ -174,22 +277,23 @@ def _forward(M, f):  # pragma: no cover - compiled
 
 
 @_jit(_HOT)
-def _step(
-    q, xd, gprev, J, arm, w0, k0, qdot_max, rate_clamp, dt, q_new, weights, grad_abs, sc
-):  # pragma: no cover - compiled
+def _step(q, xd, gprev, J, arm, dt, sc):  # pragma: no cover - compiled
     """One USF resolved-rate step of one trial (``WMRA.step``'s law); returns (λ², w).
 
-    Fills q_new, weights and grad_abs (7,). Rules: weights 1 + |∂H/∂q_i| where
+    Fills sc.q_new, sc.weights and sc.grad_abs (7,). Rules: weights 1 + |∂H/∂q_i| where
     |∂H/∂q_i| ≥ grad_prev_i and q_i is strictly inside its range; w = sqrt(det(J W⁻¹ Jᵀ));
-    λ² = k0 (1 − w/w0)² below w0; q̇ = W⁻¹ Jᵀ (J W⁻¹ Jᵀ + λ² I)⁻¹ ẋ; |q̇| clamp; a joint whose
-    step would reach or pass a limit moving outward is stopped; q_new clipped into range.
+    λ² = k0 (1 − w/w0)² below w0; q̇ = W⁻¹ Jᵀ (J W⁻¹ Jᵀ + λ² I)⁻¹ ẋ; |q̇| clamp (the whole
+    vector scaled, or each joint saturated: ``arm.per_joint``); a joint whose step would
+    reach or pass a limit moving outward is stopped; q_new clipped into range.
     """
-    M, M0, f, y, qdot, winv = sc[3], sc[4], sc[5], sc[6], sc[7], sc[8]
+    table, w0, k0, qdot_max = arm.table, arm.w0, arm.k0, arm.qdot_max
+    M, M0, f, y, qdot, winv = sc.M, sc.M0, sc.f, sc.y, sc.qdot, sc.winv
+    q_new, weights, grad_abs = sc.q_new, sc.weights, sc.grad_abs
     for k in range(_N):
-        u = arm[5, k] - q[k]
-        v = q[k] - arm[4, k]
+        u = table[5, k] - q[k]
+        v = q[k] - table[4, k]
         uv = u * v
-        num = abs(v - u) * arm[6, k]
+        num = abs(v - u) * table[6, k]
         g = num / (uv * uv)
         grad_abs[k] = g
         if g >= gprev[k] and uv > 0.0:
@@ -198,7 +302,7 @@ def _step(
             weights[k] = 1.0
         winv[k] = 1.0 / weights[k]
     # J W⁻¹ Jᵀ: each entry a sum of (J W⁻¹)_ik J_jk over the joints in order (WMRA._gram)
-    Jw = sc[18]
+    Jw = sc.Jw
     for i in range(6):
         for k in range(_N):
             Jw[i, k] = J[i, k] * winv[k]
@@ -242,7 +346,13 @@ def _step(
         for r in range(1, 6):
             s = s + J[r, k] * y[r]
         qdot[k] = s * winv[k]
-    if rate_clamp == 0:
+    if arm.per_joint:
+        for k in range(_N):
+            if qdot[k] > qdot_max:
+                qdot[k] = qdot_max
+            if qdot[k] < -qdot_max:
+                qdot[k] = -qdot_max
+    else:
         peak = abs(qdot[0])
         for k in range(1, _N):
             peak = _nan_max(peak, abs(qdot[k]))
@@ -251,24 +361,22 @@ def _step(
             scale = 1.0
         for k in range(_N):
             qdot[k] = qdot[k] * scale
-    else:
-        for k in range(_N):
-            if qdot[k] > qdot_max:
-                qdot[k] = qdot_max
-            if qdot[k] < -qdot_max:
-                qdot[k] = -qdot_max
     for k in range(_N):
         qd = qdot[k]
         q_next = qd * dt + q[k]
-        if (q_next >= arm[5, k] and qd > 0.0) or (q_next <= arm[4, k] and qd < 0.0):
+        if (q_next >= table[5, k] and qd > 0.0) or (q_next <= table[4, k] and qd < 0.0):
             qd = 0.0
         qn = qd * dt + q[k]
-        if qn > arm[5, k]:
-            qn = arm[5, k]
-        if qn < arm[4, k]:
-            qn = arm[4, k]
+        if qn > table[5, k]:
+            qn = table[5, k]
+        if qn < table[4, k]:
+            qn = table[4, k]
         q_new[k] = qn
     return damping, w
+
+
+#: the windowed-intention rule, the online decoder's own function compiled (one source)
+_windowed_intention = _jit(_HOT)(windowed_intention)
 
 
 @_jit(_HOT)
@@ -278,12 +386,15 @@ def _decode(obs, b, con, st, sc):  # pragma: no cover - compiled
     Updates the trial's normalised scores, ring buffer, counts, last-seen frames, position,
     frame count and intention in place.
     """
-    decoder, rule, W, threshold, log_pi, log_A, A, wt, bias, lognorm = con[12:22]
-    scores, started, dstate, ring, counts, last, pos, seen, intention = st[5:14]
+    model = con.model
+    log_pi, log_A, A = model.log_startprob, model.log_transmat, model.transmat
+    wt, bias, lognorm = model.wt, model.bias, model.lognorm
+    W = con.window
+    scores = st.scores
     n = log_pi.shape[0]
     d = obs.shape[0]
     # eq. 5: log b_j(o) = c_j − Σ_r (Σ_{k ≤ r} o_k W_j[r, k] − (W_j μ_j)_r)²
-    logb, new = sc[9], sc[10]
+    logb, new = sc.logb, sc.new
     for j in range(n):
         s = 0.0
         for r in range(d):
@@ -293,8 +404,8 @@ def _decode(obs, b, con, st, sc):  # pragma: no cover - compiled
             y = y - bias[r * n + j]
             s = y * y if r == 0 else s + y * y
         logb[j] = lognorm[j] - s
-    if decoder == 1:
-        if started[b]:
+    if con.decoder == 1:
+        if st.started[b]:
             for j in range(n):
                 m = scores[b, 0] + log_A[0, j]
                 for i in range(1, n):
@@ -312,7 +423,7 @@ def _decode(obs, b, con, st, sc):  # pragma: no cover - compiled
             scores[b, j] = new[j] - top
         code = state
     else:
-        if started[b]:
+        if st.started[b]:
             for j in range(n):
                 pred = math.exp(scores[b, 0]) * A[0, j]
                 for i in range(1, n):
@@ -334,51 +445,22 @@ def _decode(obs, b, con, st, sc):  # pragma: no cover - compiled
             scores[b, j] = new[j] - lse
             if scores[b, j] > scores[b, best]:
                 best = j
-        state = best if math.exp(scores[b, best]) >= threshold else dstate[b]
+        state = best if math.exp(scores[b, best]) >= con.threshold else st.dstate[b]
         code = n if state < 0 else state
-    started[b] = True
-    dstate[b] = state
+    st.started[b] = True
+    st.dstate[b] = state
     # window ring buffer: drop the oldest frame, add this one
-    p = pos[b]
+    ring, counts, last = st.ring, st.counts, st.last
+    p = st.pos[b]
     counts[b, ring[b, p]] -= 1
     counts[b, code] += 1
     ring[b, p] = code
-    last[b, code] = seen[b]
-    pos[b] = p + 1 if p + 1 < W else 0
-    t_seen = seen[b] + 1
-    seen[b] = t_seen
-    prev = intention[b]
-    result = -1
-    if t_seen >= W:
-        if rule == 0:
-            # key = count·2W + last seen + W for the previous intention; first index on ties
-            best = -1
-            best_key = 0
-            for j in range(n):
-                key = counts[b, j] * (2 * W) + last[b, j] + (W if j == prev else 0)
-                if best < 0 or key > best_key:
-                    best = j
-                    best_key = key
-            if counts[b, best] > 0:
-                result = best
-        else:
-            tot_c = W - counts[b, n]
-            if tot_c > 0:
-                two_s = 0
-                for j in range(n):
-                    two_s += counts[b, j] * j
-                two_s = 2 * two_s
-                q_ = two_s // tot_c
-                if two_s % tot_c == 0 and q_ % 2 == 1:
-                    lo = min(max((q_ - 1) // 2, 0), n - 1)
-                    hi = min(max(lo + 1, 0), n - 1)
-                    base = t_seen - W
-                    k_lo = (2 * W if lo == prev else 0) + max(last[b, lo] - base, -1)
-                    k_hi = (2 * W if hi == prev else 0) + max(last[b, hi] - base, -1)
-                    result = hi if k_hi > k_lo else lo
-                else:
-                    result = (two_s + tot_c) // (2 * tot_c)
-    intention[b] = result
+    last[b, code] = st.seen[b]
+    st.pos[b] = p + 1 if p + 1 < W else 0
+    t_seen = st.seen[b] + 1
+    st.seen[b] = t_seen
+    result = _windowed_intention(counts[b], last[b], st.intention[b], t_seen, W, con.mean_rule)
+    st.intention[b] = result
     return state, result
 
 
@@ -402,25 +484,24 @@ def _frame(
 ):  # pragma: no cover - compiled
     """Frame t of trial b from the pose and Jacobian of its current q (the engine's frame).
 
-    Writes the record row (layout ``offs``), irow and brow; leaves q_{t+1}
-    in q_new and |∂H/∂q| in grad_abs (the caller copies them into the trial's state).
+    Writes the record row (layout ``con.offsets``), irow and brow; leaves q_{t+1} in
+    sc.q_new and |∂H/∂q| in sc.grad_abs, and copies them into the trial's state.
     """
-    offs, arm, w0, k0, qdot_max, rate_clamp, dt, C, R_des, s_up, s_down, toward = con[:12]
-    decoder = con[12]
-    q, gprev, Rg, pg, J = st[:5]
-    scores, assist_active = st[5], st[14]
-    q_new, weights, grad_abs = sc[14], sc[15], sc[16]
+    offs, C, R_des, s_up, s_down = con.offsets, con.C, con.R_des, con.s_up, con.s_down
+    table = con.arm.table
+    q, gprev, Rg, pg, J = st.q, st.gprev, st.Rg, st.pg, st.J
+    q_new, weights, grad_abs = sc.q_new, sc.weights, sc.grad_abs
     n = C.shape[0]
     o_obs, o_wi, o_wd, o_wn = offs[3], offs[4], offs[5], offs[6]
     o_damp, o_man, o_margin, o_mp = offs[7], offs[8], offs[9], offs[10]
     o_mq, o_ls, o_w = offs[11], offs[12], offs[13]
     # eq. 1 on the gripper z-axis of q_t
-    obs, wd, xd = sc[11], sc[12], sc[13]
+    obs, wd, xd = sc.obs, sc.wd, sc.xd
     for j in range(n):
         v = Rg[b, 0, 2] * C[j, 0] + Rg[b, 1, 2] * C[j, 1] + Rg[b, 2, 2] * C[j, 2]
         obs[j] = v
         row[o_obs + j] = v
-    if decoder == 0:
+    if con.decoder == 0:
         state = -1
         intent = -1
         for j in range(n):
@@ -428,7 +509,7 @@ def _frame(
     else:
         state, intent = _decode(obs, b, con, st, sc)
         for j in range(n):
-            row[o_ls + j] = scores[b, j]
+            row[o_ls + j] = st.scores[b, j]
     assist = toggle and available and intent >= 0
     wi0, wi1, wi2 = omega_i[0], omega_i[1], omega_i[2]
     wn0, wn1, wn2 = wi0, wi1, wi2
@@ -449,7 +530,7 @@ def _frame(
                 p0, p1, p2 = wd[0] / norm_d, wd[1] / norm_d, wd[2] / norm_d
                 a_p1 = wi0 * p0 + wi1 * p1 + wi2 * p2  # eq. 11
                 gain = s_up - s_down
-                if toward and not a_p1 > 0.0:
+                if con.toward and not a_p1 > 0.0:
                     gain = 0.0
                 g = gain * a_p1
                 wn0 = s_down * wi0 + g * p0  # eqs. 12-13
@@ -460,27 +541,12 @@ def _frame(
             row[o_wd + c] = _NAN
     xd[0], xd[1], xd[2] = v_mm[0], v_mm[1], v_mm[2]
     xd[3], xd[4], xd[5] = wn0, wn1, wn2
-    damping, w = _step(
-        q[b],
-        xd,
-        gprev[b],
-        J[b],
-        arm,
-        w0,
-        k0,
-        qdot_max,
-        rate_clamp,
-        dt,
-        q_new,
-        weights,
-        grad_abs,
-        sc,
-    )
+    damping, w = _step(q[b], xd, gprev[b], J[b], con.arm, con.dt, sc)
     margin = math.inf
     for k in range(_N):
         qk = q[b, k]
         row[offs[0] + k] = qk
-        margin = -_nan_max(-margin, -min(qk - arm[4, k], arm[5, k] - qk))
+        margin = -_nan_max(-margin, -min(qk - table[4, k], table[5, k] - qk))
         row[o_w + k] = weights[k]
     for i in range(3):
         for j in range(3):
@@ -503,7 +569,7 @@ def _frame(
     brow[0] = toggle
     brow[1] = assist
     brow[2] = clutch
-    assist_active[b] = assist
+    st.assist_active[b] = assist
     for k in range(_N):
         q[b, k] = q_new[k]
         gprev[b, k] = grad_abs[k]
@@ -511,41 +577,44 @@ def _frame(
 
 @_jit(_JIT)
 def _scratch(n):  # pragma: no cover - compiled
-    """Work arrays of one trial's frame, allocated once per kernel call (not per frame)."""
-    return (
-        np.empty((2 * _N + 3, 3)),  # 0 frame columns
-        np.empty((3, _N)),  # 1 offsets d_k z_k
-        np.empty((3, _N)),  # 2 lever arms
-        np.empty((7, 6)),  # 3 augmented system, transposed
-        np.empty((7, 6)),  # 4 its copy before elimination
-        np.empty(5),  # 5 multipliers
-        np.empty(6),  # 6 solution y
-        np.empty(_N),  # 7 q̇
-        np.empty(_N),  # 8 W⁻¹
-        np.empty(n),  # 9 log b_j(o)
-        np.empty(n),  # 10 new scores
-        np.empty(n),  # 11 observation
-        np.empty(3),  # 12 ω_d
-        np.empty(6),  # 13 ẋ
-        np.empty(_N),  # 14 q_{t+1}
-        np.empty(_N),  # 15 weights
-        np.empty(_N),  # 16 |∂H/∂q|
-        np.empty(4),  # 17 stylus quaternion
-        np.empty((6, _N)),  # 18 J W⁻¹
+    """The :class:`Scratch` of a frame with N configurations."""
+    return Scratch(
+        np.empty((2 * _N + 3, 3)),
+        np.empty((3, _N)),
+        np.empty((3, _N)),
+        np.empty((7, 6)),
+        np.empty((7, 6)),
+        np.empty(5),
+        np.empty(6),
+        np.empty(_N),
+        np.empty(_N),
+        np.empty(n),
+        np.empty(n),
+        np.empty(n),
+        np.empty(3),
+        np.empty(6),
+        np.empty(_N),
+        np.empty(_N),
+        np.empty(_N),
+        np.empty(4),
+        np.empty((6, _N)),
     )
 
 
 @_jit(_JIT)
-def chain_batch(q, arm, active, Rg, pg, J):  # pragma: no cover - compiled
-    """Pose (Rg (B,3,3), pg (B,3) mm) and Jacobian J (B,6,7) of every active row of q (B,7)."""
-    _chain_rows(q, arm, active, Rg, pg, J, _scratch(1))
+def chain_batch(q, table, active, Rg, pg, J):  # pragma: no cover - compiled
+    """Pose (Rg (B,3,3), pg (B,3) mm) and Jacobian J (B,6,7) of every active row of q (B,7).
+
+    ``table`` is ``WMRA.kernel_constants().table``.
+    """
+    _chain_rows(q, table, active, Rg, pg, J, _scratch(1))
 
 
 @_jit(_HOT)
-def _chain_rows(q, arm, active, Rg, pg, J, sc):  # pragma: no cover - compiled
+def _chain_rows(q, table, active, Rg, pg, J, sc):  # pragma: no cover - compiled
     for b in range(q.shape[0]):
         if active[b]:
-            _chain(q[b], arm, Rg[b], pg[b], J[b], sc)
+            _chain(q[b], table, Rg[b], pg[b], J[b], sc)
 
 
 @_jit(_JIT)
@@ -569,13 +638,13 @@ def frame_batch(
 
     Inputs are (B, ·) rows: master twist ω_i (rad/s) and v (mm/s) in the WMRA frame, stylus
     position (m) and quaternion (recorded), clutch, toggle, active and assist-available flags;
-    the record rows rec_f (B, width), rec_i (B, 2), rec_b (B, 3); the constants ``con`` and
-    the state ``st`` (tuples laid out by :class:`FrameKernel` and :class:`KernelState`). State
-    arrays are updated in place; rows that are not active are neither read nor written.
+    the record rows rec_f (B, width), rec_i (B, 2), rec_b (B, 3); the constants ``con``
+    (:class:`KernelConstants`) and the state ``st`` (:class:`TrialArrays`). State arrays are
+    updated in place; rows that are not active are neither read nor written.
     """
     _frame_rows(
         t, omega_i, v_mm, master_p, master_q, clutch, toggle, active, available, rec_f, rec_i,
-        rec_b, con, st, _scratch(con[7].shape[0]),
+        rec_b, con, st, _scratch(con.C.shape[0]),
     )  # fmt: skip
 
 
@@ -597,8 +666,8 @@ def _frame_rows(
     st,
     sc,
 ):  # pragma: no cover - compiled
-    q, Rg, pg, J = st[0], st[2], st[3], st[4]
-    arm = con[1]
+    q, Rg, pg, J = st.q, st.Rg, st.pg, st.J
+    table = con.arm.table
     for b in range(q.shape[0]):
         if not active[b]:
             continue
@@ -606,7 +675,7 @@ def _frame_rows(
             b, t, omega_i[b], v_mm[b], master_p[b], master_q[b], clutch[b], toggle[b],
             available[b], rec_f[b], rec_i[b], rec_b[b], con, st, sc,
         )  # fmt: skip
-        _chain(q[b], arm, Rg[b], pg[b], J[b], sc)
+        _chain(q[b], table, Rg[b], pg[b], J[b], sc)
 
 
 @_jit(_JIT)
@@ -637,7 +706,7 @@ def open_loop_batch(
     """
     _open_loop_rows(
         lengths, omega_all, v_all, p_all, R_all, clutch_all, toggle_all, available, rec_f, rec_i,
-        rec_b, con, st, _scratch(con[7].shape[0]),
+        rec_b, con, st, _scratch(con.C.shape[0]),
     )  # fmt: skip
 
 
@@ -658,9 +727,9 @@ def _open_loop_rows(
     st,
     sc,
 ):  # pragma: no cover - compiled
-    q, Rg, pg, J = st[0], st[2], st[3], st[4]
-    arm = con[1]
-    mq = sc[17]
+    q, Rg, pg, J = st.q, st.Rg, st.pg, st.J
+    table = con.arm.table
+    mq = sc.mq
     for b in range(q.shape[0]):
         for t in range(lengths[b]):
             R = R_all[b, t]
@@ -673,7 +742,7 @@ def _open_loop_rows(
                 toggle_all[b, t], available[b], rec_f[b, t], rec_i[b, t], rec_b[b, t], con, st,
                 sc,
             )  # fmt: skip
-            _chain(q[b], arm, Rg[b], pg[b], J[b], sc)
+            _chain(q[b], table, Rg[b], pg[b], J[b], sc)
 
 
 @_jit(_HOT)
@@ -718,77 +787,6 @@ def _quat(m00, m01, m02, m10, m11, m12, m20, m21, m22, out, o):  # pragma: no co
 # ---- the Python side: constants and per-batch state -------------------------------------------
 
 
-class FrameKernel:
-    """The constants of one engine (arm, model, configurations, options) in kernel form.
-
-    Args:
-        wmra: the arm (its DH table, limits, damping constants and rate clamp).
-        hmm: the intention model, or None (no recognition: states and intentions −1).
-        alignment_vectors: (N, 3) C_j of eq. 1.
-        desired_rotations: (N, 3, 3) the configurations' desired gripper frames.
-        config: the engine's options (window, rule, decoder, scaling, dt).
-        offsets: start columns of the record's fields, in the order of ``RECORD_FIELDS``.
-    """
-
-    def __init__(
-        self,
-        wmra: WMRA,
-        hmm: GaussianHMM | None,
-        alignment_vectors: Array,
-        desired_rotations: Array,
-        config: EngineConfig,
-        offsets: Sequence[int],
-    ) -> None:
-        self.arm, (self.w0, self.k0, self.qdot_max) = wmra.kernel_constants()
-        self.rate_clamp = RATE_CLAMP_CODES[wmra.rate_clamp]
-        self.C = np.ascontiguousarray(alignment_vectors, dtype=np.float64)
-        self.R_des = np.ascontiguousarray(desired_rotations, dtype=np.float64)
-        n = self.C.shape[0]
-        self.n = n
-        self.dt = float(config.dt)
-        self.s_up = float(config.s_up)
-        self.s_down = float(config.s_down)
-        self.toward = config.scaling_mode == "toward"
-        self.offs = np.asarray(offsets, dtype=np.int64)
-        if self.offs.shape != (len(RECORD_FIELDS),):
-            raise ReplayError(
-                f"kernel offsets: expected {len(RECORD_FIELDS)} columns {RECORD_FIELDS}, "
-                f"got {self.offs.shape}"
-            )
-        if hmm is None:
-            self.decoder = DECODER_CODES["none"]
-            self.window = 1
-            self.log_pi = np.zeros(n)
-            self.log_A = np.zeros((n, n))
-            self.A = np.zeros((n, n))
-            self.wt = np.zeros((n, n * n))
-            self.bias = np.zeros(n * n)
-            self.lognorm = np.zeros(n)
-        else:
-            self.decoder = DECODER_CODES[config.decoder]
-            self.window = int(config.window)
-            em = hmm._emission
-            self.log_pi = np.ascontiguousarray(hmm._log_startprob, dtype=np.float64)
-            self.log_A = np.ascontiguousarray(hmm._log_transmat, dtype=np.float64)
-            self.A = np.ascontiguousarray(hmm.transmat_, dtype=np.float64)
-            self.wt = np.ascontiguousarray(em.wt, dtype=np.float64)
-            self.bias = np.ascontiguousarray(em.bias, dtype=np.float64)
-            self.lognorm = np.ascontiguousarray(em.lognorm, dtype=np.float64)
-        self.rule = RULE_CODES[config.rule]
-        self.threshold = float(config.filter_threshold)
-        #: the constants tuple the kernels take, in this order
-        self.con = (
-            self.offs, self.arm, self.w0, self.k0, self.qdot_max, self.rate_clamp, self.dt,
-            self.C, self.R_des, self.s_up, self.s_down, self.toward, self.decoder, self.rule,
-            self.window, self.threshold, self.log_pi, self.log_A, self.A, self.wt, self.bias,
-            self.lognorm,
-        )  # fmt: skip
-
-    def new_state(self, q0: Array, available: NDArray[np.bool_]) -> KernelState:
-        """The state of B trials starting at joint angles q0 (B, 7)."""
-        return KernelState(self, q0, available)
-
-
 #: the record fields whose start column the kernels take, in this order
 RECORD_FIELDS = (
     "q",
@@ -809,43 +807,122 @@ RECORD_FIELDS = (
 )
 
 
+class FrameKernel:
+    """The constants of one engine (arm, model, configurations, options) in kernel form.
+
+    Args:
+        wmra: the arm (its DH table, limits, damping constants and rate clamp).
+        hmm: the intention model, or None (no recognition: states and intentions −1).
+        alignment_vectors: (N, 3) C_j of eq. 1.
+        desired_rotations: (N, 3, 3) the configurations' desired gripper frames.
+        config: the engine's options (window, rule, decoder, scaling, dt).
+        offsets: start columns of the record's fields, in the order of ``RECORD_FIELDS``.
+
+    Raises:
+        ReplayError: offsets of the wrong length.
+    """
+
+    def __init__(
+        self,
+        wmra: WMRA,
+        hmm: GaussianHMM | None,
+        alignment_vectors: Array,
+        desired_rotations: Array,
+        config: EngineConfig,
+        offsets: Sequence[int],
+    ) -> None:
+        offs = np.asarray(offsets, dtype=np.int64)
+        if offs.shape != (len(RECORD_FIELDS),):
+            raise ReplayError(
+                f"kernel offsets: expected {len(RECORD_FIELDS)} columns {RECORD_FIELDS}, "
+                f"got {offs.shape}"
+            )
+        C = np.ascontiguousarray(alignment_vectors, dtype=np.float64)
+        n = C.shape[0]
+        if hmm is None:
+            model = HMMKernelArrays(
+                log_startprob=np.zeros(n),
+                log_transmat=np.zeros((n, n)),
+                transmat=np.zeros((n, n)),
+                wt=np.zeros((n, n * n)),
+                bias=np.zeros(n * n),
+                lognorm=np.zeros(n),
+            )
+        else:
+            model = hmm.kernel_arrays()
+        self.n = n
+        #: the constants record the kernels take
+        self.con = KernelConstants(
+            offsets=offs,
+            arm=wmra.kernel_constants(),
+            dt=float(config.dt),
+            C=C,
+            R_des=np.ascontiguousarray(desired_rotations, dtype=np.float64),
+            s_up=float(config.s_up),
+            s_down=float(config.s_down),
+            toward=config.scaling_mode == "toward",
+            decoder=DECODER_CODES["none" if hmm is None else config.decoder],
+            mean_rule=config.rule == "mean",
+            window=1 if hmm is None else int(config.window),
+            threshold=float(config.filter_threshold),
+            model=model,
+        )
+
+    def new_state(self, q0: Array, available: BoolArray) -> KernelState:
+        """The state of B trials starting at joint angles q0 (B, 7)."""
+        return KernelState(self, q0, available)
+
+
 class KernelState:
     """B trials' joint angles, pose, Jacobian, |∂H/∂q| and online decoder, row per trial.
 
-    The arrays are updated in place by the kernels; ``Rg``, ``pg`` (the pose of the current
-    q, mm), ``intention`` and ``assist_active`` are what the operator sees.
+    ``arrays`` (:class:`TrialArrays`) is updated in place by the kernels; ``Rg``, ``pg`` (the
+    pose of the current q, mm), ``intention`` and ``assist_active`` are what the operator
+    sees.
     """
 
-    def __init__(self, kernel: FrameKernel, q0: Array, available: NDArray[np.bool_]) -> None:
+    def __init__(self, kernel: FrameKernel, q0: Array, available: BoolArray) -> None:
         self.k = kernel
         B = q0.shape[0]
-        n, W = kernel.n, kernel.window
+        n, W = kernel.n, kernel.con.window
         self.B = B
-        self.q = np.ascontiguousarray(q0, dtype=np.float64).copy()
-        self.gprev = np.zeros((B, _N))  # no previous step: every joint starts weighted
         self.available = np.ascontiguousarray(available, dtype=np.bool_)
-        self.Rg = np.empty((B, 3, 3))
-        self.pg = np.empty((B, 3))
-        self.J = np.empty((B, 6, _N))
-        self.scores = np.zeros((B, n))
-        self.started = np.zeros(B, dtype=np.bool_)
-        self.dstate = np.full(B, -1, dtype=np.int64)
-        self.ring = np.full((B, W), n, dtype=np.int64)
-        self.counts = np.zeros((B, n + 1), dtype=np.int64)
-        self.counts[:, n] = W
-        self.last = np.full((B, n + 1), -1, dtype=np.int64)
-        self.pos = np.zeros(B, dtype=np.int64)
-        self.seen = np.zeros(B, dtype=np.int64)
-        self.intention = np.full(B, -1, dtype=np.int64)
-        self.assist_active = np.zeros(B, dtype=np.bool_)
-        chain_batch(self.q, kernel.arm, np.ones(B, dtype=np.bool_), self.Rg, self.pg, self.J)
+        counts = np.zeros((B, n + 1), dtype=np.int64)
+        counts[:, n] = W  # the warm-up: every slot of the window holds "no state"
+        self.arrays = TrialArrays(
+            q=np.ascontiguousarray(q0, dtype=np.float64).copy(),
+            gprev=np.zeros((B, _N)),  # no previous step: every joint starts weighted
+            Rg=np.empty((B, 3, 3)),
+            pg=np.empty((B, 3)),
+            J=np.empty((B, 6, _N)),
+            scores=np.zeros((B, n)),
+            started=np.zeros(B, dtype=np.bool_),
+            dstate=np.full(B, -1, dtype=np.int64),
+            ring=np.full((B, W), n, dtype=np.int64),
+            counts=counts,
+            last=np.full((B, n + 1), -1, dtype=np.int64),
+            pos=np.zeros(B, dtype=np.int64),
+            seen=np.zeros(B, dtype=np.int64),
+            intention=np.full(B, -1, dtype=np.int64),
+            assist_active=np.zeros(B, dtype=np.bool_),
+        )
+        a = self.arrays
+        chain_batch(a.q, kernel.con.arm.table, np.ones(B, dtype=np.bool_), a.Rg, a.pg, a.J)
 
-        #: the state tuple the kernels take, in this order
-        self.st = (
-            self.q, self.gprev, self.Rg, self.pg, self.J, self.scores, self.started,
-            self.dstate, self.ring, self.counts, self.last, self.pos, self.seen,
-            self.intention, self.assist_active,
-        )  # fmt: skip
+    @property
+    def pose(self) -> tuple[Array, Array]:
+        """The gripper pose of the current q: (B, 3, 3) and (B, 3) mm (live arrays)."""
+        return self.arrays.Rg, self.arrays.pg
+
+    @property
+    def intention(self) -> IntArray:
+        """(B,) the windowed intention displayed after the last frame (live array)."""
+        return self.arrays.intention
+
+    @property
+    def assist_active(self) -> BoolArray:
+        """(B,) whether the last frame applied the scaling (live array)."""
+        return self.arrays.assist_active
 
     def frame(
         self,
@@ -854,12 +931,12 @@ class KernelState:
         v_mm: Array,
         master_p: Array,
         master_q: Array | None,
-        clutch: NDArray[np.bool_],
-        toggle: NDArray[np.bool_],
-        active: NDArray[np.bool_],
+        clutch: BoolArray,
+        toggle: BoolArray,
+        active: BoolArray,
         rec_f: Array,
-        rec_i: NDArray[np.int64],
-        rec_b: NDArray[np.bool_],
+        rec_i: IntArray,
+        rec_b: BoolArray,
     ) -> None:
         """One frame of every active row (closed loop); see :func:`frame_batch`."""
         c = np.ascontiguousarray
@@ -868,21 +945,21 @@ class KernelState:
             t, c(omega_i, dtype=np.float64), c(v_mm, dtype=np.float64),
             c(master_p, dtype=np.float64), mq, c(clutch, dtype=np.bool_),
             c(toggle, dtype=np.bool_), c(active, dtype=np.bool_), self.available,
-            rec_f, rec_i, rec_b, self.k.con, self.st,
+            rec_f, rec_i, rec_b, self.k.con, self.arrays,
         )  # fmt: skip
 
     def run_open_loop(
         self,
-        lengths: NDArray[np.int64],
+        lengths: IntArray,
         omega_all: Array,
         v_all: Array,
         p_all: Array,
         R_all: Array,
-        clutch_all: NDArray[np.bool_],
-        toggle_all: NDArray[np.bool_],
+        clutch_all: BoolArray,
+        toggle_all: BoolArray,
         rec_f: Array,
-        rec_i: NDArray[np.int64],
-        rec_b: NDArray[np.bool_],
+        rec_i: IntArray,
+        rec_b: BoolArray,
     ) -> None:
         """Every frame of every trial of a fixed stream; see :func:`open_loop_batch`.
 
@@ -893,5 +970,5 @@ class KernelState:
             c(lengths, dtype=np.int64), c(omega_all, dtype=np.float64),
             c(v_all, dtype=np.float64), c(p_all, dtype=np.float64), c(R_all, dtype=np.float64),
             c(clutch_all, dtype=np.bool_), c(toggle_all, dtype=np.bool_), self.available,
-            rec_f, rec_i, rec_b, self.k.con, self.st,
+            rec_f, rec_i, rec_b, self.k.con, self.arrays,
         )  # fmt: skip

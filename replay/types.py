@@ -38,6 +38,7 @@ SCALING_MODES = ("paper", "toward")
 DECODERS = ("viterbi", "filter")
 RULES = ("majority", "mean")
 WMRA_TABLES = ("2014", "2010")
+WMRA_RATE_CLAMPS = ("scale", "per_joint")
 
 ReplayMode = Literal["fidelity", "counterfactual", "closed-loop"]
 Array = NDArray[np.float64]
@@ -57,6 +58,9 @@ class EngineConfig:
         s_down: factor across ω_d (eq. 12; paper: 0.2).
         scaling_mode: ``"paper"`` (eq. 12 as written) or ``"toward"``.
         wmra_table: DH table of the WMRA (``"2014"`` or ``"2010"``).
+        wmra_rate_clamp: how the WMRA limits |q̇_i| ≤ qdot_max: ``"scale"`` (the whole q̇,
+            keeping the tool's direction of motion) or ``"per_joint"`` (each joint saturated
+            alone, as the USF code does); see :class:`replay.wmra.WMRA`.
         max_duration_s: closed-loop time-out (a trial still running then is not completed).
     """
 
@@ -70,6 +74,7 @@ class EngineConfig:
     scaling_mode: str = "paper"
     wmra_table: str = "2014"
     max_duration_s: float = 60.0
+    wmra_rate_clamp: str = "scale"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0.0):
@@ -95,6 +100,11 @@ class EngineConfig:
         if self.wmra_table not in WMRA_TABLES:
             raise ReplayError(
                 f"EngineConfig.wmra_table: expected one of {WMRA_TABLES}, got {self.wmra_table!r}"
+            )
+        if self.wmra_rate_clamp not in WMRA_RATE_CLAMPS:
+            raise ReplayError(
+                f"EngineConfig.wmra_rate_clamp: expected one of {WMRA_RATE_CLAMPS}, "
+                f"got {self.wmra_rate_clamp!r}"
             )
         for name in ("s_up", "s_down", "filter_threshold"):
             value = getattr(self, name)

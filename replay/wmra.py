@@ -21,7 +21,7 @@ order, so each trial's result is bit-identical whatever batch it was computed in
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -38,6 +38,7 @@ __all__ = [
     "READY_POSE_DEG",
     "W0",
     "WMRA",
+    "ArmConstants",
     "StepInfo",
 ]
 
@@ -92,6 +93,26 @@ class StepInfo:
     manipulability: NDArray[np.float64]
     qdot: NDArray[np.float64]
     grad_abs: NDArray[np.float64]
+
+
+class ArmConstants(NamedTuple):
+    """The arm in the form the compiled frame step reads (:meth:`WMRA.kernel_constants`).
+
+    Attributes:
+        table: (7, 7) rows in the order of ``replay.kernel.ARM_ROWS`` (d_mm, the two sign rows
+            of the chain, −σ, q_min, q_max, ¼ (q_max − q_min)²), one column per joint.
+        w0: manipulability below which damping switches on (mm units).
+        k0: damping gain (mm units).
+        qdot_max: joint-rate limit (rad/s).
+        per_joint: the rate clamp saturates each joint alone (``rate_clamp="per_joint"``)
+            instead of scaling the whole q̇ (``"scale"``).
+    """
+
+    table: NDArray[np.float64]
+    w0: float
+    k0: float
+    qdot_max: float
+    per_joint: bool
 
 
 class WMRA:
@@ -156,15 +177,13 @@ class WMRA:
     def __repr__(self) -> str:
         return f"WMRA(table={self.table!r}, rate_clamp={self.rate_clamp!r})"
 
-    def kernel_constants(self) -> tuple[NDArray[np.float64], tuple[float, float, float]]:
+    def kernel_constants(self) -> ArmConstants:
         """The arm's constants for the compiled frame step (:mod:`replay.kernel`).
 
         Returns:
-            ``(arm, (w0, k0, qdot_max))``: ``arm`` is (7, 7), rows in the order of
-            ``replay.kernel.ARM_ROWS`` (d_mm, the two sign rows of the chain, −σ, q_min, q_max,
-            ¼ (q_max − q_min)²), one column per joint.
+            An :class:`ArmConstants` with a fresh (7, 7) ``table``.
         """
-        arm = np.stack(
+        table = np.stack(
             [
                 self.d_mm,
                 self._neg_s_sign[:, 0],
@@ -175,7 +194,13 @@ class WMRA:
                 self._quarter_range2[:, 0],
             ]
         )
-        return np.ascontiguousarray(arm), (self.w0, self.k0, self.qdot_max)
+        return ArmConstants(
+            table=np.ascontiguousarray(table),
+            w0=self.w0,
+            k0=self.k0,
+            qdot_max=self.qdot_max,
+            per_joint=self.rate_clamp == "per_joint",
+        )
 
     # ------------------------------------------------------------------------------ workspace
 

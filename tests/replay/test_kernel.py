@@ -111,7 +111,7 @@ def test_chain_matches_the_numpy_kinematics():
     q = rng.uniform(arm.q_min, arm.q_max, (64, 7))
     B = q.shape[0]
     Rg, pg, J = np.empty((B, 3, 3)), np.empty((B, 3)), np.empty((B, 6, 7))
-    table, _ = arm.kernel_constants()
+    table = arm.kernel_constants().table
     chain_batch(q, table, np.ones(B, dtype=bool), Rg, pg, J)
     T = arm.fk(q)
     np.testing.assert_allclose(Rg, T[:, :3, :3], rtol=0, atol=1e-14)
@@ -138,7 +138,7 @@ from preshape.replay import kernel
 from preshape.replay.wmra import WMRA
 
 arm = WMRA()
-table, _ = arm.kernel_constants()
+table = arm.kernel_constants().table
 q = arm.ready_pose[None].copy()
 Rg, pg, J = np.empty((1, 3, 3)), np.empty((1, 3)), np.empty((1, 6, 7))
 kernel.chain_batch(q, table, np.ones(1, dtype=bool), Rg, pg, J)
