@@ -12,17 +12,6 @@ stream, DESIGN §6); ``trial_id = f"{subject}-{phase}-{index:03d}"`` with the in
 subject's phase (docs/contracts.md). In a comparison trial with a change of intention, the trial
 is asked midway for the next configuration of the study's list (cyclically); with the tripod this
 is "the other part", as in the paper.
-
-Pairs (DESIGN §8). With both modes in the comparison phase, its trials come in pairs: for each
-configuration, change or not, and repetition, one unassisted and one assisted trial that share
-the start pose and every operator random stream (common random numbers). Both members use the
-random stream of the pair's unassisted trial (``stream_index``); each keeps its own place in
-the shuffled order and its own ``trial_index``. ``pair_id = f"{subject}-pair-{k:02d}"`` with k
-the pair's place in (configuration, change, repetition) order.
-
-Start poses (``datasets.startposes``) do not depend on the trial's target: they are drawn about
-a neutral orientation between the configurations, and a kind's acceptance ranges bound the
-error to the target *and* to every other configuration (``start_poses.*_other_deg``).
 """
 
 from __future__ import annotations
@@ -71,9 +60,6 @@ class TrialSpec:
         target: configuration the trial starts toward.
         change_to: configuration asked for midway, or ``None``.
         start_kind: ``near`` | ``far`` | ``random``.
-        pair_id: the comparison pair the trial belongs to, or ``None``.
-        stream_index: the trial index whose random streams (start pose, parameters, events)
-            the trial uses: its own, or for a pair member the pair's unassisted trial's.
     """
 
     trial_id: str
@@ -85,13 +71,6 @@ class TrialSpec:
     target: str
     change_to: str | None
     start_kind: str
-    pair_id: str | None = None
-    stream_index: int = -1
-
-    @property
-    def streams(self) -> int:
-        """The trial index keying this trial's random streams (``stream_index`` or its own)."""
-        return self.stream_index if self.stream_index >= 0 else self.trial_index
 
     @property
     def task(self) -> str:
@@ -125,10 +104,6 @@ class Study:
     near_deg: tuple[float, float]
     far_deg: tuple[float, float]
     random_deg: tuple[float, float]
-    near_other_deg: tuple[float, float]
-    far_other_deg: tuple[float, float]
-    random_other_deg: tuple[float, float]
-    home_spread_deg: tuple[float, float]
     min_manipulability: float
     min_joint_margin_deg: float
     train_per_configuration: int
@@ -138,9 +113,6 @@ class Study:
     compare_per_mode_configuration: int
     compare_changes: int
     compare_modes: tuple[str, ...]
-    compare_paired: bool
-    key_initially_on: bool
-    estimand: str
     change_fraction_removed: tuple[float, float]
     hmm_transmat: str
     hmm_ridge: float
@@ -181,16 +153,8 @@ class Study:
         return replace(self, seed=int(seed))
 
     def range_deg(self, start_kind: str) -> tuple[float, float]:
-        """Start-pose orientation-error range to the target of a start kind."""
+        """Start-pose orientation-error range of a start kind."""
         return {"near": self.near_deg, "far": self.far_deg, "random": self.random_deg}[start_kind]
-
-    def other_range_deg(self, start_kind: str) -> tuple[float, float]:
-        """Start-pose orientation-error range to every other configuration of a start kind."""
-        return {
-            "near": self.near_other_deg,
-            "far": self.far_other_deg,
-            "random": self.random_other_deg,
-        }[start_kind]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (``study.json`` and the MCAP ``study`` metadata)."""
@@ -209,10 +173,6 @@ class Study:
             "near_deg": list(self.near_deg),
             "far_deg": list(self.far_deg),
             "random_deg": list(self.random_deg),
-            "near_other_deg": list(self.near_other_deg),
-            "far_other_deg": list(self.far_other_deg),
-            "random_other_deg": list(self.random_other_deg),
-            "home_spread_deg": list(self.home_spread_deg),
             "min_manipulability": self.min_manipulability,
             "min_joint_margin_deg": self.min_joint_margin_deg,
             "train_per_configuration": self.train_per_configuration,
@@ -222,9 +182,6 @@ class Study:
             "compare_per_mode_configuration": self.compare_per_mode_configuration,
             "compare_changes": self.compare_changes,
             "compare_modes": list(self.compare_modes),
-            "compare_paired": self.compare_paired,
-            "key_initially_on": self.key_initially_on,
-            "estimand": self.estimand,
             "change_fraction_removed": list(self.change_fraction_removed),
             "hmm_transmat": self.hmm_transmat,
             "hmm_ridge": self.hmm_ridge,
