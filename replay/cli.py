@@ -27,6 +27,7 @@ import numpy as np
 
 from preshape.replay.errors import ReplayError
 from preshape.replay.executors import EXECUTORS, EngineFactory, iter_trials
+from preshape.replay.resample import MASTER_ESTIMATORS
 from preshape.replay.types import DECODERS, SCALING_MODES, EngineConfig, TrialResult
 
 if TYPE_CHECKING:
@@ -66,6 +67,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scene", default=None, help="scene (name or file) for trials without configurations"
     )
     parser.add_argument("--out-mcap", type=Path, default=None, help="one trial: write an MCAP")
+    parser.add_argument(
+        "--master-estimator",
+        choices=MASTER_ESTIMATORS,
+        default=None,
+        help="how the stylus orientation reaches the control clock (default: rts where the "
+        "master stream is below the control rate or has gaps, else slerp)",
+    )
     parser.add_argument(
         "--mode",
         choices=("fidelity", "counterfactual"),
@@ -193,8 +201,14 @@ def _print_summary(
         task = info.get("task") or info.get("target")
         what = f"{res.replay_mode} replay of {article} {kind} trial (task {task})"
     rate_note = ""
+    estimator = info.get("master_estimator", "slerp")
     if info.get("recorded_rate_hz") is not None:
-        rate_note = f", master resampled from {info['recorded_rate_hz']:g} Hz to {rate_hz:g} Hz"
+        rate_note = (
+            f", master resampled from {info['recorded_rate_hz']:g} Hz to {rate_hz:g} Hz "
+            f"by {estimator}"
+        )
+    elif estimator != "slerp":
+        rate_note = f", master orientation estimated by {estimator}"
     print(f"{res.trial_id}: {what}, {res.n_frames} frames = {res.duration_s:.2f} s{rate_note}")
     if res.status != "ok":
         print(f"  failed: {res.error}")
@@ -228,6 +242,28 @@ def _print_summary(
             f"intention agreement {div['intention_agreement']:.3f}"
         )
     print(f"  wrote {out}" + (f" and {mcap}" if mcap is not None else ""))
+
+
+def _master_figure(
+    path: Path, raw: TableTrial, tt: TableTrial, rate_hz: float, estimation: dict[str, Any]
+) -> None:
+    """The master's angular speed (samples, slerp, filter, smoother) of a trial whose master
+    stream was resampled or estimated, next to the trial figure."""
+    from preshape.replay.figure import master_estimate_figure
+    from preshape.replay.master_estimate import NoiseFit, compare_estimators
+
+    rec = estimation["trials"].get(raw.trial.trial_id, {})
+    noise = NoiseFit.from_dict(rec["noise"]) if "noise" in rec else None
+    t_src, quat, estimates = compare_estimators(raw, rate_hz, noise)
+    master_estimate_figure(
+        t_src,
+        quat,
+        estimates,
+        path,
+        title=f"{raw.trial.trial_id}: master stylus recorded at {raw.rate_hz:g} Hz, "
+        f"control clock {rate_hz:g} Hz",
+        used=str(tt.info.get("master_estimator", "slerp")),
+    )
 
 
 # ---- MCAP of one replay -----------------------------------------------------------------------
@@ -327,8 +363,9 @@ def _replay(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from preshape.replay.figure import trial_figure
+    from preshape.replay.master_estimate import estimate_trials
     from preshape.replay.runs import write_run
-    from preshape.replay.tables_io import load_trials, to_control_rate
+    from preshape.replay.tables_io import load_trials
 
     if bool(args.trial_id) == bool(args.all):
         raise ReplayError("give either a TRIAL_ID or --all")
@@ -352,7 +389,18 @@ def _replay(args: argparse.Namespace) -> int:
     if not trials:
         raise ReplayError(f"{args.tables}: no trials to replay (phases {phases})")
     control_rate = overrides.get("rate_hz", EngineConfig().rate_hz)
-    trials = [to_control_rate(tt, control_rate) for tt in trials]
+    loaded = trials
+    trials, estimation, changed_logged = estimate_trials(
+        loaded, control_rate, args.master_estimator
+    )
+    if changed_logged:
+        if args.mode == "fidelity":
+            raise ReplayError(
+                f"--master-estimator {args.master_estimator} changes the logged master input of "
+                "trials with a logged arm, which makes the replay counterfactual; drop --mode "
+                "fidelity"
+            )
+        mode = "counterfactual"
     groups = _groups(trials)
     n_conf = {conf.n for conf, _, _ in groups}
     if len(n_conf) != 1:
@@ -365,6 +413,7 @@ def _replay(args: argparse.Namespace) -> int:
         _check_names(hmm, conf, f"{args.model} vs trial {members[0].trial.trial_id!r}")
         configs.append(dataclasses.replace(base, **overrides, rate_hz=rate))
     meta = _meta(args, hmm, configs[0], mode, trials)
+    meta["master_estimator"] = estimation
     if len(configs) > 1:
         meta["configs"] = [c.to_dict() for c in configs]
 
@@ -380,6 +429,9 @@ def _replay(args: argparse.Namespace) -> int:
                 from preshape.replay.wmra import W0
 
                 trial_figure(res, tt.configurations, tt.info, tmp / f"{res.trial_id}.png", w0=W0)
+                if tt.info.get("recorded_rate_hz") is not None or estimation["trials"]:
+                    master_png = tmp / f"{res.trial_id}_master.png"
+                    _master_figure(master_png, loaded[0], tt, config.rate_hz, estimation)
 
         write_run(args.out, [res], n_configurations=tt.configurations.n, meta=meta, extra=extra)
         if args.out_mcap is not None and res.status == "ok":

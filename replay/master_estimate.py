@@ -54,7 +54,7 @@ from numpy.typing import ArrayLike, NDArray
 from preshape.model.rotations import exp_map, matrix_to_quat, quat_to_matrix, rotation_vector
 from preshape.model.rotations import slerp as _slerp
 from preshape.replay.errors import ReplayError
-from preshape.replay.resample import control_clock, resample_slerp
+from preshape.replay.resample import MASTER_ESTIMATORS, control_clock, resample_slerp
 
 if TYPE_CHECKING:
     from preshape.replay.tables_io import TableTrial
@@ -64,10 +64,12 @@ __all__ = [
     "MODELS",
     "MasterEstimate",
     "NoiseFit",
+    "compare_estimators",
     "default_estimator",
     "development",
     "estimate_orientation",
     "estimate_trial",
+    "estimate_trials",
     "fit_noise",
 ]
 
@@ -77,7 +79,7 @@ Model = Literal["constant-velocity", "constant-acceleration"]
 
 #: how a master stream reaches the control clock: slerp (the chord), the causal Kalman filter,
 #: or the RTS smoother (offline: the whole recording is known)
-ESTIMATORS: tuple[str, ...] = ("slerp", "kalman", "rts")
+ESTIMATORS: tuple[str, ...] = MASTER_ESTIMATORS
 #: the motion models of the filter, by the derivative of Θ driven by white noise
 MODELS: tuple[str, ...] = ("constant-velocity", "constant-acceleration")
 
@@ -134,6 +136,26 @@ class NoiseFit:
         if self.alternative is not None:
             out["alternative"] = dict(self.alternative)
         return out
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> NoiseFit:
+        """The fit back from :meth:`to_dict` (e.g. a run.json record).
+
+        Raises:
+            ReplayError: a missing or malformed field (named).
+        """
+        try:
+            return cls(
+                model=str(d["model"]),
+                q=float(d["q"]),
+                r_rad=float(d["r_rad"]),
+                log_likelihood=float(d["log_likelihood"]),
+                n_samples=int(d["n_samples"]),
+                at_bound=bool(d["at_search_bound"]),
+                alternative=d.get("alternative"),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ReplayError(f"noise fit record: missing or malformed field ({exc})") from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -544,16 +566,88 @@ def estimate_trial(
     base = to_control_rate(tt, control_rate_hz)
     record: dict[str, Any] = {"estimator": chosen, "reason": why}
     if chosen == "slerp":
-        return base, record
-    tr = tt.trial
-    t_src = np.arange(tr.n_frames) / tt.rate_hz
-    resampled = base is not tt
-    t_dst = control_clock(0.0, float(t_src[-1]), control_rate_hz) if resampled else t_src
-    src_quat = tr.master_quat if tr.master_quat is not None else matrix_to_quat(tr.master_R)
+        info = dict(base.info, master_estimator=chosen)
+        return TableTrial(base.trial, info, base.configurations, base.rate_hz), record
+    t_src, t_dst = _clocks(tt, control_rate_hz)
     est = estimate_orientation(
-        t_src, src_quat, t_dst, chosen, name=f"trial {tr.trial_id!r} master pose"
+        t_src, _source_quat(tt), t_dst, chosen, name=f"trial {tt.trial.trial_id!r} master pose"
     )
     record.update(est.record())
     trial = dataclasses.replace(base.trial, master_R=est.R, master_quat=est.quat)
     info = dict(base.info, master_estimator=chosen)
     return TableTrial(trial.validated(), info, base.configurations, base.rate_hz), record
+
+
+def _clocks(tt: TableTrial, control_rate_hz: float) -> tuple[Array, Array]:
+    """A trial's sample times and the control instants its replay runs at.
+
+    The frames' own clock (``frame / rate``, as ingest writes ``t_s``); the control clock when
+    the trial is resampled (a master-only stream at another rate), else the frames' clock.
+    """
+    t_src = np.arange(tt.trial.n_frames) / tt.rate_hz
+    resampled = not bool(tt.info.get("has_arm", True)) and tt.rate_hz != control_rate_hz
+    t_dst = control_clock(0.0, float(t_src[-1]), control_rate_hz) if resampled else t_src
+    return t_src, t_dst
+
+
+def _source_quat(tt: TableTrial) -> Array:
+    tr = tt.trial
+    return np.asarray(
+        tr.master_quat if tr.master_quat is not None else matrix_to_quat(tr.master_R),
+        dtype=np.float64,
+    )
+
+
+def estimate_trials(
+    trials: list[TableTrial], control_rate_hz: float, estimator: str | None = None
+) -> tuple[list[TableTrial], dict[str, Any], bool]:
+    """:func:`estimate_trial` for every trial, with the record run.json keeps for the run.
+
+    Returns:
+        (the trials, the record: the estimator asked for, how many trials used each, and the
+        per-trial record of every trial not slerped, whether an estimator other than slerp
+        changed the master input of a trial with a logged arm — which makes that replay
+        counterfactual).
+    """
+    out: list[TableTrial] = []
+    used: dict[str, int] = {}
+    estimated: dict[str, dict[str, Any]] = {}
+    changed_logged = False
+    for tt in trials:
+        new, rec = estimate_trial(tt, control_rate_hz, estimator)
+        out.append(new)
+        used[rec["estimator"]] = used.get(rec["estimator"], 0) + 1
+        if rec["estimator"] != "slerp":
+            estimated[tt.trial.trial_id] = rec
+            changed_logged = changed_logged or bool(tt.info.get("has_arm", True))
+    record = {
+        "requested": estimator or "auto",
+        "used": dict(sorted(used.items())),
+        "trials": estimated,
+    }
+    return out, record, changed_logged
+
+
+def compare_estimators(
+    tt: TableTrial, control_rate_hz: float, noise: NoiseFit | None = None
+) -> tuple[Array, Array, dict[str, MasterEstimate]]:
+    """Every estimator on one trial's recorded master stream (for the figure).
+
+    Args:
+        tt: the trial as loaded (before :func:`estimate_trial`).
+        control_rate_hz: the replay's control rate.
+        noise: a fit to reuse (e.g. from run.json's record); None: fitted here.
+
+    Returns:
+        (sample times, recorded quaternions, estimator → its estimate on the control clock).
+    """
+    t_src, t_dst = _clocks(tt, control_rate_hz)
+    quat = _source_quat(tt)
+    name = f"trial {tt.trial.trial_id!r} master pose"
+    if noise is None:
+        noise = fit_noise(t_src, quat_to_matrix(quat), name=name)
+    out = {
+        est: estimate_orientation(t_src, quat, t_dst, est, noise=noise, name=name)
+        for est in ESTIMATORS
+    }
+    return t_src, quat, out

@@ -16,7 +16,12 @@ from numpy.typing import ArrayLike, NDArray
 from preshape.model.rotations import slerp
 from preshape.replay.errors import ReplayError
 
+#: how a recorded stylus orientation reaches the control clock: slerp between the bracketing
+#: samples, the causal Kalman filter, or the RTS smoother (``replay.master_estimate``)
+MASTER_ESTIMATORS: tuple[str, ...] = ("slerp", "kalman", "rts")
+
 __all__ = [
+    "MASTER_ESTIMATORS",
     "control_clock",
     "resample_hold",
     "resample_linear",

@@ -13,7 +13,7 @@ import math
 import os
 import subprocess
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -44,14 +44,19 @@ class RunSummary:
     n_frames: int
     max_q_divergence_rad: float
     min_intention_agreement: float
+    #: trials per master estimator (run.json's ``master_estimator.used``), when recorded
+    master_estimators: dict[str, int] = field(default_factory=dict)
 
     def line(self) -> str:
-        """One line: trials, failures, frames, worst fidelity divergence."""
+        """One line: trials, failures, frames, worst fidelity divergence, master estimators."""
         parts = [f"{self.n_trials} trials ({self.n_failed} failed)", f"{self.n_frames} frames"]
         if not math.isnan(self.max_q_divergence_rad):
             parts.append(f"max |Δq| {self.max_q_divergence_rad:.3g} rad")
         if not math.isnan(self.min_intention_agreement):
             parts.append(f"min intention agreement {self.min_intention_agreement:.3f}")
+        if self.master_estimators:
+            used = ", ".join(f"{name} {n}" for name, n in sorted(self.master_estimators.items()))
+            parts.append(f"master estimator: {used}")
         return ", ".join(parts)
 
 
@@ -174,6 +179,7 @@ def write_run(
             n_frames=n_frames,
             max_q_divergence_rad=_nanmax(q_div),
             min_intention_agreement=-_nanmax([-a for a in agree]),
+            master_estimators=_estimators_used(meta),
         )
         record = {
             **meta,
@@ -197,6 +203,13 @@ def write_run(
         os.umask(umask)
         tmp.chmod(0o777 & ~umask)
     return summary
+
+
+def _estimators_used(meta: dict[str, Any]) -> dict[str, int]:
+    """Trials per master estimator from the run's meta (``replay.master_estimate`` record)."""
+    record = meta.get("master_estimator")
+    used = record.get("used") if isinstance(record, dict) else None
+    return {str(k): int(v) for k, v in used.items()} if isinstance(used, dict) else {}
 
 
 def _nanmax(values: list[float]) -> float:
