@@ -1,4 +1,5 @@
-"""The real Geomagic recording drives the kinematic WMRA against the tripod (issue 5)."""
+"""The real Geomagic recording drives the kinematic WMRA against the tripod (issue 5), with the
+master's orientation smoothed onto the control clock (issue 15)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from preshape.cli import main
 from preshape.datasets import load_scene
@@ -29,44 +31,34 @@ def _tripod_model(path: Path) -> None:
     hmm.save(path)
 
 
-def test_the_real_recording_drives_the_wmra_against_the_tripod(
-    shared_data: Path, tmp_path: Path, capsys
-) -> None:
-    tables, model, out = tmp_path / "tables", tmp_path / "hmm.json", tmp_path / "replay"
-    assert (
-        main(
-            [
-                "ingest",
-                str(shared_data / BAG),
-                "--out",
-                str(tables),
-                "--topic-map",
-                "geomagic",
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+@pytest.fixture(scope="module")
+def ingested(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The real bag ingested once for this module, and the tripod model: (tables, model)."""
+    root = tmp_path_factory.mktemp("realdata")
+    tables, model = root / "tables", root / "hmm.json"
+    argv = ["ingest", str(shared_data / BAG), "--out", str(tables), "--topic-map", "geomagic"]
+    assert main([*argv, "--quiet"]) == 0
     _tripod_model(model)
+    return tables, model
+
+
+def _replay(ingested: tuple[Path, Path], out: Path, *extra: str) -> int:
+    tables, model = ingested
+    argv = ["replay", TRIAL, "--tables", str(tables), "--model", str(model), "--out", str(out)]
+    return main([*argv, "--scene", "tripod", "--mode", "counterfactual", *extra])
+
+
+def test_the_real_recording_drives_the_wmra_against_the_tripod(
+    ingested: tuple[Path, Path], tmp_path: Path, capsys
+) -> None:
+    tables, _ = ingested
+    out = tmp_path / "replay"
     capsys.readouterr()
-    argv = [
-        "replay",
-        TRIAL,
-        "--tables",
-        str(tables),
-        "--model",
-        str(model),
-        "--out",
-        str(out),
-        "--scene",
-        "tripod",
-        "--mode",
-        "counterfactual",
-    ]
-    assert main(argv) == 0
+    assert _replay(ingested, out) == 0
     printed = capsys.readouterr().out
     assert "master-only recording" in printed
-    assert "resampled from 100 Hz to 450 Hz" in printed
+    # a 100 Hz stream is below the control rate: the RTS smoother is the default
+    assert "resampled from 100 Hz to 450 Hz by rts" in printed
 
     trials = pd.read_parquet(out / "trials.parquet")
     assert trials["replay_mode"].tolist() == ["counterfactual"]
@@ -87,4 +79,34 @@ def test_the_real_recording_drives_the_wmra_against_the_tripod(
     assert (frames["intention"].iloc[:99] == -1).all()
     assert (frames["intention"].iloc[99:] >= 0).all()
     assert (out / f"{TRIAL}.png").stat().st_size > 10_000
-    assert json.loads((out / "run.json").read_text())["scene"] == "tripod"
+    assert (out / f"{TRIAL}_master.png").stat().st_size > 10_000
+    run = json.loads((out / "run.json").read_text())
+    assert run["scene"] == "tripod"
+    estimation = run["master_estimator"]
+    assert estimation["requested"] == "auto"
+    assert estimation["used"] == {"rts": 1}
+    noise = estimation["trials"][TRIAL]["noise"]
+    # the Geomagic's gimbal encoders: a measurement noise of the order of a milliradian
+    assert 1e-4 < noise["r_rad"] < 5e-3
+    assert noise["n_samples"] == int(recorded["n_frames"].iloc[0])
+    assert not noise["at_search_bound"]
+
+
+def test_the_smoothed_master_has_no_steps_at_the_100_hz_sample_boundaries(
+    ingested: tuple[Path, Path], tmp_path: Path, capsys
+) -> None:
+    speed = {}
+    for estimator in ("slerp", "rts"):
+        out = tmp_path / estimator
+        assert _replay(ingested, out, "--master-estimator", estimator) == 0
+        assert f"by {estimator}" in capsys.readouterr().out
+        run = json.loads((out / "run.json").read_text())
+        assert run["master_estimator"]["used"] == {estimator: 1}
+        assert (out / f"{TRIAL}_master.png").is_file()  # a resampled stream: the master figure
+        frames = pd.read_parquet(out / "frames.parquet")
+        speed[estimator] = np.linalg.norm(frames[[f"omega_i_{c}" for c in "xyz"]], axis=1)
+    # slerp's ω_i is constant between samples and jumps at each: its frame-to-frame changes
+    # are far larger than the smoothed ω_i's, while the two agree on the motion itself
+    tv = {k: float(np.abs(np.diff(v)).sum()) for k, v in speed.items()}
+    assert tv["rts"] < 0.5 * tv["slerp"]
+    assert np.corrcoef(speed["rts"], speed["slerp"])[0, 1] > 0.8
