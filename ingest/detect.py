@@ -128,9 +128,10 @@ def _folder_source(folder: Path) -> LogSource | None:
             folder, "ros2-sqlite3", tuple(sqlite), (True,) * len(sqlite), tuple(sqlite)
         )
     split = re.compile(rf"{re.escape(folder.name)}(?:_(\d+))?\.mcap")
-    storage = [p for p in entries if kinds[p] == "mcap" and split.fullmatch(p.name)]
+    parts = {p: m for p in entries if kinds[p] == "mcap" and (m := split.fullmatch(p.name))}
+    storage = list(parts)
     if storage and len(storage) == len(logs):
-        storage.sort(key=lambda p: int(split.fullmatch(p.name).group(1) or -1))  # type: ignore[union-attr]
+        storage.sort(key=lambda p: int(parts[p].group(1) or -1))
         return LogSource(
             folder, "ros2-mcap", tuple(storage), (False,) * len(storage), tuple(storage)
         )

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from rosbags.interfaces import Nodetype
@@ -31,6 +31,7 @@ if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
     from numpy.typing import NDArray
+    from rosbags.interfaces.typing import BaseDesc, NameDesc
     from rosbags.typesys.store import Typestore
 
 __all__ = ["FieldPath", "decode_fields", "is_string_array", "parse_path", "resolve_path"]
@@ -200,7 +201,7 @@ class _Walker:
         if self.pos > len(self.raw):
             raise _UnwalkableError("field beyond the message")
 
-    def _elements(self, key: str, sub: tuple, count: int) -> None:
+    def _elements(self, key: str, sub: BaseDesc | NameDesc, count: int) -> None:
         if sub[0] == Nodetype.BASE:
             name = sub[1][0]
             if name in {"string", "wstring"}:
@@ -217,12 +218,12 @@ class _Walker:
     def message(self, typename: str, prefix: str = "") -> None:
         for name, desc in self.store.fielddefs[typename][1]:
             key = prefix + name
-            kind = desc[0]
-            if kind == Nodetype.NAME:
+            # testing desc[0] itself (not a copy) lets the checker narrow the descriptor's union
+            if desc[0] == Nodetype.NAME:
                 self.message(desc[1], key + ".")
-            elif kind == Nodetype.BASE:
+            elif desc[0] == Nodetype.BASE:
                 self._elements(key, desc, 1)
-            elif kind == Nodetype.ARRAY:
+            elif desc[0] == Nodetype.ARRAY:
                 sub, length = desc[1]
                 self._elements(key, sub, length)
             else:
@@ -272,13 +273,14 @@ def _values(msg: object, paths: Sequence[FieldPath]) -> list[float]:
     """Values of ``paths`` in a decoded message (NaN past an array's end)."""
     out = []
     for path in paths:
-        value: object = msg
+        # a field reached by name in a decoded message: its type is the message definition's
+        value: Any = msg
         for attr in path.attrs:
             value = getattr(value, attr)
         if path.index is not None:
             seq = value  # a list or numpy array
-            value = seq[path.index] if path.index < len(seq) else np.nan  # type: ignore[arg-type]
-        out.append(float(value))  # type: ignore[arg-type]
+            value = seq[path.index] if path.index < len(seq) else np.nan
+        out.append(float(value))
     return out
 
 
@@ -317,7 +319,7 @@ def decode_fields(
     slow: list[int] = []
     for length in np.unique(lengths):
         pending = np.flatnonzero(lengths == length)
-        rows = np.frombuffer(b"".join([raws[i] for i in pending]), dtype=np.uint8).reshape(
+        rows = np.frombuffer(b"".join([raws[i] for i in pending.tolist()]), dtype=np.uint8).reshape(
             len(pending), int(length)
         )
         templates = 0

@@ -120,29 +120,34 @@ def _stream_columns(
     return out
 
 
-def _float_column(values: np.ndarray | None, valid: np.ndarray | None, n: int) -> pa.Array:
-    if values is None:
+#: A stream's column at the frames: (values, valid); None where the stream lacks the column.
+_Aligned = tuple[np.ndarray, np.ndarray]
+
+
+def _float_column(column: _Aligned | None, n: int) -> pa.Array:
+    if column is None:
         return pa.nulls(n, pa.float64())
+    values, valid = column
     return pa.array(np.asarray(values, dtype=np.float64), mask=~valid, type=pa.float64())
 
 
-def _bool_column(
-    values: np.ndarray | None, valid: np.ndarray | None, n: int, *, default: bool | None = None
-) -> pa.Array:
+def _bool_column(column: _Aligned | None, n: int, *, default: bool | None = None) -> pa.Array:
     """A boolean column; where the stream has no value: ``default``, or null when None."""
-    if values is None:
+    if column is None:
         if default is None:
             return pa.nulls(n, pa.bool_())
         return pa.array(np.full(n, default), type=pa.bool_())
+    values, valid = column
     truth = np.nan_to_num(np.asarray(values, dtype=np.float64)) != 0.0
     if default is None:
         return pa.array(truth, mask=~valid, type=pa.bool_())
     return pa.array(np.where(valid, truth, default), type=pa.bool_())
 
 
-def _int_column(values: np.ndarray | None, valid: np.ndarray | None, n: int) -> pa.Array:
-    if values is None:
+def _int_column(column: _Aligned | None, n: int) -> pa.Array:
+    if column is None:
         return pa.array(np.full(n, -1, dtype=np.int64))
+    values, valid = column
     v = np.asarray(values, dtype=np.float64)
     ok = valid & np.isfinite(v)
     return pa.array(np.where(ok, v, -1).astype(np.int64))
@@ -197,8 +202,8 @@ def _frame_columns(
         for name, (kind, stream) in streams.items()
     }
 
-    def get(stream: str, column: str) -> tuple[np.ndarray | None, np.ndarray | None]:
-        return aligned.get(stream, {}).get(column, (None, None))
+    def get(stream: str, column: str) -> _Aligned | None:
+        return aligned.get(stream, {}).get(column)
 
     frame = start + np.arange(n, dtype=np.int64)
     cols: dict[str, pa.Array] = {
@@ -207,37 +212,39 @@ def _frame_columns(
         "t_s": pa.array(frame / rate_hz if np.isfinite(rate_hz) else np.zeros(n)),
     }
     for c in ("px", "py", "pz", "qx", "qy", "qz", "qw"):
-        cols[f"master_{c}"] = _float_column(*get("master_pose", c), n)
+        cols[f"master_{c}"] = _float_column(get("master_pose", c), n)
     for i in range(6):
-        cols[f"master_joint_{i}"] = _float_column(*get("master_joints", f"j{i}"), n)
+        cols[f"master_joint_{i}"] = _float_column(get("master_joints", f"j{i}"), n)
     # a button that never reported is not pressed; the assistance toggle starts off
-    cols["clutch"] = _bool_column(*get("clutch", "value"), n, default=False)
-    cols["assist_enabled"] = _bool_column(*get("assist_enabled", "value"), n, default=False)
+    cols["clutch"] = _bool_column(get("clutch", "value"), n, default=False)
+    cols["assist_enabled"] = _bool_column(get("assist_enabled", "value"), n, default=False)
     for i in range(7):
-        cols[f"q_{i}"] = _float_column(*get("arm_joints", f"j{i}"), n)
+        cols[f"q_{i}"] = _float_column(get("arm_joints", f"j{i}"), n)
     gripper = {c: get("gripper_pose", c) for c in ("px", "py", "pz", "qx", "qy", "qz", "qw")}
-    for c, (v, ok) in gripper.items():
-        cols[f"gripper_{c}"] = _float_column(v, ok, n)
+    for c, column in gripper.items():
+        cols[f"gripper_{c}"] = _float_column(column, n)
     obs = _observations(gripper, configurations, n)
     if obs is not None:
         for j in range(obs[0].shape[1]):
-            cols[f"obs_{j}"] = _float_column(obs[0][:, j], obs[1], n)
-    cols["logged_state"] = _int_column(*get("intention", "online_state"), n)
-    cols["logged_intention"] = _int_column(*get("intention", "intention"), n)
-    cols["logged_assist_active"] = _bool_column(*get("intention", "assist_active"), n)
+            cols[f"obs_{j}"] = _float_column((obs[0][:, j], obs[1]), n)
+    cols["logged_state"] = _int_column(get("intention", "online_state"), n)
+    cols["logged_intention"] = _int_column(get("intention", "intention"), n)
+    cols["logged_assist_active"] = _bool_column(get("intention", "assist_active"), n)
     return cols
 
 
 def _observations(
-    gripper: dict[str, tuple[np.ndarray | None, np.ndarray | None]],
+    gripper: dict[str, _Aligned | None],
     configurations: GraspConfigurations | None,
     n: int,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """O_t = [z_t·C_1, …, z_t·C_N] from the gripper quaternion (eq. 1); null where undefined."""
-    if configurations is None or any(gripper[c][0] is None for c in ("qx", "qy", "qz", "qw")):
+    quat = [gripper[c] for c in ("qx", "qy", "qz", "qw")]
+    parts = [c for c in quat if c is not None]
+    if configurations is None or len(parts) < len(quat):
         return None
-    q = np.stack([gripper[c][0] for c in ("qx", "qy", "qz", "qw")], axis=1)
-    valid = np.logical_and.reduce([gripper[c][1] for c in ("qx", "qy", "qz", "qw")])
+    q = np.stack([values for values, _ in parts], axis=1)
+    valid = np.logical_and.reduce([ok for _, ok in parts])
     norm = np.linalg.norm(q, axis=1)
     valid = valid & np.isfinite(norm) & (norm > 0)
     q_safe = np.where(valid[:, None], q, np.array([0.0, 0.0, 0.0, 1.0]))

@@ -16,7 +16,7 @@ from __future__ import annotations
 import re
 import tomllib
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, NotRequired, TypedDict, cast
 
 import numpy as np
 
@@ -47,7 +47,7 @@ CHUNK = 4096
 _END = 2**63 - 1
 _ID_OK = re.compile(r"[^A-Za-z0-9_.-]")
 _STAMP = (FieldPath(("header", "stamp", "sec")), FieldPath(("header", "stamp", "nanosec")))
-_COLUMN_ORDER = ("px", "py", "pz", "qx", "qy", "qz", "qw", "value")
+_COLUMN_ORDER: tuple[str, ...] = ("px", "py", "pz", "qx", "qy", "qz", "qw", "value")
 _COLUMN_ORDER += (*(f"j{i}" for i in range(7)), "online_state", "intention", "assist_active")
 
 
@@ -201,7 +201,22 @@ class _Stream:
             self.chunk_t, self.chunk_v = [t[keep]], [v[keep]]
 
 
-def _sidecar_meta(path: Path, study: str | None) -> dict[str, object]:
+class _SidecarMeta(TypedDict):
+    """A trial's metadata from its sidecar ``<log>.toml`` over what the file name says."""
+
+    trial_id: str
+    study: str | None
+    subject: NotRequired[str]
+    trial_index: NotRequired[int]
+    phase: NotRequired[str]
+    mode: NotRequired[str]
+    target: NotRequired[str]
+    change_to: NotRequired[str]
+    start_kind: NotRequired[str]
+    seed: NotRequired[int]
+
+
+def _sidecar_meta(path: Path, study: str | None) -> _SidecarMeta:
     sidecar = path.with_name(path.name + ".toml")
     meta: dict[str, object] = {}
     if sidecar.is_file():
@@ -224,10 +239,13 @@ def _sidecar_meta(path: Path, study: str | None) -> dict[str, object]:
     match = re.fullmatch(
         r"(?P<subject>[A-Za-z0-9_.]+)-(?P<phase>train|test|compare)-(?P<i>\d+)", stem
     )
-    defaults: dict[str, object] = {"trial_id": safe_id(stem), "study": study}
+    defaults: _SidecarMeta = {"trial_id": safe_id(stem), "study": study}
     if match:
-        defaults.update(subject=match["subject"], phase=match["phase"], trial_index=int(match["i"]))
-    return {**defaults, **meta}
+        defaults["subject"] = match["subject"]
+        defaults["phase"] = match["phase"]
+        defaults["trial_index"] = int(match["i"])
+    # every key and value type of the sidecar was checked above
+    return {**defaults, **cast("_SidecarMeta", meta)}
 
 
 class _LogIngest:
@@ -330,7 +348,13 @@ class _LogIngest:
         stream.channels.append(channel)
         return stream
 
-    def _decode(self, channel: Channel, raw: bytes) -> object:
+    def _decode(self, channel: Channel, raw: bytes) -> Any:
+        """One message, decoded by the library.
+
+        Its class depends on ``channel.msgtype`` (rosbags types it ``object``), so its fields
+        are reached dynamically; a message of another type than expected raises
+        ``AttributeError``, which the sinks report as an :class:`IngestError`.
+        """
         store = self.registry.store(channel.encoding)
         with library_errors(self.path, f"cannot decode {channel.msgtype}", channel.topic):
             if channel.encoding == "cdr":
@@ -341,9 +365,9 @@ class _LogIngest:
         def sink(t: int, raw: bytes) -> None:
             msg = self._decode(channel, raw)
             try:
-                names = tuple(str(n) for n in msg.names)  # type: ignore[attr-defined]
-                C = np.array([[v.x, v.y, v.z] for v in msg.alignment_vectors], dtype=float)  # type: ignore[attr-defined]
-                frames = msg.desired_frames  # type: ignore[attr-defined]
+                names = tuple(str(n) for n in msg.names)
+                C = np.array([[v.x, v.y, v.z] for v in msg.alignment_vectors], dtype=np.float64)
+                frames = msg.desired_frames
                 p = np.array([[f.position.x, f.position.y, f.position.z] for f in frames], float)
                 q = np.array(
                     [
@@ -375,28 +399,28 @@ class _LogIngest:
         return sink
 
     # ---- segmentation -------------------------------------------------------------------
-    def _on_event(self, t: int, msg: object, topic: str) -> None:
-        kind = str(msg.event)  # type: ignore[attr-defined]
-        target = str(msg.target)  # type: ignore[attr-defined]
-        detail = str(msg.detail)  # type: ignore[attr-defined]
+    def _on_event(self, t: int, msg: Any, topic: str) -> None:
+        kind = str(msg.event)
+        target = str(msg.target)
+        detail = str(msg.detail)
         if kind == "start":
             if self.open_trial is not None:
                 if self.open_trial.t_end_ns is None:
                     self.open_trial.t_end_ns = t
                     self.open_trial.flags.append("no_end_event")
                 self._finish()
-            trial_id = str(msg.trial_id)  # type: ignore[attr-defined]
+            trial_id = str(msg.trial_id)
             meta = TrialMeta(
                 trial_id=safe_id(trial_id),
-                study=str(msg.study) or self.study,  # type: ignore[attr-defined]
-                subject=str(msg.subject) or None,  # type: ignore[attr-defined]
-                trial_index=int(msg.trial_index),  # type: ignore[attr-defined]
-                phase=str(msg.phase) or None,  # type: ignore[attr-defined]
-                mode=str(msg.mode) or None,  # type: ignore[attr-defined]
+                study=str(msg.study) or self.study,
+                subject=str(msg.subject) or None,
+                trial_index=int(msg.trial_index),
+                phase=str(msg.phase) or None,
+                mode=str(msg.mode) or None,
                 target=target or None,
-                change_to=str(msg.change_to) or None,  # type: ignore[attr-defined]
-                start_kind=str(msg.start_kind) or None,  # type: ignore[attr-defined]
-                seed=int(msg.seed),  # type: ignore[attr-defined]
+                change_to=str(msg.change_to) or None,
+                start_kind=str(msg.start_kind) or None,
+                seed=int(msg.seed),
                 t_start_ns=t,
             )
             if meta.trial_id != trial_id:
@@ -487,16 +511,16 @@ class _LogIngest:
     def whole_log_trial(self) -> TrialMeta:
         meta = _sidecar_meta(self.path, self.study)
         return TrialMeta(
-            trial_id=safe_id(str(meta["trial_id"])),
-            study=meta.get("study"),  # type: ignore[arg-type]
-            subject=meta.get("subject"),  # type: ignore[arg-type]
-            trial_index=meta.get("trial_index"),  # type: ignore[arg-type]
-            phase=meta.get("phase"),  # type: ignore[arg-type]
-            mode=meta.get("mode"),  # type: ignore[arg-type]
-            target=meta.get("target"),  # type: ignore[arg-type]
-            change_to=meta.get("change_to"),  # type: ignore[arg-type]
-            start_kind=meta.get("start_kind"),  # type: ignore[arg-type]
-            seed=meta.get("seed"),  # type: ignore[arg-type]
+            trial_id=safe_id(meta["trial_id"]),
+            study=meta.get("study"),
+            subject=meta.get("subject"),
+            trial_index=meta.get("trial_index"),
+            phase=meta.get("phase"),
+            mode=meta.get("mode"),
+            target=meta.get("target"),
+            change_to=meta.get("change_to"),
+            start_kind=meta.get("start_kind"),
+            seed=meta.get("seed"),
             t_start_ns=self.first_t or 0,
             t_end_ns=self.last_t or 0,
             completed=True,
@@ -538,16 +562,17 @@ class _LogIngest:
                 if len(cids) == 0:
                     continue
                 present, per = np.unique(cids, return_counts=True)
-                handlers = []
+                handlers: dict[int, Callable[[int, bytes], None]] = {}
                 for cid, k in zip(present.tolist(), per.tolist(), strict=True):
                     counts[cid] = counts.get(cid, 0) + k
                     if cid not in routes:
                         routes[cid] = self._bind(cid)
-                    if routes[cid] is not None and not isinstance(routes[cid], _Stream):
-                        handlers.append(cid)
+                    route = routes[cid]
+                    if route is not None and not isinstance(route, _Stream):
+                        handlers[cid] = route
                 t_min = int(times.min())
                 first = t_min if first is None else min(first, t_min)
-                stops = np.flatnonzero(np.isin(cids, handlers)).tolist() if handlers else []
+                stops = np.flatnonzero(np.isin(cids, list(handlers))).tolist() if handlers else []
                 lo = 0
                 for stop in [*stops, len(cids)]:
                     self._route(cids, times, datas, lo, stop)
@@ -556,7 +581,7 @@ class _LogIngest:
                         if t > self.closing:
                             self._finish()
                         self.last_t = max(self.last_t or 0, t)
-                        routes[int(cids[stop])](t, datas[stop])  # type: ignore[operator]
+                        handlers[int(cids[stop])](t, datas[stop])
                     lo = stop + 1
                 last = max(last, int(times.max()))
                 self.last_t = last

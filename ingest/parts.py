@@ -129,8 +129,8 @@ class PartWriter:
                     "detail": detail,
                 }
             )
-        if scene is not None:
-            quats = log.scene_quats
+        quats = log.scene_quats
+        if scene is not None and quats is not None:  # the /scene sink sets the two together
             for j, name in enumerate(scene.names):
                 c, p, q = scene.alignment_vectors[j], scene.desired_positions_m[j], quats[j]
                 self.configurations.append(

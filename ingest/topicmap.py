@@ -135,7 +135,7 @@ def _columns(where: str, name: str, body: dict[str, object]) -> dict[str, FieldP
     if "fields" in body:
         if not isinstance(body["fields"], dict):
             raise _fail(where, f"streams.{name}.fields must be a table")
-        raw.update(body["fields"])  # type: ignore[arg-type]
+        raw.update(body["fields"])
     if "value" in body:
         raw["value"] = body["value"]
     if "values" in body:
