@@ -356,3 +356,31 @@ def test_replace_changes_only_what_it_is_given() -> None:
         fitted.replace(diag=0.5)
     with pytest.raises(ModelError, match="transmat"):
         fitted.replace(transmat=np.ones((3, 3)))
+
+
+@pytest.mark.parametrize("n", [2, 4])
+def test_kernel_arrays_give_the_models_log_densities_and_logs(n: int) -> None:
+    """What a compiled step reads: eq. 5 from wt/bias/lognorm equals log_emission, and the logs
+    of π and A; fresh copies, so the kernel's record cannot alias the model."""
+    model = random_model(np.random.default_rng(12), n)
+    k = model.kernel_arrays()
+    X = sample(model, 40, seed=3)
+    d = model.n_features
+    logb = np.empty((len(X), n))
+    for t, o in enumerate(X):
+        for j in range(n):
+            s = 0.0
+            for r in range(d):
+                y = sum(o[c] * k.wt[c, r * n + j] for c in range(r + 1)) - k.bias[r * n + j]
+                s += y * y
+            logb[t, j] = k.lognorm[j] - s
+    np.testing.assert_allclose(logb, model.log_emission(X), rtol=0, atol=1e-12)
+    with np.errstate(divide="ignore"):
+        np.testing.assert_array_equal(k.log_startprob, np.log(model.startprob_))
+        np.testing.assert_array_equal(k.log_transmat, np.log(model.transmat_))
+    np.testing.assert_array_equal(k.transmat, model.transmat_)
+    for a in k:
+        assert a.dtype == np.float64
+        assert a.flags.c_contiguous
+    k.transmat[0, 0] = -1.0
+    assert model.transmat_[0, 0] != -1.0

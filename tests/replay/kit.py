@@ -64,8 +64,15 @@ def open_loop_trial(
     clutch_every: int = 0,
     assist_available: bool = True,
     toggle: bool = True,
+    toggle_every: int = 0,
+    q0: np.ndarray | None = None,
 ) -> OpenLoopTrial:
-    """A stylus turning at a constant rate about ``axis`` (master frame) while drifting."""
+    """A stylus turning at a constant rate about ``axis`` (master frame) while drifting.
+
+    ``clutch_every`` > 0 presses the clutch in every fourth block of that many frames;
+    ``toggle_every`` > 0 switches the assistance toggle off in every other block of that many
+    frames (else it is ``toggle`` throughout); ``q0`` defaults to the ready pose.
+    """
     t = np.arange(n_frames) / RATE_HZ
     a = np.asarray(axis, dtype=float)
     R = exp_map(np.outer(t * speed, a / np.linalg.norm(a)))
@@ -73,13 +80,16 @@ def open_loop_trial(
     clutch = np.zeros(n_frames, dtype=bool)
     if clutch_every:
         clutch[(np.arange(n_frames) // clutch_every) % 4 == 3] = True
+    toggles = np.full(n_frames, toggle)
+    if toggle_every:
+        toggles = (np.arange(n_frames) // toggle_every) % 2 == 0
     return OpenLoopTrial(
         trial_id,
-        WMRA().ready_pose.copy(),
+        WMRA().ready_pose.copy() if q0 is None else np.array(q0, dtype=np.float64),
         R,
         p,
         clutch,
-        np.full(n_frames, toggle),
+        toggles,
         assist_available,
         seed=len(trial_id),
     )

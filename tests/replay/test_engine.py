@@ -301,3 +301,16 @@ def test_engine_config_validates_and_round_trips():
         EngineConfig.from_dict({"s_upp": 1.0})
     with pytest.raises(ReplayError, match="scaling_mode"):
         EngineConfig(scaling_mode="sideways")
+    with pytest.raises(ReplayError, match="wmra_rate_clamp"):
+        EngineConfig(wmra_rate_clamp="none")
+    # a config written before the rate clamp was an option reads back with the default
+    old = {k: v for k, v in cfg.to_dict().items() if k != "wmra_rate_clamp"}
+    assert EngineConfig.from_dict(old).wmra_rate_clamp == "scale"
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_engine_builds_the_arm_its_config_names(conf, compiled):
+    cfg = EngineConfig(wmra_table="2010", wmra_rate_clamp="per_joint")
+    eng = Engine(kit.hmm(conf), conf, cfg, compiled=compiled)
+    assert (eng.wmra.table, eng.wmra.rate_clamp) == ("2010", "per_joint")
+    np.testing.assert_array_equal(eng.wmra.d_mm, WMRA("2010").d_mm)

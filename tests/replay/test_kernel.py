@@ -1,21 +1,33 @@
 """The compiled frame step agrees with the numpy reference path of the engine.
 
-The reference is the engine's numpy implementation (``Engine(..., compiled=False)``: the
-vectorised ``WMRA.step_batch_last``, ``OnlineDecoder``, ``replay.frame_math`` and
-``model.scaling``), run on the same trials. The kernel evaluates the same laws with scalar
-libm calls (tan, exp, log) that may differ from numpy's by an ulp, so real-valued columns are
-compared to rounding: q to ≤ 1e-12 rad over whole trials. Discrete outputs (online states,
-intentions, assistance flags, clutch, completion and the operator's events) must be equal.
+The reference is ``replay.reference`` (``Engine(..., compiled=False)``: the vectorised
+``WMRA.step_batch_last``, ``OnlineDecoder``, ``replay.frame_math`` and ``model.scaling``), run
+on the same trials. The kernel evaluates the same laws with scalar libm calls (tan, exp, log)
+that may differ from numpy's by an ulp, so real-valued columns are compared to rounding: q to
+≤ 1e-12 rad over whole trials. Discrete outputs (online states, intentions, assistance flags,
+clutch, completion and the operator's events) must be equal.
+
+The property test runs every combination of the engine's and the arm's options (DH table,
+rate clamp, decoder or none, intention rule, scaling mode; the toggle on, off and switching
+within each batch) over drawn trials; the windowed-intention rule the kernel compiles is the
+decoder's own function, and a second property test holds the compiled and the Python form
+of it equal.
 """
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from preshape.model.online import windowed_intention
 from preshape.replay import Engine, EngineConfig
-from preshape.replay.kernel import chain_batch
-from preshape.replay.wmra import WMRA
+from preshape.replay.kernel import _windowed_intention, chain_batch
+from preshape.replay.types import DECODERS, RULES, SCALING_MODES, WMRA_RATE_CLAMPS, WMRA_TABLES
+from preshape.replay.wmra import QDOT_MAX, WMRA
 from tests.replay import kit
 
 Q_TOL = 1e-12
@@ -87,14 +99,16 @@ def test_open_loop_kernel_matches_the_numpy_path(conf, decoder, rule, scaling_mo
         assert all((r.frames["intention"] >= 0).any() for r in ref)
 
 
-def test_closed_loop_kernel_matches_the_numpy_path(conf):
+@pytest.mark.parametrize(("table", "rate_clamp"), [("2014", "scale"), ("2010", "per_joint")])
+def test_closed_loop_kernel_matches_the_numpy_path(conf, table, rate_clamp):
     trials = kit.closed_loop_trials(3, max_duration_s=1.5)
     goals = conf.desired_rotations[[0, 1, 1]]
     targets = ["knob", "plate", "plate"]
+    cfg = EngineConfig(wmra_table=table, wmra_rate_clamp=rate_clamp)
 
     def run(compiled):
         op = kit.ProportionalOperator(trials, goals, targets)
-        eng = Engine(kit.hmm(conf), conf, EngineConfig(), compiled=compiled)
+        eng = Engine(kit.hmm(conf), conf, cfg, compiled=compiled)
         return eng.run_closed_loop(trials, op)
 
     fast, ref = run(True), run(False)
@@ -105,8 +119,120 @@ def test_closed_loop_kernel_matches_the_numpy_path(conf):
     assert any(r.completed for r in ref)
 
 
-def test_chain_matches_the_numpy_kinematics():
-    arm = WMRA()
+#: every engine × arm option: (DH table, rate clamp, decoder (None: no model), rule, scaling)
+ENGINE_OPTIONS = list(
+    itertools.product(WMRA_TABLES, WMRA_RATE_CLAMPS, (*DECODERS, None), RULES, SCALING_MODES)
+)
+
+_unit = st.floats(-1.0, 1.0, allow_nan=False)
+_axis = st.tuples(_unit, _unit, _unit).filter(lambda a: sum(x * x for x in a) > 0.05)
+_trial = st.fixed_dictionaries(
+    {
+        "n_frames": st.integers(40, 200),
+        "axis": _axis,
+        "speed": st.floats(0.2, 2.5),
+        "clutch_every": st.integers(0, 40),
+        "q_offset": st.lists(st.floats(-0.2, 0.2), min_size=7, max_size=7),
+    }
+)
+
+
+@pytest.mark.parametrize(("table", "rate_clamp", "decoder", "rule", "scaling_mode"), ENGINE_OPTIONS)
+@settings(max_examples=2, deadline=None)
+@given(
+    trials=st.lists(_trial, min_size=3, max_size=3),
+    window=st.integers(3, 40),
+    threshold=st.floats(0.5, 0.99),
+    s_up=st.floats(1.0, 4.0),
+    s_down=st.floats(0.05, 1.0),
+    toggle_every=st.integers(5, 60),
+)
+def test_kernel_matches_the_reference_for_every_option(
+    conf, table, rate_clamp, decoder, rule, scaling_mode, trials, window, threshold, s_up,
+    s_down, toggle_every,
+):  # fmt: skip
+    """Kernel == reference path, one batch per option: toggle on / switching / unavailable."""
+    cfg = EngineConfig(
+        wmra_table=table,
+        wmra_rate_clamp=rate_clamp,
+        decoder=decoder or "viterbi",
+        rule=rule,
+        scaling_mode=scaling_mode,
+        window=window,
+        filter_threshold=threshold,
+        s_up=s_up,
+        s_down=s_down,
+    )
+    model = None if decoder is None else kit.hmm(conf)
+    ready = WMRA(table).ready_pose
+    batch = [
+        kit.open_loop_trial(
+            f"S03-prop-{b:03d}",
+            tr["n_frames"],
+            np.array(tr["axis"]),
+            speed=tr["speed"],
+            clutch_every=tr["clutch_every"],
+            toggle_every=toggle_every if b == 1 else 0,
+            assist_available=b != 2,
+            q0=ready + np.array(tr["q_offset"]),
+        )
+        for b, tr in enumerate(trials)
+    ]
+    fast = Engine(model, conf, cfg).run_open_loop(batch)
+    ref = Engine(model, conf, cfg, compiled=False).run_open_loop(batch)
+    for a, b in zip(fast, ref, strict=True):
+        _compare(a, b)
+
+
+def test_the_per_joint_clamp_is_reached_through_the_engine_and_compared(conf):
+    """A fast stylus saturates the joint rates: per joint, some joints run at exactly qdot_max
+    while others do not (the whole-vector clamp would scale them all), the two clamps give
+    different arms, and for each the kernel agrees with the reference."""
+    dt = 1.0 / kit.RATE_HZ
+    trials = [kit.open_loop_trial("S04-clamp-000", 200, np.array([0.3, 1.0, -0.4]), speed=2.5)]
+    q = {}
+    for clamp in WMRA_RATE_CLAMPS:
+        cfg = EngineConfig(wmra_rate_clamp=clamp, s_up=3.0)
+        fast = Engine(kit.hmm(conf), conf, cfg).run_open_loop(trials)[0]
+        ref = Engine(kit.hmm(conf), conf, cfg, compiled=False).run_open_loop(trials)[0]
+        _compare(fast, ref)
+        q[clamp] = np.stack([ref.frames[f"q_{j}"] for j in range(7)], axis=1)
+    rate = np.abs(np.diff(q["per_joint"], axis=0)) / dt
+    at_max = np.isclose(rate, QDOT_MAX, rtol=0.0, atol=1e-9)
+    assert (at_max.sum(axis=1) >= 1).any()
+    assert ((rate.max(axis=1) > 0.99 * QDOT_MAX) & (at_max.sum(axis=1) < 7)).any()
+    assert np.abs(q["per_joint"] - q["scale"]).max() > 1e-3
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    data=st.data(),
+    n=st.integers(1, 6),
+    window=st.integers(1, 30),
+    mean_rule=st.booleans(),
+)
+def test_the_compiled_window_rule_is_the_decoders_rule(data, n, window, mean_rule):
+    """The kernel's compiled ``windowed_intention`` returns what the Python function does."""
+    seen = data.draw(st.integers(0, 3 * window))
+    # a window of `window` frames, each a state or n ("no state"): counts and last-seen frames
+    codes = data.draw(st.lists(st.integers(0, n), min_size=window, max_size=window))
+    counts = np.bincount(codes, minlength=n + 1).astype(np.int64)
+    base = seen - window
+    last = np.full(n + 1, -1, dtype=np.int64)
+    for k, c in enumerate(codes):
+        last[c] = max(last[c], base + k)
+    for j in np.flatnonzero(counts == 0):
+        last[j] = data.draw(st.integers(-1, max(base - 1, -1)))  # seen before the window
+    prev = data.draw(st.integers(-1, n - 1))
+    expected = windowed_intention(counts.tolist(), last.tolist(), prev, seen, window, mean_rule)
+    got = _windowed_intention(counts, last, prev, seen, window, mean_rule)
+    assert got == expected
+    assert -1 <= expected < n
+
+
+@pytest.mark.parametrize("table", WMRA_TABLES)
+def test_chain_matches_the_numpy_kinematics(table):
+    arm = WMRA(table)
     rng = np.random.default_rng(5)
     q = rng.uniform(arm.q_min, arm.q_max, (64, 7))
     B = q.shape[0]

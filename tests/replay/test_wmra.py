@@ -199,6 +199,19 @@ def test_weights_switch_on_only_while_moving_toward_a_limit() -> None:
     np.testing.assert_array_equal(info_first.grad_abs, grad_here)
 
 
+@pytest.mark.parametrize("table", ["2014", "2010"])
+def test_kernel_constants_are_the_arms(table: str) -> None:
+    arm = WMRA(table, rate_clamp="per_joint", qdot_max=0.5)
+    k = arm.kernel_constants()
+    assert (k.w0, k.k0, k.qdot_max, k.per_joint) == (arm.w0, arm.k0, 0.5, True)
+    assert WMRA(table).kernel_constants().per_joint is False
+    np.testing.assert_array_equal(k.table[0], arm.d_mm)
+    np.testing.assert_array_equal(k.table[4], arm.q_min)
+    np.testing.assert_array_equal(k.table[5], arm.q_max)
+    np.testing.assert_array_equal(k.table[6], 0.25 * (arm.q_max - arm.q_min) ** 2)
+    assert k.table.flags.c_contiguous
+
+
 def test_rate_clamp_scales_the_whole_vector_or_each_joint() -> None:
     rng = np.random.default_rng(9)
     q = random_q(WMRA(), rng, 20, margin=0.5)
