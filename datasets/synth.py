@@ -180,6 +180,14 @@ def operator_rows(
     }
 
 
+class _ExecutorOptions(TypedDict):
+    """How :func:`_run_phase` runs its trials; the same for both phases of a study."""
+
+    executor: str
+    workers: int | None
+    chunk_size: int | None
+
+
 def _run_phase(
     factory: EngineFactory,
     specs: Sequence[TrialSpec],
@@ -189,14 +197,6 @@ def _run_phase(
     executor: str,
     workers: int | None,
     chunk_size: int | None,
-class _ExecutorOptions(TypedDict):
-    """How :func:`_run_phase` runs its trials; the same for both phases of a study."""
-
-    executor: str
-    workers: int | None
-    chunk_size: int | None
-
-
     progress: Progress | None,
 ) -> dict[str, TrialResult]:
     if not specs:
