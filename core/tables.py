@@ -10,6 +10,9 @@ built by :func:`frames_schema`.
 
 from __future__ import annotations
 
+import json
+import math
+
 import pyarrow as pa
 
 __all__ = [
@@ -22,6 +25,8 @@ __all__ = [
     "REPLAY_TRIALS",
     "START_KINDS",
     "TRIALS",
+    "TRIAL_DESIGN_FIELDS",
+    "design_fields",
     "frames_schema",
     "obs_columns",
     "replay_frames_schema",
@@ -56,8 +61,40 @@ TRIALS = pa.schema(
         ("seed", pa.int64()),  # nullable: synthetic study seed
         ("has_arm", pa.bool_()),  # False for master-only logs
         ("quality_flags", pa.string()),  # comma-separated flags, "" when clean
+        # the synthetic design (null for recordings of people, and for older logs):
+        ("pair_id", pa.string()),  # comparison pair (same start pose and operator streams)
+        ("start_error_deg", pa.float64()),  # start orientation error to the first target
+        ("start_error_other_deg", pa.float64()),  # ... to the nearest other configuration
+        ("onset_s", pa.float64()),  # the operator's first action, since the trial's start
     ]
 )
+
+#: Trials columns read from the start event's ``detail`` JSON (:func:`design_fields`).
+TRIAL_DESIGN_FIELDS = ("pair_id", "start_error_deg", "start_error_other_deg", "onset_s")
+
+
+def design_fields(detail: str) -> dict[str, str | float | None]:
+    """The design fields a start event's ``detail`` carries (synthetic logs), else None each.
+
+    ``detail`` is a JSON object written by ``datasets.trial_log``; anything else (empty, free
+    text of another recorder, wrong types) gives None for the fields it does not hold, so logs
+    without them ingest as before.
+    """
+    out: dict[str, str | float | None] = dict.fromkeys(TRIAL_DESIGN_FIELDS)
+    try:
+        doc = json.loads(detail) if detail else None
+    except ValueError:
+        return out
+    if not isinstance(doc, dict):
+        return out
+    pair = doc.get("pair_id")
+    out["pair_id"] = pair if isinstance(pair, str) and pair else None
+    for key in TRIAL_DESIGN_FIELDS[1:]:
+        v = doc.get(key)
+        if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
+            out[key] = float(v)
+    return out
+
 
 EVENTS = pa.schema(
     [

@@ -1,5 +1,19 @@
 """Start poses: WMRA arm configurations at a given orientation error from the trial's goal.
 
+Two samplers. :func:`sample_design_start_poses` is the study's (DESIGN §8): the start does not
+depend on the trial's target. Its gripper orientation is a neutral orientation between the
+configurations (:func:`home_orientation`, their rotation mean) turned by a random rotation (axis
+uniform on the sphere, angle uniform in the study's ``home_spread_deg``), its position the
+configurations' mean position; a candidate is accepted when its error to the target lies in the
+kind's range and its error to every other configuration in the kind's "other" range. With equal
+ranges (``random`` starts) the rule is symmetric in the configurations, so the distribution of
+a start is the same whichever configuration is the target. The arm must be able to turn from
+the start to *every* configuration (not only the trial's) without damping near a singularity
+or nearing a joint limit, again so that the accepted set does not depend on the target.
+
+:func:`sample_start_poses`, the older one (kept for callers that ask for an error about a given
+goal), rotates the trial's own goal; the rest of this docstring describes it.
+
 The paper's subjects started "from random initial poses that were close to the desired
 configuration" or "not close" (§IV-A2). A start pose here is an arm configuration q0 that the
 2014 WMRA reaches by its own resolved-rate controller (``replay.wmra.WMRA.step``, DESIGN §3.3)
@@ -22,10 +36,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from preshape.datasets.errors import DatasetError
-from preshape.datasets.operator.rowmath import exp_map, log_map, matmul, matmul_t, norm3
+from preshape.datasets.operator.rowmath import angle, exp_map, log_map, matmul, matmul_t, norm3
 from preshape.replay.wmra import WMRA
 
-__all__ = ["ik_resolved_rate", "random_rotation_vectors", "sample_start_poses"]
+__all__ = [
+    "home_orientation",
+    "ik_resolved_rate",
+    "random_rotation_vectors",
+    "sample_design_start_poses",
+    "sample_start_poses",
+]
 
 Array = NDArray[np.float64]
 
@@ -33,6 +53,9 @@ Array = NDArray[np.float64]
 CANDIDATES = 3
 #: rounds before giving up (CANDIDATES × ROUNDS candidates in all)
 ROUNDS = 24
+#: orientations drawn per trial and round of the design sampler, before the (cheap) check of
+#: the error ranges; the first CANDIDATES in range go on to the arm's own controller
+DRAWS = 48
 _TOL_ROT_RAD = 1e-4
 _TOL_POS_MM = 0.05
 
@@ -217,3 +240,139 @@ def sample_start_poses(
             "min_manipulability / min_joint_margin_deg"
         )
     return q0, err
+
+
+def home_orientation(R_configs: Array, iterations: int = 8) -> Array:
+    """The rotation mean (Karcher mean) of the configurations' desired orientations.
+
+    For two configurations it is the midpoint of the geodesic between them.
+
+    Args:
+        R_configs: (N, 3, 3) orientations.
+        iterations: fixed-point iterations (two configurations converge in one).
+
+    Returns:
+        (3, 3) the neutral orientation.
+    """
+    R = np.ascontiguousarray(R_configs, dtype=np.float64)
+    mean = R[0].copy()
+    for _ in range(iterations):
+        d = log_map(matmul_t(np.broadcast_to(mean, R.shape).swapaxes(-1, -2), R.swapaxes(-1, -2)))
+        # d_i = log(meanᵀ R_i) (body frame); the step is their average
+        step = d.sum(axis=0) / R.shape[0]
+        mean = matmul(mean[None], exp_map(step[None]))[0]
+    return mean
+
+
+def sample_design_start_poses(
+    wmra: WMRA,
+    R_configs: Array,
+    p_configs_m: Array,
+    targets: Sequence[int],
+    ranges_deg: Sequence[tuple[float, float]],
+    other_ranges_deg: Sequence[tuple[float, float]],
+    spread_deg: tuple[float, float],
+    rngs: Sequence[np.random.Generator],
+    *,
+    min_manipulability: float,
+    min_joint_margin_deg: float,
+    trial_ids: Sequence[str] | None = None,
+    min_path_manipulability: float | None = None,
+) -> tuple[Array, Array, Array]:
+    """Target-independent start configurations for B trials (module docstring).
+
+    Args:
+        wmra: the arm.
+        R_configs: (N, 3, 3) the configurations' desired orientations.
+        p_configs_m: (N, 3) their positions (m).
+        targets: per trial, the index of its first target.
+        ranges_deg: per trial, the (low, high) error to its target.
+        other_ranges_deg: per trial, the (low, high) error to every other configuration.
+        spread_deg: (low, high) angle of the random rotation about the neutral orientation.
+        rngs: per trial, its start-pose generator (only this function draws from it).
+        min_manipulability: floor on sqrt(det(J Jᵀ)) (mm units).
+        min_joint_margin_deg: smallest distance to a joint limit.
+        trial_ids: names for the error message.
+        min_path_manipulability: floor on the controller's manipulability measure on the way
+            to each configuration (default: the controller's w0).
+
+    Returns:
+        ``(q0 (B, 7), error_to_target_rad (B,), error_to_nearest_other_rad (B,))``.
+
+    Raises:
+        DatasetError: a trial found no valid start pose in its candidate budget.
+    """
+    R_cfg = np.ascontiguousarray(R_configs, dtype=np.float64)
+    N = R_cfg.shape[0]
+    B = len(targets)
+    tgt = np.asarray(targets, dtype=np.int64)
+    home = home_orientation(R_cfg)
+    p_home_mm = np.asarray(p_configs_m, dtype=np.float64).mean(axis=0) * 1000.0
+    q0 = np.full((B, 7), np.nan)
+    err = np.full(B, np.nan)
+    err_other = np.full(B, np.nan)
+    lo_t = np.deg2rad([r[0] for r in ranges_deg])
+    hi_t = np.deg2rad([r[1] for r in ranges_deg])
+    lo_o = np.deg2rad([r[0] for r in other_ranges_deg])
+    hi_o = np.deg2rad([r[1] for r in other_ranges_deg])
+    margin = np.deg2rad(min_joint_margin_deg)
+    floor = wmra.w0 if min_path_manipulability is None else float(min_path_manipulability)
+    ready = np.asarray(wmra.ready_pose, dtype=np.float64)
+    pending = np.arange(B)
+    for _ in range(ROUNDS):
+        if pending.size == 0:
+            break
+        # cheap first: orientations whose errors fall in the ranges (a fixed number of draws
+        # per trial and round, so a trial's stream never depends on the others)
+        chosen_rv: list[Array] = []
+        chosen_rows: list[int] = []
+        for b in pending.tolist():
+            rv = random_rotation_vectors(rngs[b], DRAWS, *spread_deg)
+            R_c = matmul(exp_map(rv), np.broadcast_to(home, (DRAWS, 3, 3)))
+            e = np.stack([angle(R_c, np.broadcast_to(R_cfg[j], R_c.shape)) for j in range(N)])
+            others = np.delete(e, int(tgt[b]), axis=0)
+            ok = (e[tgt[b]] >= lo_t[b]) & (e[tgt[b]] <= hi_t[b])
+            if others.size:
+                ok &= ((others >= lo_o[b]) & (others <= hi_o[b])).all(axis=0)
+            keep = np.flatnonzero(ok)[:CANDIDATES]
+            chosen_rv.extend(rv[keep])
+            chosen_rows.extend([b] * keep.size)
+        if not chosen_rows:
+            continue
+        rows = np.asarray(chosen_rows, dtype=np.int64)
+        rvs = np.stack(chosen_rv)
+        R_c = matmul(exp_map(rvs), np.broadcast_to(home, (rows.size, 3, 3)))
+        p_c = np.broadcast_to(p_home_mm, (rows.size, 3))
+        q, ok = ik_resolved_rate(wmra, R_c, np.ascontiguousarray(p_c), ready)
+        m = np.minimum(q - wmra.q_min, wmra.q_max - q).min(axis=1)
+        ok &= m >= margin
+        ok &= wmra.manipulability(q) >= min_manipulability
+        # the arm must turn from the start to every configuration, the position held
+        for j in range(N):
+            test = np.flatnonzero(ok)
+            if test.size == 0:
+                break
+            _, reached, w_min, m_min = ik_path(
+                wmra,
+                np.ascontiguousarray(np.broadcast_to(R_cfg[j], (test.size, 3, 3))),
+                np.ascontiguousarray(p_c[test]),
+                q[test],
+            )
+            ok[test] = reached & (w_min >= floor) & (m_min >= margin)
+        for b in pending.tolist():
+            hit = np.flatnonzero(ok & (rows == b))
+            if hit.size:
+                k = int(hit[0])
+                q0[b] = q[k]
+                e = np.array([float(angle(R_c[k], R_cfg[j])) for j in range(N)])
+                err[b] = e[tgt[b]]
+                err_other[b] = float(np.delete(e, int(tgt[b])).min()) if N > 1 else np.nan
+        pending = pending[np.isnan(err[pending])]
+    if pending.size:
+        names = [trial_ids[b] if trial_ids else str(b) for b in pending.tolist()]
+        raise DatasetError(
+            f"start poses: no reachable start found for trial(s) {names} within "
+            f"{DRAWS * ROUNDS} draws; widen start_poses ranges (home_spread_deg, *_deg, "
+            "*_other_deg) or lower min_manipulability / min_joint_margin_deg"
+        )
+    return q0, err, err_other

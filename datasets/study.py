@@ -12,6 +12,17 @@ stream, DESIGN §6); ``trial_id = f"{subject}-{phase}-{index:03d}"`` with the in
 subject's phase (docs/contracts.md). In a comparison trial with a change of intention, the trial
 is asked midway for the next configuration of the study's list (cyclically); with the tripod this
 is "the other part", as in the paper.
+
+Pairs (DESIGN §8). With both modes in the comparison phase, its trials come in pairs: for each
+configuration, change or not, and repetition, one unassisted and one assisted trial that share
+the start pose and every operator random stream (common random numbers). Both members use the
+random stream of the pair's unassisted trial (``stream_index``); each keeps its own place in
+the shuffled order and its own ``trial_index``. ``pair_id = f"{subject}-pair-{k:02d}"`` with k
+the pair's place in (configuration, change, repetition) order.
+
+Start poses (``datasets.startposes``) do not depend on the trial's target: they are drawn about
+a neutral orientation between the configurations, and a kind's acceptance ranges bound the
+error to the target *and* to every other configuration (``start_poses.*_other_deg``).
 """
 
 from __future__ import annotations
@@ -60,6 +71,9 @@ class TrialSpec:
         target: configuration the trial starts toward.
         change_to: configuration asked for midway, or ``None``.
         start_kind: ``near`` | ``far`` | ``random``.
+        pair_id: the comparison pair the trial belongs to, or ``None``.
+        stream_index: the trial index whose random streams (start pose, parameters, events)
+            the trial uses: its own, or for a pair member the pair's unassisted trial's.
     """
 
     trial_id: str
@@ -71,6 +85,13 @@ class TrialSpec:
     target: str
     change_to: str | None
     start_kind: str
+    pair_id: str | None = None
+    stream_index: int = -1
+
+    @property
+    def streams(self) -> int:
+        """The trial index keying this trial's random streams (``stream_index`` or its own)."""
+        return self.stream_index if self.stream_index >= 0 else self.trial_index
 
     @property
     def task(self) -> str:
@@ -104,6 +125,10 @@ class Study:
     near_deg: tuple[float, float]
     far_deg: tuple[float, float]
     random_deg: tuple[float, float]
+    near_other_deg: tuple[float, float]
+    far_other_deg: tuple[float, float]
+    random_other_deg: tuple[float, float]
+    home_spread_deg: tuple[float, float]
     min_manipulability: float
     min_joint_margin_deg: float
     train_per_configuration: int
@@ -113,6 +138,9 @@ class Study:
     compare_per_mode_configuration: int
     compare_changes: int
     compare_modes: tuple[str, ...]
+    compare_paired: bool
+    key_initially_on: bool
+    estimand: str
     change_fraction_removed: tuple[float, float]
     hmm_transmat: str
     hmm_ridge: float
@@ -153,8 +181,16 @@ class Study:
         return replace(self, seed=int(seed))
 
     def range_deg(self, start_kind: str) -> tuple[float, float]:
-        """Start-pose orientation-error range of a start kind."""
+        """Start-pose orientation-error range to the target of a start kind."""
         return {"near": self.near_deg, "far": self.far_deg, "random": self.random_deg}[start_kind]
+
+    def other_range_deg(self, start_kind: str) -> tuple[float, float]:
+        """Start-pose orientation-error range to every other configuration of a start kind."""
+        return {
+            "near": self.near_other_deg,
+            "far": self.far_other_deg,
+            "random": self.random_other_deg,
+        }[start_kind]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (``study.json`` and the MCAP ``study`` metadata)."""
@@ -173,6 +209,10 @@ class Study:
             "near_deg": list(self.near_deg),
             "far_deg": list(self.far_deg),
             "random_deg": list(self.random_deg),
+            "near_other_deg": list(self.near_other_deg),
+            "far_other_deg": list(self.far_other_deg),
+            "random_other_deg": list(self.random_other_deg),
+            "home_spread_deg": list(self.home_spread_deg),
             "min_manipulability": self.min_manipulability,
             "min_joint_margin_deg": self.min_joint_margin_deg,
             "train_per_configuration": self.train_per_configuration,
@@ -182,6 +222,9 @@ class Study:
             "compare_per_mode_configuration": self.compare_per_mode_configuration,
             "compare_changes": self.compare_changes,
             "compare_modes": list(self.compare_modes),
+            "compare_paired": self.compare_paired,
+            "key_initially_on": self.key_initially_on,
+            "estimand": self.estimand,
             "change_fraction_removed": list(self.change_fraction_removed),
             "hmm_transmat": self.hmm_transmat,
             "hmm_ridge": self.hmm_ridge,
@@ -214,11 +257,15 @@ class Study:
                     n = self.compare_per_mode_configuration
                     changes = [other] * self.compare_changes + [None] * (n - self.compare_changes)
                     compare += [(mode, c, ch, "random") for ch in changes]
+            block = len(compare) // max(1, len(self.compare_modes))
+            paired = self.compare_paired and len(self.compare_modes) == 2
             phases = [("train", train), ("test", test), ("compare", compare)]
             for phase, rows in phases:
                 order = rng.permutation(len(rows))
+                first = len(specs)
                 for i, k in enumerate(order):
                     mode, target, change_to, kind = rows[int(k)]
+                    pair = int(k) % block if phase == "compare" and paired else None
                     specs.append(
                         TrialSpec(
                             trial_id=f"{subject}-{phase}-{i:03d}",
@@ -230,9 +277,28 @@ class Study:
                             target=target,
                             change_to=change_to,
                             start_kind=kind,
+                            pair_id=None if pair is None else f"{subject}-pair-{pair:02d}",
                         )
                     )
+                if phase == "compare" and paired:
+                    # both members of a pair draw from the unassisted member's streams
+                    owner = {
+                        sp.pair_id: sp.trial_index
+                        for sp in specs[first:]
+                        if sp.mode == "unassisted"
+                    }
+                    specs[first:] = [
+                        replace(sp, stream_index=owner[sp.pair_id]) for sp in specs[first:]
+                    ]
         return specs
+
+
+def _bool(fields: Fields, key: str, default: bool) -> bool:
+    """A boolean field (``true`` / ``false``)."""
+    v = fields.get(key, default, "true or false")
+    if not isinstance(v, bool):
+        raise DatasetError(f"{fields.where}.{key}: expected true or false, got {v!r}")
+    return v
 
 
 def load_study(name_or_path: str | Path) -> Study:
@@ -266,21 +332,35 @@ def load_study(name_or_path: str | Path) -> Study:
             "change",
             "hmm",
             "format",
+            "assistance",
         },
     )
     seed = top.int("seed")
     if seed >= 2**63:
         raise DatasetError(f"{path}.seed: expected < 2**63, got {seed}")
     rates = top.sub("rates", {"control_hz", "tf_hz"})
-    trial = top.sub("trial", {"max_duration_s", "tolerance_deg", "dwell_s"})
+    trial = top.sub("trial", {"max_duration_s", "tolerance_deg", "dwell_s", "estimand"})
     starts = top.sub(
         "start_poses",
-        {"near_deg", "far_deg", "random_deg", "min_manipulability", "min_joint_margin_deg"},
+        {
+            "near_deg",
+            "far_deg",
+            "random_deg",
+            "near_other_deg",
+            "far_other_deg",
+            "random_other_deg",
+            "home_spread_deg",
+            "min_manipulability",
+            "min_joint_margin_deg",
+        },
     )
+    assistance = top.sub("assistance", {"key_initially_on"})
     phases = top.sub("phases", {"train", "test", "compare"})
     train = phases.sub("train", {"per_configuration", "start"})
     test = phases.sub("test", {"per_configuration", "near", "far"})
-    compare = phases.sub("compare", {"per_mode_configuration", "changes", "start", "modes"})
+    compare = phases.sub(
+        "compare", {"per_mode_configuration", "changes", "start", "modes", "paired"}
+    )
     change = top.sub("change", {"fraction_removed"})
     hmm = top.sub("hmm", {"transmat", "ridge"})
     fmt = top.sub("format", {"format", "layout"})
@@ -298,6 +378,8 @@ def load_study(name_or_path: str | Path) -> Study:
             f"{compare.where}.modes: expected distinct modes from ['unassisted', 'assisted'], "
             f"got {modes_raw!r}"
         )
+    paired = _bool(compare, "paired", True)
+    key_on = _bool(assistance, "key_initially_on", False)
     test_n = test.int("per_configuration", 10)
     near, far = test.int("near", test_n // 2), test.int("far", test_n - test_n // 2)
     if near + far != test_n:
@@ -325,6 +407,10 @@ def load_study(name_or_path: str | Path) -> Study:
         near_deg=starts.range("near_deg", 0.0, 180.0),
         far_deg=starts.range("far_deg", 0.0, 180.0),
         random_deg=starts.range("random_deg", 0.0, 180.0),
+        near_other_deg=starts.range("near_other_deg", 0.0, 180.0, [0.0, 180.0]),
+        far_other_deg=starts.range("far_other_deg", 0.0, 180.0, [0.0, 180.0]),
+        random_other_deg=starts.range("random_other_deg", 0.0, 180.0, [0.0, 180.0]),
+        home_spread_deg=starts.range("home_spread_deg", 0.0, 180.0, [0.0, 60.0]),
         min_manipulability=starts.float("min_manipulability", 5.0e7),
         min_joint_margin_deg=starts.float("min_joint_margin_deg", 5.0, positive=False),
         train_per_configuration=train.int("per_configuration", 10, minimum=1),
@@ -334,6 +420,9 @@ def load_study(name_or_path: str | Path) -> Study:
         compare_per_mode_configuration=n_cmp,
         compare_changes=n_changes,
         compare_modes=tuple(modes_raw),
+        compare_paired=paired,
+        key_initially_on=key_on,
+        estimand=trial.str("estimand", ""),
         change_fraction_removed=change.range("fraction_removed", 0.0, 1.0, [0.4, 0.6]),
         hmm_transmat=hmm.str("transmat", "paper", ("paper", "counted")),
         hmm_ridge=hmm.float("ridge", 1e-6),

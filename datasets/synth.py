@@ -44,10 +44,17 @@ from preshape.datasets.operator.params import (
     subject_rng,
     trial_streams,
 )
-from preshape.datasets.startposes import sample_start_poses
+from preshape.datasets.startposes import sample_design_start_poses
 from preshape.datasets.study import Study, TrialSpec
 from preshape.datasets.trial_log import TOPICS, TrialTimes, record_trial
-from preshape.io import atomic_dir, atomic_write_json, atomic_write_text, contained
+from preshape.io import (
+    OutputPathError,
+    atomic_dir,
+    atomic_write_json,
+    atomic_write_text,
+    check_output_dir,
+    contained,
+)
 from preshape.model import GaussianHMM, GraspConfigurations
 from preshape.replay.executors import EngineFactory, run_trials
 from preshape.replay.omni import MASTER_TO_WMRA
@@ -74,6 +81,8 @@ SESSION_BASE_NS = 1_410_688_800 * 1_000_000_000
 #: sessions of consecutive subjects are a day apart; trials within one 10 s apart
 SESSION_STEP_NS = 86_400 * 1_000_000_000
 TRIAL_GAP_NS = 10 * 1_000_000_000
+#: what a synth output made before output markers existed holds (it may be replaced)
+_SYNTH_LEGACY = ("study.json", "hmm.json")
 
 Progress = Callable[[int], None]
 
@@ -130,6 +139,7 @@ class SynthRun:
         configurations: the HMM's states.
         specs: every trial, in study order.
         start_error_deg: trial id → orientation error of the start pose to the first goal.
+        start_error_other_deg: trial id → its error to the nearest other configuration.
         results: trial id → the engine's result.
         hmm: the model fitted on the training trials.
         subjects: the subjects' parameters.
@@ -142,6 +152,7 @@ class SynthRun:
     configurations: GraspConfigurations
     specs: list[TrialSpec]
     start_error_deg: dict[str, float]
+    start_error_other_deg: dict[str, float]
     results: dict[str, TrialResult]
     hmm: GaussianHMM
     subjects: tuple[SubjectParams, ...]
@@ -159,18 +170,21 @@ def operator_settings(study: Study) -> OperatorSettings:
         dwell_s=study.dwell_s,
         max_duration_s=study.max_duration_s,
         master_to_wmra=np.array(MASTER_TO_WMRA),
+        key_initially_on=study.key_initially_on,
     )
 
 
 def operator_rows(
     specs: Sequence[TrialSpec], conf: GraspConfigurations
 ) -> dict[str, tuple[int, int, int, bool, int]]:
-    """Per trial, what :class:`OperatorFactory` needs of it: ``(trial_index, target,
+    """Per trial, what :class:`OperatorFactory` needs of it: ``(stream index, target,
     change_to or -1, assistance available, subject_index)``, configurations as indices of
-    ``conf``. One definition, so a sweep's operators are built exactly as the study's."""
+    ``conf``; the stream index is the trial's own index, or for a member of a comparison pair
+    the pair's unassisted trial's (common random numbers, ``datasets.study``). One definition,
+    so a sweep's operators are built exactly as the study's."""
     return {
         s.trial_id: (
-            s.trial_index,
+            s.streams,
             conf.index(s.target),
             -1 if s.change_to is None else conf.index(s.change_to),
             s.assist_available,
@@ -260,6 +274,7 @@ class Prepared:
         configurations: the HMM's states.
         q0: trial id → start pose.
         start_error_deg: trial id → orientation error of the start pose to the first goal.
+        start_error_other_deg: trial id → its error to the nearest other configuration.
         operators: builds the simulated operators of any subset of the trials.
         engine_config: the engine's parameters.
         effort_deg: trial id → the rotation the trial asks for (start error, plus the angle
@@ -270,6 +285,7 @@ class Prepared:
     configurations: GraspConfigurations
     q0: dict[str, np.ndarray]
     start_error_deg: dict[str, float]
+    start_error_other_deg: dict[str, float]
     operators: OperatorFactory
     engine_config: EngineConfig
     effort_deg: dict[str, float]
@@ -297,24 +313,13 @@ def prepare(study: Study, *, engine_overrides: dict[str, Any] | None = None) -> 
     """
     specs = study.trials()
     conf = study.grasp_configurations()
-    wmra = WMRA(table="2014")
     subjects = tuple(draw_subject(subject_rng(study.seed, s)) for s in range(study.n_subjects))
     targets = np.array([conf.index(s.target) for s in specs], dtype=np.int64)
     second = np.array([conf.index(s.change_to or s.target) for s in specs], dtype=np.int64)
-    q0_all, err = sample_start_poses(
-        wmra,
-        conf.desired_rotations[targets],
-        conf.desired_positions_m[targets],
-        [study.range_deg(s.start_kind) for s in specs],
-        [trial_streams(study.seed, s.trial_index).start for s in specs],
-        min_manipulability=study.min_manipulability,
-        min_joint_margin_deg=study.min_joint_margin_deg,
-        trial_ids=[s.trial_id for s in specs],
-        also_R=conf.desired_rotations[second],
-        also_p_m=conf.desired_positions_m[second],
-    )
+    q0_all, err, err_other = start_poses(study, conf, specs)
     q0 = {s.trial_id: q0_all[i] for i, s in enumerate(specs)}
     start_error = {s.trial_id: float(np.degrees(err[i])) for i, s in enumerate(specs)}
+    start_other = {s.trial_id: float(np.degrees(err_other[i])) for i, s in enumerate(specs)}
     settings = operator_settings(study)
     operators = OperatorFactory(
         seed=study.seed,
@@ -341,7 +346,43 @@ def prepare(study: Study, *, engine_overrides: dict[str, Any] | None = None) -> 
         + (0.0 if s.change_to is None else float(between[targets[i], second[i]]))
         for i, s in enumerate(specs)
     }
-    return Prepared(specs, conf, q0, start_error, operators, cfg, effort)
+    return Prepared(specs, conf, q0, start_error, start_other, operators, cfg, effort)
+
+
+def start_poses(
+    study: Study, conf: GraspConfigurations, specs: Sequence[TrialSpec]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The trials' start poses (``datasets.startposes.sample_design_start_poses``).
+
+    Each pose comes from the ``start`` stream of the trial's stream index, so the two members
+    of a comparison pair get the same pose (it is sampled once, for the pair).
+
+    Returns:
+        ``(q0 (B, 7), error to the first target (B,), error to the nearest other (B,))``, rad.
+
+    Raises:
+        DatasetError: a trial has no valid start pose.
+    """
+    owners: dict[int, int] = {}
+    for i, s in enumerate(specs):
+        owners.setdefault(s.streams, i)
+    first = list(owners.values())
+    q_u, e_u, o_u = sample_design_start_poses(
+        WMRA(table="2014"),
+        conf.desired_rotations,
+        conf.desired_positions_m,
+        [conf.index(specs[i].target) for i in first],
+        [study.range_deg(specs[i].start_kind) for i in first],
+        [study.other_range_deg(specs[i].start_kind) for i in first],
+        study.home_spread_deg,
+        [trial_streams(study.seed, specs[i].streams).start for i in first],
+        min_manipulability=study.min_manipulability,
+        min_joint_margin_deg=study.min_joint_margin_deg,
+        trial_ids=[specs[i].trial_id for i in first],
+    )
+    where = {stream: k for k, stream in enumerate(owners)}
+    rows = [where[s.streams] for s in specs]
+    return q_u[rows], e_u[rows], o_u[rows]
 
 
 def simulate(
@@ -397,6 +438,7 @@ def simulate(
         configurations=conf,
         specs=specs,
         start_error_deg=prep.start_error_deg,
+        start_error_other_deg=prep.start_error_other_deg,
         results=results,
         hmm=hmm,
         subjects=prep.operators.subjects,
@@ -411,8 +453,14 @@ def extension(fmt: str) -> str:
     return {"mcap": ".mcap", "bag": ".bag"}.get(fmt, "")
 
 
+def onset_s(result: TrialResult) -> float | None:
+    """Time of the operator's first action after the start signal (its ``movement_onset``)."""
+    return next((float(e[0]) for e in result.events if e[1] == "movement_onset"), None)
+
+
 def _trial_metadata(run: SynthRun, spec: TrialSpec) -> dict[str, str]:
     r = run.results[spec.trial_id]
+    onset = onset_s(r)
     change_t = next((e[0] for e in r.events if e[1] == "intention_change"), None)
     return {
         "trial_id": spec.trial_id,
@@ -426,6 +474,10 @@ def _trial_metadata(run: SynthRun, spec: TrialSpec) -> dict[str, str]:
         "task": spec.task,
         "start_kind": spec.start_kind,
         "start_error_deg": repr(run.start_error_deg[spec.trial_id]),
+        "start_error_other_deg": repr(run.start_error_other_deg[spec.trial_id]),
+        "pair_id": spec.pair_id or "",
+        "stream_index": str(spec.streams),
+        "onset_s": "" if onset is None else repr(onset),
         "seed": str(run.study.seed),
         "status": r.status,
         "completed": str(bool(r.completed)).lower(),
@@ -502,6 +554,8 @@ def record(
                     wmra=wmra,
                     tf_hz=study.tf_hz,
                     start_error_deg=run.start_error_deg[m.trial_id],
+                    start_error_other_deg=run.start_error_other_deg[m.trial_id],
+                    onset_s=onset_s(run.results[m.trial_id]),
                 )
                 run.files[m.trial_id] = path.relative_to(out).as_posix()
                 if progress is not None:
@@ -529,6 +583,10 @@ def _study_json(run: SynthRun, fmt: str, layout: str) -> dict[str, Any]:
                 "task": s.task,
                 "start_kind": s.start_kind,
                 "start_error_deg": run.start_error_deg[s.trial_id],
+                "start_error_other_deg": run.start_error_other_deg[s.trial_id],
+                "pair_id": s.pair_id,
+                "stream_index": s.streams,
+                "onset_s": onset_s(r),
                 "status": r.status,
                 "error": r.error,
                 "completed": bool(r.completed),
@@ -547,8 +605,9 @@ def _study_json(run: SynthRun, fmt: str, layout: str) -> dict[str, Any]:
             for k, v in vars(run.settings).items()
         },
         "subject_stream": f"SeedSequence(seed, spawn_key=({SUBJECT_STREAM}, subject_index))",
-        "trial_stream": "SeedSequence(seed, spawn_key=(trial_index,)); spawn(3) = start, params, "
-        "events",
+        "trial_stream": "SeedSequence(seed, spawn_key=(stream_index,)); spawn(3) = start, params, "
+        "events; stream_index = trial_index, or for both members of a comparison pair the "
+        "pair's unassisted trial's",
         "subjects": {f"S{i + 1:02d}": p.to_dict() for i, p in enumerate(run.subjects)},
         "hmm_sha256": run.hmm.sha256(),
         "topics": TOPICS,
@@ -625,6 +684,10 @@ def synthesize(
     if out.exists() and not out.is_dir():
         raise DatasetError(f"{out}: exists and is not a folder; expected an output directory")
     try:
+        check_output_dir(out, _SYNTH_LEGACY)  # a folder preshape did not make is never replaced
+    except OutputPathError as exc:
+        raise DatasetError(str(exc)) from None
+    try:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DatasetError(f"{out}: cannot create its parent folder ({exc})") from None
@@ -639,13 +702,16 @@ def synthesize(
             engine_overrides=engine_overrides,
             progress=bar.update,
         )
-    with (
-        atomic_dir(out) as tmp,
-        tqdm(total=n, desc="record", unit="trial", disable=not progress_bar) as bar,
-    ):
-        counts = record(run, tmp, fmt=fmt, layout=layout, progress=bar.update)
-        atomic_write_text(tmp / "hmm.json", run.hmm.to_json() + "\n")
-        atomic_write_json(tmp / "study.json", _study_json(run, fmt, layout))
+    try:
+        with (
+            atomic_dir(out, _SYNTH_LEGACY) as tmp,
+            tqdm(total=n, desc="record", unit="trial", disable=not progress_bar) as bar,
+        ):
+            counts = record(run, tmp, fmt=fmt, layout=layout, progress=bar.update)
+            atomic_write_text(tmp / "hmm.json", run.hmm.to_json() + "\n")
+            atomic_write_json(tmp / "study.json", _study_json(run, fmt, layout))
+    except OutputPathError as exc:  # refused or busy (checked again under the lock)
+        raise DatasetError(str(exc)) from None
     results = run.results.values()
     summary = SynthSummary(
         trials=n,

@@ -118,6 +118,8 @@ def record_trial(
     wmra: WMRA,
     tf_hz: float,
     start_error_deg: float,
+    start_error_other_deg: float | None = None,
+    onset_s: float | None = None,
 ) -> None:
     """Write one trial's messages (module docstring) and flush them.
 
@@ -133,6 +135,13 @@ def record_trial(
         wmra: the arm (for ``/tf``).
         tf_hz: ``/tf`` rate.
         start_error_deg: orientation error of the start pose to the first goal.
+        start_error_other_deg: its error to the nearest other configuration.
+        onset_s: time of the operator's first action (``movement_onset``), or None.
+
+    The start event's ``detail`` is a JSON object of the trial's design fields:
+    ``start_error_deg``, and when known ``start_error_other_deg``, ``pair_id`` and ``onset_s``
+    (ingest reads them into the trials table, ``preshape.tables.design_fields``). The
+    operator's ``movement_onset`` is carried there, not as an event of its own.
     """
     base: _TrialFields = {
         "trial_id": spec.trial_id,
@@ -146,12 +155,19 @@ def record_trial(
         "seed": seed,
     }
     t0 = times.t_start_ns
+    design: dict[str, object] = {"start_error_deg": round(float(start_error_deg), 6)}
+    if start_error_other_deg is not None:
+        design["start_error_other_deg"] = round(float(start_error_other_deg), 6)
+    if spec.pair_id:
+        design["pair_id"] = spec.pair_id
+    if onset_s is not None:
+        design["onset_s"] = float(onset_s)
     writer.write_trial_event(
         TOPICS["event"],
         t0,
         event="start",
         target=spec.target,
-        detail=_detail(start_error_deg=round(float(start_error_deg), 6)),
+        detail=_detail(**design),
         **base,
     )
     writer.write_grasp_configurations(
@@ -185,12 +201,13 @@ def record_trial(
         if k.size:
             p_rel, q_rel = _link_transforms(wmra, q[k])
             writer.write_tf(TOPICS["tf"], t[k], _LINKS[:-1], _LINKS[1:], p_rel, q_rel)
-    for t_s, kind, target in result.events:
+    logged = [e for e in result.events if e[1] != "movement_onset"]  # in the start's detail
+    for t_s, kind, target in logged:
         writer.write_trial_event(
             TOPICS["event"], times.at(t_s), event=kind, target=target, detail="", **base
         )
     end = times.at(n / times.rate_hz)
-    final = result.events[-1][2] if result.events else spec.target
+    final = logged[-1][2] if logged else spec.target
     if result.status != "ok":
         kind, detail = "abort", _detail(reason="failed", error=str(result.error))
     elif result.completed:

@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from preshape.ingest.frames import estimate_rate_hz, iter_frames
-from preshape.tables import CONFIGURATIONS, EVENTS, TRIALS
+from preshape.tables import CONFIGURATIONS, EVENTS, TRIALS, design_fields
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -116,6 +116,8 @@ class PartWriter:
                 "seed": trial.seed,
                 "has_arm": "arm_joints" in streams or "gripper_pose" in streams,
                 "quality_flags": ",".join(sorted(set(flags))),
+                # pair, start errors and onset of a synthetic trial (None for other logs)
+                **design_fields(next((d for _, e, _, d in trial.events if e == "start"), "")),
             }
         )
         for t_ns, event, ev_target, detail in trial.events:

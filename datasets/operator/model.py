@@ -20,6 +20,10 @@ The model, from the motor-control literature:
   square-root approximation of Fitts' law that Meyer et al. (1988) fitted to wrist rotations,
   T = a + b·sqrt(A / W) with W = 2 × tolerance, but never faster than the subject's peak
   comfortable speed. Small corrections near the goal are therefore slow (precision phase).
+  A and W are both in the gripper's space (the rotation wanted of the gripper and the
+  gripper's tolerance, DESIGN §8): difficulty is invariant to the control–display gain (Casiez,
+  Vogel, Balakrishnan & Cockburn 2008), so a learnt gain changes the stylus amplitude (and so
+  the peak-speed bound) but not the difficulty.
 * **Signal-dependent noise.** The endpoint of a submovement scatters with an SD that grows
   linearly with its mean speed A/T (Meyer et al. 1988; Schmidt et al. 1979; Harris & Wolpert
   1998), plus physiological tremor at 8–12 Hz (Elble & Koller 1990) about the current axis.
@@ -48,10 +52,15 @@ The model, from the motor-control literature:
   within the tolerance while the arm no longer gets closer) the operator holds still; the
   trial is done once the perceived error has stayed under the tolerance for the dwell time.
   The engine's time-out ends trials that never get there.
-* **Assistance key.** In assisted trials the key starts on. When the displayed intention is
-  decided and differs from the operator's goal, the operator turns assistance off after a key
-  reaction time; when it shows the goal, on again (the paper's keyboard key, §IV-B). A
-  reaction in progress is dropped if the display changes back first.
+* **Assistance key.** In assisted trials the key starts off (``key_initially_on``; the paper's
+  users "had the option of activating scaled assistance or deactivating it", §IV-B). When the
+  displayed intention is decided and shows the operator's goal, the operator turns assistance
+  on after a choice reaction time; when it shows another configuration, off again. A reaction
+  in progress is dropped if the display changes back first. Pressing the key costs a pause of
+  the movement (``key_press_s``: a moving stylus brakes, and the next plan waits): the paper's
+  subjects said the key "diverted their attention from the gripper movements" (§V).
+* **Movement onset.** The first action after the start signal (the end of the start reaction
+  time) is reported as a ``movement_onset`` event, so detection can be counted from it.
 * **Change of intention.** In the trials that ask for it, once the perceived error to the first
   goal has shrunk by the trial's ``change_fraction`` (drawn in the study's range), the
   operator is told to preshape the other part: it brakes, reacts and continues to the new goal.
@@ -69,6 +78,9 @@ start reaction time        N(0.30, 0.05) s; trial        simple visual RT ~0.2�
 assistance key RT          N(0.55, 0.12) s; event        two-choice RT ~0.35–0.45 s (Hick 1952;
                            ×LN(0.3)                      Hyman 1953) plus a glance from the gripper
                                                          to the display (the paper's subjects, §V)
+key press pause            N(0.28, 0.05) s in [0.15,     keystroke K = 0.28 s for an average
+                           0.45]                         typist (Card, Moran & Newell 1980, KLM)
+key initial state          off                           paper §IV-B ("option of activating")
 re-plan pause              N(0.20, 0.05) s; event        psychological refractory period ~0.1–0.3 s
                            ×LN(0.3)                      (Welford 1952); 2–3 corrections per second
                                                          (Miall et al. 1993)
@@ -167,6 +179,7 @@ class OperatorSettings:
         perception_hz: how often the operator takes in the scene (above flicker fusion).
         detour_rad: size of the sideways rotation tried when the arm is blocked.
         master_to_wmra: (3, 3) the axis map the operator tries to invert (DESIGN §3.4).
+        key_initially_on: the assistance key's state at the start of an assisted trial.
     """
 
     rate_hz: float
@@ -185,6 +198,7 @@ class OperatorSettings:
     change_deadline_fraction: float = 0.4
     perception_hz: float = 90.0
     detour_rad: float = 25.0 * _DEG
+    key_initially_on: bool = False
 
 
 @dataclass(frozen=True)
@@ -270,6 +284,7 @@ class SimulatedOperators:
         self._map_sd = col(lambda tr: tr.subject.mapping_sd)
         self._map_tau = col(lambda tr: tr.subject.mapping_tau_s)
         self._press = col(lambda tr: tr.subject.clutch_press_s)
+        self._key_press = col(lambda tr: tr.subject.key_press_s)
         self._tremor_amp = col(lambda tr: tr.subject.tremor_amp)
         self._start_rt = col(lambda tr: tr.params.start_rt_s)
         self._change_frac = col(lambda tr: tr.params.change_fraction)
@@ -316,7 +331,8 @@ class SimulatedOperators:
         self.learn = np.zeros(B, dtype=bool)
         self.blocked = np.zeros(B, dtype=np.int64)
         self.clutch = np.zeros(B, dtype=bool)
-        self.toggle = self.available.copy()
+        self.toggle = self.available & settings.key_initially_on
+        self.onset = np.zeros(B, dtype=bool)
         self.key_pending = np.zeros(B, dtype=bool)
         self.key_due = np.zeros(B)
         self.changed = self.change_to < 0
@@ -345,7 +361,8 @@ class SimulatedOperators:
         return self(view)
 
     def events(self) -> list[list[tuple[float, str, str]]]:
-        """Per trial, ``(t_s, "intention_change", new_target)`` when the goal changed."""
+        """Per trial, ``(t_s, "movement_onset", goal)`` at the first action after the start
+        signal and ``(t_s, "intention_change", new_target)`` when the goal changed."""
         return [list(e) for e in self._events]
 
     def __call__(self, view: OperatorView) -> MasterCommand:
@@ -516,6 +533,22 @@ class SimulatedOperators:
         if press.any():
             self.toggle[press] = ~self.toggle[press]
             self.key_pending[press] = False
+            self._key_pause(np.flatnonzero(press))
+
+    def _key_pause(self, rows: NDArray[np.intp]) -> None:
+        """Pressing the key pauses the movement: a moving stylus brakes, the next plan waits."""
+        ph = self.phase[rows]
+        moving = rows[ph == MOVE]
+        if moving.size:
+            self.brake_rate[moving] = self.phi_rate[moving]
+            self.sub_t[moving] = 0.0
+            self.phase[moving] = BRAKE
+        waiting = rows[ph == WAIT]
+        if waiting.size:
+            self.timer[waiting] = np.maximum(self.timer[waiting], 0.0) + self._key_press[waiting]
+        busy = rows[(ph != WAIT) & (ph != HOLD) & (ph != DONE)]
+        if busy.size:
+            self.extra_wait[busy] += self._key_press[busy]
 
     # ---- planning --------------------------------------------------------------------------
 
@@ -548,6 +581,11 @@ class SimulatedOperators:
     def _plan(self, rows: NDArray[np.intp], t: Array) -> None:
         """Plan the next submovement of ``rows`` on the perceived error."""
         st = self.settings
+        first = rows[~self.onset[rows]]
+        if first.size:
+            self.onset[first] = True
+            for b in first.tolist():
+                self._events[b].append((float(t[b]), "movement_onset", self.names[self.goal[b]]))
         self._learn_gain(rows)
         e = self.err[rows]
         # aligned: well inside the tolerance, or inside it with the arm not getting any closer
@@ -604,9 +642,12 @@ class SimulatedOperators:
         r = rows[go]
         a = a[go] * f[go, None]
         A_cmd = norm3(a)
+        # Fitts in one space: the gripper rotation wanted against the gripper's tolerance; the
+        # stylus amplitude only bounds the duration through the peak speed
+        A_grip = f[go] * norm3(want[go])
         W = 2.0 * st.tolerance_rad
         T = np.maximum(
-            self._sub_a[r] + self._sub_b[r] * np.sqrt(A_cmd / W),
+            self._sub_a[r] + self._sub_b[r] * np.sqrt(A_grip / W),
             1.875 * A_cmd / self._peak[r],
         )
         # signal-dependent endpoint noise, proportional to the mean speed

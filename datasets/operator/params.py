@@ -18,6 +18,7 @@ import numpy as np
 from preshape.replay.seeds import trial_rng
 
 __all__ = [
+    "POPULATION_CENTRES",
     "SUBJECT_STREAM",
     "SubjectParams",
     "TrialParams",
@@ -32,6 +33,28 @@ __all__ = [
 SUBJECT_STREAM = 4_000_000_002
 
 _DEG = math.pi / 180.0
+
+#: The centre (mean or median) of each subject parameter's population distribution in
+#: :func:`draw_subject` (sources: the table in ``model.py``). A sensitivity analysis that moves a
+#: centre to c multiplies every subject's drawn value by c / centre, keeping the spread relative.
+POPULATION_CENTRES: dict[str, float] = {
+    "feedback_delay_s": 0.16,
+    "start_rt_s": 0.30,
+    "key_rt_s": 0.55,
+    "replan_pause_s": 0.20,
+    "sub_a_s": 0.20,
+    "sub_b_s": 0.15,
+    "peak_speed": 45.0 * _DEG,
+    "primary_gain": 0.92,
+    "endpoint_noise_s": 0.06,
+    "endpoint_floor": 0.3 * _DEG,
+    "mapping_sd": 10.0 * _DEG,
+    "mapping_tau_s": 4.0,
+    "clutch_press_s": 0.15,
+    "tremor_amp": 0.05 * _DEG,
+    "gain_adaptation": 0.5,
+    "key_press_s": 0.28,
+}
 
 
 @dataclass(frozen=True)
@@ -55,6 +78,7 @@ class SubjectParams:
         tremor_amp: amplitude of physiological tremor of the stylus orientation (rad).
         gain_adaptation: share of the observed gain error a submovement corrects in the
             operator's internal model of the master→gripper gain.
+        key_press_s: pause of the movement while the assistance key is pressed.
     """
 
     feedback_delay_s: float
@@ -72,6 +96,7 @@ class SubjectParams:
     clutch_press_s: float
     tremor_amp: float
     gain_adaptation: float
+    key_press_s: float
 
     def to_dict(self) -> dict[str, float]:
         """JSON-ready form (recorded in the study sidecar)."""
@@ -113,6 +138,8 @@ def draw_subject(rng: np.random.Generator) -> SubjectParams:
         clutch_press_s=_clipped_normal(rng, 0.15, 0.03, 0.08, 0.25),
         tremor_amp=_clipped_normal(rng, 0.05, 0.015, 0.02, 0.10) * _DEG,
         gain_adaptation=_clipped_normal(rng, 0.5, 0.1, 0.2, 0.8),
+        # drawn last, so the fields above keep the values they had before it existed
+        key_press_s=_clipped_normal(rng, 0.28, 0.05, 0.15, 0.45),
     )
 
 

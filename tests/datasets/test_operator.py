@@ -7,6 +7,7 @@ test chooses to "display" (eqs. 11–13 through ``model.scale_angular_velocity``
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 
@@ -132,8 +133,8 @@ def _loop(
     return out
 
 
-def _settings(max_s: float = 40.0) -> OperatorSettings:
-    return OperatorSettings(RATE, TOL, 0.5, max_s, MASTER_TO_WMRA)
+def _settings(max_s: float = 40.0, key_on: bool = False) -> OperatorSettings:
+    return OperatorSettings(RATE, TOL, 0.5, max_s, MASTER_TO_WMRA, key_initially_on=key_on)
 
 
 def _angle_to_goal(R: np.ndarray, goal: int) -> np.ndarray:
@@ -205,6 +206,82 @@ def test_the_same_seed_repeats_and_another_seed_differs() -> None:
     assert not np.array_equal(a["stylus"][:, :n], c["stylus"][:, :n])
 
 
+def test_the_key_starts_off_and_is_turned_on_when_the_goal_is_shown() -> None:
+    idx = list(range(6))
+    switch_s = 1.5
+
+    def display(goal: np.ndarray, R: np.ndarray) -> np.ndarray:
+        t = display.k / RATE  # type: ignore[attr-defined]
+        display.k += 1  # type: ignore[attr-defined]
+        return np.where(t < switch_s, 1 - goal, goal).astype(np.int64)
+
+    display.k = 0  # type: ignore[attr-defined]
+    op = SimulatedOperators(_trials(4, idx, assisted=True), GOALS, ["a", "b"], _settings())
+    out = _loop(op, _starts(4, idx, [i % 2 for i in idx], 40.0), display=display)
+    tog = out["toggle"]
+    for b in range(len(idx)):
+        on = int(np.argmax(tog[b]))
+        assert not tog[b, : round(switch_s * RATE)].any()  # off, and the wrong one is shown
+        assert switch_s + 0.3 < on / RATE < switch_s + 2.0  # a choice reaction time later
+        assert tog[b, on:].all()
+
+
+def test_pressing_the_key_pauses_the_movement() -> None:
+    # the same operators and streams, the goal shown from the start: the key is pressed once;
+    # a longer key press delays the trial by at least the difference (the movement pauses)
+    idx = list(range(4))
+    starts = _starts(5, idx, [i % 2 for i in idx], 40.0)
+    done = []
+    for press_s in (0.05, 1.5):
+        trials = [
+            OperatorTrial(
+                tr.target,
+                tr.change_to,
+                tr.assist_available,
+                dataclasses.replace(tr.subject, key_press_s=press_s),
+                tr.params,
+                tr.events_rng,
+            )
+            for tr in _trials(5, idx, assisted=True)
+        ]
+        op = SimulatedOperators(trials, GOALS, ["a", "b"], _settings())
+        out = _loop(op, starts, display=lambda goal, R: goal.astype(np.int64), s_up=1.0)
+        assert out["toggle"][:, -1].all()
+        done.append(out["done_t"])
+    assert np.all(done[1] - done[0] > 1.0)
+
+
+def test_the_duration_law_reads_the_gripper_amplitude_not_the_stylus_one() -> None:
+    # a learnt gain of 3 makes the stylus turn a third as far; Fitts' term (A and W in the
+    # gripper's space) stays, only the peak-speed bound on the stylus can shorten the plan
+    idx = list(range(6))
+    starts = _starts(9, idx, [i % 2 for i in idx], 40.0)
+    plans = []
+    for log_gain in (0.0, math.log(3.0)):
+        op = SimulatedOperators(_trials(9, idx), GOALS, ["a", "b"], _settings())
+        n = len(idx)
+        view = OperatorView(
+            t_s=np.zeros(n),
+            gripper_R=starts,
+            gripper_p_m=np.zeros((n, 3)),
+            intention=np.full(n, -1, dtype=np.int64),
+            assist_active=np.zeros(n, dtype=bool),
+            active=np.ones(n, dtype=bool),
+        )
+        op.reset(view)
+        op.log_gain[:] = log_gain
+        op._plan(np.arange(n), np.zeros(n))
+        amplitude = np.linalg.norm(op.plan_want, axis=1)  # the gripper rotation wanted
+        fitts = op._sub_a + op._sub_b * np.sqrt(amplitude / (2.0 * TOL))
+        assert np.all(op.sub_T >= fitts - 1e-12)
+        plans.append((op.plan_want.copy(), fitts, op.sub_T.copy()))
+    (want0, fitts0, T0), (want1, fitts1, T1) = plans
+    assert np.allclose(want0, want1)
+    assert np.allclose(fitts0, fitts1)  # the gain does not make the task easier
+    assert np.all(T1 <= T0 + 1e-12)
+    assert np.any(np.isclose(T1, fitts1))  # where Fitts' term decides, it is the same
+
+
 def test_the_key_turns_wrong_assistance_off_after_a_reaction_time_and_right_on_again() -> None:
     idx = list(range(6))
     switch_s = 1.5
@@ -216,10 +293,11 @@ def test_the_key_turns_wrong_assistance_off_after_a_reaction_time_and_right_on_a
         return np.where(t < switch_s, 1 - goal, goal).astype(np.int64)
 
     display.k = 0  # type: ignore[attr-defined]
-    op = SimulatedOperators(_trials(4, idx, assisted=True), GOALS, ["a", "b"], _settings())
+    settings = _settings(key_on=True)
+    op = SimulatedOperators(_trials(4, idx, assisted=True), GOALS, ["a", "b"], settings)
     out = _loop(op, _starts(4, idx, [i % 2 for i in idx], 40.0), display=display)
     tog = out["toggle"]
-    assert tog[:, 0].all()  # the key starts on
+    assert tog[:, 0].all()  # the key starts on, as this protocol says
     for b in range(len(idx)):
         off = int(np.argmax(~tog[b]))
         on = off + int(np.argmax(tog[b, off:]))
@@ -238,7 +316,10 @@ def test_assistance_shown_right_is_never_switched_off() -> None:
         _starts(6, idx, [i % 2 for i in idx], 40.0),
         display=lambda goal, R: goal.astype(np.int64),
     )
-    assert out["toggle"].all()
+    for tog in out["toggle"]:
+        on = int(np.argmax(tog))
+        assert 0 < on / RATE < 1.5
+        assert tog[on:].all()
     assert np.isfinite(out["done_t"]).all()
 
 
@@ -253,7 +334,7 @@ def test_the_intention_change_comes_midway_and_the_new_goal_is_reached() -> None
     targets = [i % 2 for i in idx]
     op = SimulatedOperators(_trials(8, idx, change=True), GOALS, ["a", "b"], _settings())
     out = _loop(op, _starts(8, idx, targets, 50.0))
-    events = op.events()
+    events = [[e for e in ev if e[1] != "movement_onset"] for ev in op.events()]
     assert np.isfinite(out["done_t"]).all()
     for b, g in enumerate(targets):
         assert len(events[b]) == 1
@@ -334,3 +415,19 @@ def test_subjects_differ_and_their_draws_are_reproducible() -> None:
 def test_gimbal_limits_are_those_of_the_device_urdf(shared_data) -> None:
     urdf = limits_from_urdf(shared_data / "geomagic.urdf")
     assert urdf == GIMBAL_JOINT_LIMITS_RAD
+
+
+def test_movement_onset_is_reported_when_the_stylus_starts_to_turn() -> None:
+    idx = list(range(6))
+    op = SimulatedOperators(_trials(12, idx), GOALS, ["a", "b"], _settings())
+    out = _loop(op, _starts(12, idx, [i % 2 for i in idx], 40.0))
+    for b, ev in enumerate(op.events()):
+        onsets = [e for e in ev if e[1] == "movement_onset"]
+        assert len(onsets) == 1
+        assert onsets[0][2] == ["a", "b"][idx[b] % 2]
+        k = round(onsets[0][0] * RATE)
+        turned = np.degrees(
+            Rotation.from_matrix(out["stylus"][b] @ out["stylus"][b, 0].T).magnitude()
+        )
+        assert turned[: k + 1].max() < 0.5  # before: tremor only
+        assert turned[k + 1 : k + 1 + round(0.5 * RATE)].max() > 1.0  # after: it moves

@@ -87,7 +87,7 @@ def _copy(tmp_path: Path, old: str, new: str) -> Path:
         ("seed = 7", "seed = -1", ".seed"),
         ("seed = 7", 'seed = "7"', ".seed"),
         ("control_hz = 450.0", "control_hz = 0.0", "rates.control_hz"),
-        ("far_deg = [30.0, 40.0]", "far_deg = [40.0, 30.0]", "start_poses.far_deg"),
+        ("far_deg = [45.0, 60.0]", "far_deg = [60.0, 45.0]", "start_poses.far_deg"),
         ('scene = "tripod"', 'scene = "nowhere"', "nowhere"),
         ('modes = ["unassisted", "assisted"]', 'modes = ["fast"]', "phases.compare.modes"),
         ('format = "mcap"', 'format = "csv"', "format.format"),

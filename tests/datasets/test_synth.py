@@ -20,11 +20,15 @@ import preshape.datasets.operator.model as operator_model
 from preshape.cli import main as preshape_main
 from preshape.datasets import load_study
 from preshape.datasets.errors import DatasetError
+from preshape.datasets.operator.params import trial_streams
+from preshape.datasets.startposes import sample_design_start_poses
 from preshape.datasets.study import STUDIES_DIR
-from preshape.datasets.synth import OperatorFactory, record, simulate, synthesize
+from preshape.datasets.synth import OperatorFactory, prepare, record, simulate, synthesize
+from preshape.io import MARKER
 from preshape.model import GaussianHMM
 from preshape.replay.engine import Engine
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, OperatorView
+from preshape.replay.wmra import WMRA
 
 PER_FRAME = ("/omni/pose", "/omni/buttons", "/assist/enabled", "/wmra/joint_states")
 PER_FRAME += ("/wmra/gripper_pose", "/intention")
@@ -40,8 +44,7 @@ def _tiny(tmp_path: Path, seed: int = 7) -> Path:
         ("per_mode_configuration = 2\nchanges = 1", "per_mode_configuration = 1\nchanges = 0"),
         ('modes = ["unassisted", "assisted"]', 'modes = ["assisted"]'),
         ("seed = 7", f"seed = {seed}"),
-        ("far_deg = [30.0, 40.0]", "far_deg = [15.0, 20.0]"),
-        ("random_deg = [12.0, 40.0]", "random_deg = [12.0, 20.0]"),
+        ("random_deg = [25.0, 55.0]", "random_deg = [30.0, 45.0]"),
     ):
         assert old in text, old
         text = text.replace(old, new)
@@ -163,7 +166,7 @@ def test_toggles_follow_the_displayed_intention_and_only_in_assisted_trials(smok
         if s.mode == "unassisted":
             assert not key.any()
             continue
-        assert key[0]
+        assert not key[0]  # the study's key starts off (§IV-B: the user activates it)
         goal = np.full(len(key), conf.index(s.target))
         for t_s, kind, target in smoke_run.results[s.trial_id].events:
             if kind == "intention_change":
@@ -178,6 +181,7 @@ def test_toggles_follow_the_displayed_intention_and_only_in_assisted_trials(smok
         for k in np.flatnonzero(~key[:-1] & key[1:]) + 1:
             window = slice(max(0, k - 450), k - 45)
             assert (shown[window] == goal[window]).any(), s.trial_id
+            toggled += 1
     assert toggled >= 1
 
 
@@ -256,6 +260,7 @@ def test_cli_writes_atomically_with_sidecars_and_a_summary(tmp_path: Path, capsy
     path = _tiny(tmp_path)
     out = tmp_path / "raw"
     out.mkdir()
+    (out / MARKER).write_text("")  # a previous synth output: it may be replaced
     (out / "old.txt").write_text("previous run")
     code = preshape_main(
         [
@@ -277,7 +282,7 @@ def test_cli_writes_atomically_with_sidecars_and_a_summary(tmp_path: Path, capsy
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert re.match(r"synth: 6 trials \(\d completed, 0 failed\), \d+ frames, \d+ messages", line)
     assert not (out / "old.txt").exists()  # the directory was replaced as a whole
-    assert sorted(p.name for p in out.iterdir()) == ["S01", "hmm.json", "study.json"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "S01", "hmm.json", "study.json"]
     assert [p.name for p in (out / "S01").iterdir()] == ["S01.bag"]
     meta = json.loads((out / "study.json").read_text())
     assert meta["study"]["seed"] == 11
@@ -294,6 +299,7 @@ def test_a_failure_leaves_the_previous_output_untouched(
 
     out = tmp_path / "raw"
     out.mkdir()
+    (out / MARKER).write_text("")  # a previous synth output
     (out / "old.txt").write_text("previous run")
 
     def broken(*args, **kwargs):
@@ -303,7 +309,7 @@ def test_a_failure_leaves_the_previous_output_untouched(
     monkeypatch.setattr(synth_mod, "record", broken)
     with pytest.raises(DatasetError, match="disk full"):
         synthesize(smoke_run.study, out, progress_bar=False)
-    assert [p.name for p in out.iterdir()] == ["old.txt"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "old.txt"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".raw")]
 
 
@@ -379,3 +385,96 @@ def test_the_operator_only_consumes_what_a_user_sees_even_with_absurd_scaling(
     names |= {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)}
     names |= {a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names}
     assert not names & {"s_up", "s_down", "scaling_mode", "EngineConfig", "Engine", "config"}
+
+
+def test_comparison_trials_come_in_pairs_sharing_start_pose_and_streams(smoke_run) -> None:
+    compare = [s for s in smoke_run.specs if s.phase == "compare"]
+    pairs: dict[str, list] = collections.defaultdict(list)
+    for s in compare:
+        assert s.pair_id is not None
+        pairs[s.pair_id].append(s)
+    study = smoke_run.study
+    assert len(pairs) == study.n_subjects * 2 * study.compare_per_mode_configuration
+    prep = prepare(study)
+    for members in pairs.values():
+        u, a = sorted(members, key=lambda s: s.mode != "unassisted")
+        assert (u.mode, a.mode) == ("unassisted", "assisted")
+        assert (u.subject, u.target, u.change_to) == (a.subject, a.target, a.change_to)
+        assert u.trial_index != a.trial_index
+        assert a.streams == u.streams == u.trial_index
+        np.testing.assert_array_equal(prep.q0[u.trial_id], prep.q0[a.trial_id])
+        assert prep.start_error_deg[u.trial_id] == prep.start_error_deg[a.trial_id]
+        ou, oa = prep.operators.rows[u.trial_id], prep.operators.rows[a.trial_id]
+        assert ou[0] == oa[0]
+        assert ou[3] is False
+        assert oa[3] is True
+        # the same operator: same trial variation, same event stream
+        ops = prep.operators(prep.closed_loop_trials([u, a], study))
+        for name in ("_start_rt", "_change_frac", "_peak", "_map", "_tremor_ph", "_drift_ph"):
+            v = getattr(ops, name)
+            np.testing.assert_array_equal(v[0], v[1])
+        z = ops._streams.normal(np.array([0, 1]), 5)
+        np.testing.assert_array_equal(z[0], z[1])
+        # the unassisted run and its twin start alike (same frame 0 of the arm)
+        for k in range(7):
+            ru, ra = smoke_run.results[u.trial_id], smoke_run.results[a.trial_id]
+            assert ru.frames[f"q_{k}"][0] == ra.frames[f"q_{k}"][0]
+    # unpaired trials (train, test) use their own streams
+    assert all(s.streams == s.trial_index for s in smoke_run.specs if s.phase != "compare")
+
+
+def test_the_same_start_stream_gives_the_same_random_start_whichever_the_target() -> None:
+    study = load_study("paper")
+    conf = study.grasp_configurations()
+    n = 24
+    out = [
+        sample_design_start_poses(
+            WMRA(table="2014"),
+            conf.desired_rotations,
+            conf.desired_positions_m,
+            [target] * n,
+            [study.range_deg("random")] * n,
+            [study.other_range_deg("random")] * n,
+            study.home_spread_deg,
+            [trial_streams(3, i).start for i in range(n)],
+            min_manipulability=study.min_manipulability,
+            min_joint_margin_deg=study.min_joint_margin_deg,
+        )
+        for target in (0, 1)
+    ]
+    (q_a, e_a, o_a), (q_b, e_b, o_b) = out
+    np.testing.assert_array_equal(q_a, q_b)  # the pose does not know the target
+    np.testing.assert_array_equal(e_a, o_b)  # ... only the names of its two errors swap
+    np.testing.assert_array_equal(o_a, e_b)
+    lo, hi = np.radians(study.random_deg)
+    assert np.all((e_a >= lo) & (e_a <= hi) & (o_a >= lo) & (o_a <= hi))
+
+
+@pytest.mark.parametrize("kind", ["near", "far"])
+def test_start_errors_are_distributed_alike_whichever_configuration_is_the_target(kind) -> None:
+    from scipy import stats
+
+    study = load_study("paper")
+    conf = study.grasp_configurations()
+    n = 120
+    errors = []
+    for target in (0, 1):
+        _, e, o = sample_design_start_poses(
+            WMRA(table="2014"),
+            conf.desired_rotations,
+            conf.desired_positions_m,
+            [target] * n,
+            [study.range_deg(kind)] * n,
+            [study.other_range_deg(kind)] * n,
+            study.home_spread_deg,
+            [trial_streams(100 + target, i).start for i in range(n)],
+            min_manipulability=study.min_manipulability,
+            min_joint_margin_deg=study.min_joint_margin_deg,
+        )
+        lo, hi = np.radians(study.range_deg(kind))
+        assert np.all((e >= lo) & (e <= hi))
+        lo, hi = np.radians(study.other_range_deg(kind))
+        assert np.all((o >= lo) & (o <= hi))
+        errors.append((e, o))
+    for j in (0, 1):  # error to the target, and to the other configuration
+        assert stats.ks_2samp(errors[0][j], errors[1][j]).pvalue > 0.01
