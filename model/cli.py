@@ -195,7 +195,7 @@ def train(
             )
         lab = np.full(len(g), names.index(str(tr.target)), dtype=np.int64)
         if isinstance(tr.change_to, str) and tr.change_to and np.isfinite(tr.change_time_s):
-            lab[g["t_s"].to_numpy() >= tr.change_time_s] = names.index(tr.change_to)  # type: ignore[arg-type]
+            lab[g["t_s"].to_numpy() >= tr.change_time_s] = names.index(tr.change_to)
         sequences.append(X[finite])
         labels.append(lab[finite])
     if not sequences:
@@ -205,7 +205,7 @@ def train(
         labels,
         transmat=transmat,
         ridge=ridge,
-        names=names,  # type: ignore[arg-type]
+        names=names,
     )
     hmm.save(out)
     report: dict[str, Any] = {

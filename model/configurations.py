@@ -148,8 +148,11 @@ class GraspConfigurations:
     def from_dict(cls, d: dict[str, object]) -> GraspConfigurations:
         """Inverse of :meth:`to_dict`; missing or malformed fields raise :class:`ModelError`."""
         try:
+            names = d["names"]
+            if not isinstance(names, list | tuple) or not all(isinstance(n, str) for n in names):
+                raise TypeError(f"names must be a list of strings, got {names!r}")
             return cls(
-                tuple(d["names"]),  # type: ignore[arg-type]
+                tuple(names),
                 np.asarray(d["alignment_vectors"], dtype=np.float64),
                 np.asarray(d["desired_rotations"], dtype=np.float64),
                 np.asarray(d["desired_positions_m"], dtype=np.float64),

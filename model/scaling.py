@@ -69,7 +69,7 @@ def scale_angular_velocity(
     aligned = norm_d < eps
     p1 = w_d / np.where(aligned, 1.0, norm_d)  # ω_p1
     a_p1 = np.sum(w_i * p1, axis=-1, keepdims=True)  # eq. 11
-    gain = s_up - s_down
+    gain: float | NDArray[np.float64] = s_up - s_down  # per row in "toward" mode
     if mode == "toward":
         gain = np.where(a_p1 > 0.0, gain, 0.0)
     # eqs. 12–13 without the triad (see the module docstring)

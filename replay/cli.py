@@ -163,11 +163,11 @@ def _groups(
 
 def detection_summary(
     intention: np.ndarray, truth: np.ndarray
-) -> list[tuple[str, int, int | None, int | None]]:
+) -> list[tuple[int, int, int | None, int | None]]:
     """Per segment of constant true target: (target index, start frame, first frame the
     intention equals it, first frame from which it stays equal to the segment's end); None
     when never (right-censored)."""
-    out = []
+    out: list[tuple[int, int, int | None, int | None]] = []
     if len(truth) == 0:
         return out
     change = np.flatnonzero(truth[1:] != truth[:-1]) + 1
