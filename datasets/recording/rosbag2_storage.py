@@ -15,7 +15,7 @@ import struct
 from typing import TYPE_CHECKING
 
 import numpy as np
-from rosbags.interfaces import MessageDefinitionFormat
+from rosbags.interfaces import ConnectionExtRosbag2, MessageDefinitionFormat
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Bag2Writer
 from rosbags.rosbag2.enums import CompressionMode
@@ -89,9 +89,11 @@ class BulkMcapStorage:
 
     def add_connection(self, connection: Connection, offered_qos_profiles: str) -> None:
         """Register a channel for the connection (ids agree: both count from 1)."""
+        if not isinstance(connection.ext, ConnectionExtRosbag2):
+            raise DatasetError(f"{connection.topic}: not a ROS 2 connection ({connection.ext})")
         channel_id = self._file.add_channel(
             connection.topic,
-            connection.ext.serialization_format,  # type: ignore[union-attr]
+            connection.ext.serialization_format,
             self._schema_ids[connection.msgtype],
             {"offered_qos_profiles": offered_qos_profiles},
         )
@@ -168,11 +170,13 @@ class Rosbag2Writer(Bag2Writer):
         """
         if not len(keys):
             return
-        assert self.storage is not None
+        storage = self.storage
+        if not isinstance(storage, BulkSqlite3Storage | BulkMcapStorage):
+            raise DatasetError(f"{self.path}: the bag is not open with a bulk storage plugin")
         uniq, counts = np.unique(keys, return_counts=True)
         for key, count in zip(uniq.tolist(), counts.tolist(), strict=True):
             self.counts[connections[key].id] += count
         self.min_timestamp = min(self.min_timestamp, int(timestamps.min()))
         self.max_timestamp = max(self.max_timestamp, int(timestamps.max()))
         ids = np.asarray([c.id for c in connections], dtype=np.int64)[keys].tolist()
-        self.storage.write_many(ids, timestamps.tolist(), records, record_length)  # type: ignore[attr-defined]
+        storage.write_many(ids, timestamps.tolist(), records, record_length)
