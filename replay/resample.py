@@ -6,6 +6,11 @@ linearly, orientations by slerp between the bracketing samples (the shorter arc)
 booleans (clutch, assistance toggle) are sampled and held: the value in force at a control
 instant is that of the latest sample at or before it. Control instants outside the recorded
 span take the first or last sample (no extrapolation).
+
+Slerp is exact at the samples, so it is the default for streams already on the control clock.
+Between two samples its angular velocity is their chord's constant rate, so ω_i (eq. 10 between
+control frames) jumps at every sample of a slower stream; ``replay.master_estimate`` replaces
+it there by a Kalman filter or smoother (:data:`MASTER_ESTIMATORS`).
 """
 
 from __future__ import annotations

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from preshape.cli import main
 from preshape.model import matrix_to_quat, quat_to_matrix
 from preshape.replay.errors import ReplayError
 from preshape.replay.figure import omega_i_speed
@@ -23,6 +26,9 @@ from preshape.replay.master_estimate import (
 from preshape.replay.resample import resample_slerp
 from preshape.replay.tables_io import TableTrial
 from tests.replay import kit
+
+# the fixture ``study``: three logged closed-loop trials as tables, and their model
+from tests.replay.test_cli import study  # noqa: F401
 
 RATE = 450.0
 
@@ -215,3 +221,37 @@ def test_bad_streams_are_named() -> None:
         estimate_orientation(t[::-1], q, t, "kalman", name="/omni/pose")
     with pytest.raises(ReplayError, match=r"unknown motion model 'jerk'"):
         fit_noise(t, quat_to_matrix(q), "jerk")
+
+
+def _replay(logged: dict, out, *extra: str) -> int:
+    argv = ["replay", "--all", "--tables", str(logged["tables"]), "--model", str(logged["model"])]
+    return main([*argv, "--out", str(out), *extra])
+
+
+def test_logged_trials_replay_on_slerp_and_say_so(request, tmp_path, capsys) -> None:
+    logged = request.getfixturevalue("study")
+    assert _replay(logged, tmp_path / "auto") == 0
+    assert "master estimator: slerp 3" in capsys.readouterr().out
+    meta = json.loads((tmp_path / "auto" / "run.json").read_text())
+    assert meta["replay_mode"] == "fidelity"
+    assert meta["master_estimator"] == {"requested": "auto", "used": {"slerp": 3}, "trials": {}}
+    assert _replay(logged, tmp_path / "slerp", "--master-estimator", "slerp") == 0
+    a = (tmp_path / "auto" / "frames.parquet").read_bytes()
+    assert a == (tmp_path / "slerp" / "frames.parquet").read_bytes()
+
+
+def test_smoothing_a_logged_master_makes_the_replay_counterfactual(
+    request, tmp_path, capsys
+) -> None:
+    logged = request.getfixturevalue("study")
+    code = _replay(logged, tmp_path / "f", "--master-estimator", "rts", "--mode", "fidelity")
+    assert code == 2
+    assert "--master-estimator rts changes the logged master input" in capsys.readouterr().err
+    assert _replay(logged, tmp_path / "rts", "--master-estimator", "rts") == 0
+    assert "replay (counterfactual)" in capsys.readouterr().out
+    meta = json.loads((tmp_path / "rts" / "run.json").read_text())
+    assert meta["replay_mode"] == "counterfactual"
+    assert meta["master_estimator"]["used"] == {"rts": 3}
+    record = meta["master_estimator"]["trials"]["S01-train-000"]
+    assert record["reason"] == "requested"
+    assert record["noise"]["model"] in ("constant-velocity", "constant-acceleration")
