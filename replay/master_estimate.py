@@ -557,6 +557,8 @@ def estimate_trial(
     from preshape.replay.tables_io import TableTrial, to_control_rate
 
     chosen, why = default_estimator(tt.info, tt.rate_hz, control_rate_hz)
+    if estimator is None and chosen != "slerp" and tt.trial.n_frames < _MIN_SAMPLES:
+        chosen, why = "slerp", f"{tt.trial.n_frames} samples: too few for the Kalman estimate"
     if estimator is not None:
         if estimator not in ESTIMATORS:
             raise ReplayError(f"unknown master estimator {estimator!r} (expected {ESTIMATORS})")

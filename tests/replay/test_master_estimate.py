@@ -192,6 +192,15 @@ def test_a_trial_with_a_logged_arm_is_left_bit_identical_by_default() -> None:
     assert not np.array_equal(smoothed.trial.master_R, tt.trial.master_R)
 
 
+def test_a_recording_too_short_to_fit_is_slerped_unless_smoothing_is_asked_for() -> None:
+    tt = _table_trial(False, 100.0, n=5)
+    out, record = estimate_trial(tt, RATE)
+    assert record == {"estimator": "slerp", "reason": "5 samples: too few for the Kalman estimate"}
+    assert out.trial.n_frames == 19
+    with pytest.raises(ReplayError, match="5 samples; the Kalman estimate needs 6"):
+        estimate_trial(tt, RATE, "rts")
+
+
 def test_a_master_only_trial_is_smoothed_onto_the_control_clock() -> None:
     tt = _table_trial(False, 100.0)
     out, record = estimate_trial(tt, RATE)
