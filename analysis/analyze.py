@@ -2,8 +2,10 @@
 
 Reads the ingest tables and one replay run (nothing else) and writes, under the output
 directory, ``stats.json`` (every number the report shows, deterministic, keys named after the
-tasks and tests) and ``tables/{completion_times,detection,change_detection,savings,
-recognition}.csv``. The estimands are defined in :mod:`analysis.detection` and
+tasks and tests) and ``tables/{completion_times,detection,change_detection,savings,pairs,
+recognition}.csv``. Where the comparison trials come in pairs (synthetic studies), the paired
+saving is reported beside the paper's unpaired estimand, with the start-error balance of the
+two modes. The estimands are defined in :mod:`analysis.detection` and
 :mod:`analysis.completion`, the tests in :mod:`analysis.mixed_model` and :mod:`analysis.paired`.
 """
 
@@ -26,6 +28,7 @@ from preshape.analysis.loading import (
     ReplayRun,
     StudyTables,
     configuration_names,
+    frame_columns,
     load_replay,
     load_tables,
     read_frames,
@@ -380,7 +383,9 @@ def analyze(
     test = trials[(trials["phase"] == "test") & trials["trial_id"].isin(usable)]
     change = trials[(trials["phase"] == "compare") & is_change & trials["trial_id"].isin(usable)]
     wanted = sorted(set(test["trial_id"]) | set(change["trial_id"]))
-    frames = read_frames(replay.frames_path, ["t_s", "intention"], wanted)
+    # the raw online Viterbi state too, where the replay recorded it
+    state = ["online_state"] if "online_state" in frame_columns(replay.frames_path) else []
+    frames = read_frames(replay.frames_path, ["t_s", "intention", *state], wanted)
     test_frames = frames[frames["trial_id"].isin(set(test["trial_id"]))]
     change_frames = frames[frames["trial_id"].isin(set(change["trial_id"]))]
     detection = det.detection_table(test, test_frames, names)
@@ -391,6 +396,8 @@ def analyze(
     completion = comp.completion_table(trials)
     tasks = comp.task_order(completion["task"].unique().tolist(), names)
     per_subject, primary = _completion_stats(completion, tasks)
+    paired = comp.paired_savings(completion, tasks)
+    pairs = comp.pair_table(completion)
     steps.update()
     complete_only = completion[completion["completed"]]
     per_subject_c, sensitivity = _completion_stats(complete_only, tasks)
@@ -439,6 +446,14 @@ def analyze(
                 "intention equals the true target; stable: from which it stays equal until the "
                 "trial ends; never = right-censored at the trial length; test phase"
             ),
+            "state_definition": (
+                "the same count on the raw online Viterbi state (before the window)"
+            ),
+            "onset_definition": (
+                "from_onset: the count minus onset_frame, the frame of the operator's first "
+                "action after the start signal (synthetic studies); <= 0 when the intention "
+                "was right before the operator moved"
+            ),
             "window_frames": _run_config(replay.run).get("window"),
             "n_trials": len(detection),
             "n_censored": int(detection["censored"].sum()),
@@ -474,6 +489,15 @@ def analyze(
             "n_subjects": n_subjects_compare,
             "primary": primary,
             "excluding_incomplete": sensitivity,
+            "paired": {
+                "definition": (
+                    "pairs share the start pose and the operator's random streams; saving of a "
+                    "pair = (unassisted - assisted) / unassisted; subject = mean over its pairs; "
+                    "task = mean over subjects; overall = unweighted mean of the tasks"
+                ),
+                **paired,
+            },
+            "start_balance": comp.start_balance(completion, tasks),
             "wilcoxon_p_floor": wilcoxon_floor(n_subjects_compare) if n_subjects_compare else None,
         },
         "example_trial": _example_trial(trials, usable),
@@ -488,6 +512,7 @@ def analyze(
     write_csv(completion[comp.COMPLETION_COLUMNS], tables_out / "completion_times.csv")
     write_csv(detection, tables_out / "detection.csv")
     write_csv(change_detection, tables_out / "change_detection.csv")
+    write_csv(pairs, tables_out / "pairs.csv")
     savings = pd.concat(
         [
             per_subject.assign(analysis="primary"),

@@ -8,7 +8,12 @@
 - Percentage saving of a subject in a task = (mean unassisted − mean assisted) / mean
   unassisted; the task figure is the mean over subjects; the overall figure the unweighted mean
   of the task figures (DESIGN §7: this is how the paper's overall figure follows from its four
-  task figures).
+  task figures). This is the paper's *unpaired* estimand: it compares the two modes' means.
+- *Paired* saving (DESIGN §8), where the comparison trials come in pairs (``pair_id``: the
+  same start pose and operator random streams in both modes, synthetic studies only): the saving
+  of a pair is (unassisted − assisted) / unassisted of its two runs; a subject's figure in a
+  task is the mean over its pairs, the task figure the mean over subjects and the overall figure
+  the unweighted mean of the task figures, as above. Pairs missing a member are left out.
 """
 
 from __future__ import annotations
@@ -23,14 +28,22 @@ from preshape.analysis.errors import AnalysisError
 
 __all__ = [
     "COMPLETION_COLUMNS",
+    "DESIGN_COLUMNS",
     "completion_table",
     "overall_saving",
+    "pair_table",
+    "paired_savings",
+    "start_balance",
     "subject_savings",
     "task_order",
     "task_savings",
 ]
 
-COMPLETION_COLUMNS = ["subject", "task", "mode", "trial_id", "duration_s", "completed"]
+#: The design columns of a synthetic study (null for recordings of people, or older tables).
+DESIGN_COLUMNS = ["pair_id", "start_error_deg", "start_error_other_deg"]
+COMPLETION_COLUMNS = [
+    "subject", "task", "mode", "trial_id", "duration_s", "completed", *DESIGN_COLUMNS,
+]  # fmt: skip
 
 
 def task_order(tasks: Sequence[str], names: Sequence[str]) -> list[str]:
@@ -59,7 +72,11 @@ def completion_table(trials: pd.DataFrame) -> pd.DataFrame:
     Raises:
         AnalysisError: a comparison trial has no finite positive duration or an unknown mode.
     """
+    trials = trials.assign(**{c: None for c in DESIGN_COLUMNS if c not in trials.columns})
     compare = trials.loc[trials["phase"] == "compare", COMPLETION_COLUMNS].copy()
+    compare["pair_id"] = compare["pair_id"].astype(object).where(compare["pair_id"].notna(), None)
+    for c in DESIGN_COLUMNS[1:]:
+        compare[c] = pd.to_numeric(compare[c], errors="coerce").astype(float)
     bad_mode = ~compare["mode"].isin(["unassisted", "assisted"])
     if bad_mode.any():
         ex = compare.loc[bad_mode, ["trial_id", "mode"]].head(3).to_dict("records")
@@ -155,3 +172,97 @@ def overall_saving(per_subject: pd.DataFrame, tasks: Sequence[str]) -> dict[str,
         "ci_high": ci["ci_high"],
         "se": ci["se"],
     }
+
+
+def pair_table(completion: pd.DataFrame) -> pd.DataFrame:
+    """One row per complete pair: subject, task, pair_id, both durations, completion, saving.
+
+    A pair needs exactly one unassisted and one assisted run of the same subject and task; other
+    groups of a ``pair_id`` (a member missing, or ids repeated) are left out.
+    """
+    columns = [
+        "subject", "task", "pair_id", "duration_unassisted_s", "duration_assisted_s",
+        "completed_unassisted", "completed_assisted", "start_error_deg", "saving",
+    ]  # fmt: skip
+    paired = completion[completion["pair_id"].notna()]
+    rows = []
+    for (subject, task, pair), g in paired.groupby(["subject", "task", "pair_id"], sort=True):
+        u, a = g[g["mode"] == "unassisted"], g[g["mode"] == "assisted"]
+        if len(u) != 1 or len(a) != 1:
+            continue
+        du, da = float(u["duration_s"].iloc[0]), float(a["duration_s"].iloc[0])
+        rows.append(
+            {
+                "subject": str(subject),
+                "task": str(task),
+                "pair_id": str(pair),
+                "duration_unassisted_s": du,
+                "duration_assisted_s": da,
+                "completed_unassisted": bool(u["completed"].iloc[0]),
+                "completed_assisted": bool(a["completed"].iloc[0]),
+                "start_error_deg": float(u["start_error_deg"].iloc[0]),
+                "saving": (du - da) / du,
+            }
+        )
+    return pd.DataFrame(rows, columns=columns)
+
+
+def paired_savings(completion: pd.DataFrame, tasks: Sequence[str]) -> dict[str, object]:
+    """The paired saving per task and overall (module docstring), with t-based 95 % CIs.
+
+    Returns:
+        ``{"n_pairs", "per_task": {task: {n_pairs, n_subjects, mean, se, ci_low, ci_high}},
+        "overall": {...}}``; empty counts and None estimates when the study has no pairs.
+    """
+    pairs = pair_table(completion)
+    per_subject = (
+        pairs.groupby(["subject", "task"], sort=True)["saving"]
+        .mean()
+        .rename("saving")
+        .reset_index()
+        if len(pairs)
+        else pd.DataFrame(columns=["subject", "task", "saving"])
+    )
+    per_task: dict[str, dict[str, float | int | None]] = {}
+    for task in tasks:
+        ci = _mean_ci(per_subject.loc[per_subject["task"] == task, "saving"].to_numpy(float))
+        per_task[task] = {"n_pairs": int((pairs["task"] == task).sum()), **ci}
+    means = [v["mean"] for v in per_task.values() if v["mean"] is not None]
+    wide = per_subject.pivot(index="subject", columns="task", values="saving").reindex(
+        columns=list(tasks)
+    )
+    complete = wide.dropna()
+    ci = _mean_ci(complete.mean(axis=1).to_numpy(float))
+    overall = {
+        "mean": float(np.mean(means)) if means and len(means) == len(tasks) else None,
+        "n_subjects_all_tasks": len(complete),
+        "ci_low": ci["ci_low"],
+        "ci_high": ci["ci_high"],
+        "se": ci["se"],
+    }
+    return {"n_pairs": len(pairs), "per_task": per_task, "overall": overall}
+
+
+def start_balance(completion: pd.DataFrame, tasks: Sequence[str]) -> dict[str, object]:
+    """Mean start error (to the task's first target, and to the nearest other configuration)
+    per task and mode: with paired starts the two modes' means are equal by design."""
+    out: dict[str, object] = {}
+    for task in tasks:
+        g = completion[completion["task"] == task]
+        out[task] = {
+            mode: {
+                "n": int((g["mode"] == mode).sum()),
+                "mean_start_error_deg": _finite_mean(g.loc[g["mode"] == mode, "start_error_deg"]),
+                "mean_start_error_other_deg": _finite_mean(
+                    g.loc[g["mode"] == mode, "start_error_other_deg"]
+                ),
+            }
+            for mode in ("unassisted", "assisted")
+        }
+    return out
+
+
+def _finite_mean(values: pd.Series) -> float | None:
+    x = pd.to_numeric(values, errors="coerce").to_numpy(float)
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else None

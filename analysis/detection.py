@@ -9,6 +9,14 @@ Definitions (stated in the report):
   the intention stays equal to the target until the trial's last frame. A trial in which that
   never happens is right-censored at its length (``censored`` / ``stable_censored``), never
   dropped.
+- *Frames to state detection* counts the same way on the raw online Viterbi state (the
+  decoder's current state, before the window; the paper's Fig. 6 counts Viterbi runs), with its
+  own censoring (``state_censored``).
+- *From the movement onset*: the same counts minus ``onset_frame``, the frame of the operator's
+  first action after the start signal (``onset_s`` of the trials table, synthetic studies;
+  None for recordings of people). They can be ≤ 0: the intention was right before the operator
+  moved (the start pose alone decided it). A change trial's counts start at the change, after
+  the onset, so it has no from-onset count.
 - The *true target* of a frame is the trial's target before the requested change and
   ``change_to`` from the change time on.
 - A *false switch* is a change of the decided intention (undecided frames, −1, are skipped) to
@@ -142,20 +150,26 @@ def detection_table(
 
     Args:
         trials: the trials to evaluate (trial_id, subject, target, change_to, change_time_s,
-            rate_hz); usually the test phase.
-        frames: replay frames (trial_id, frame, t_s, intention) sorted by trial and frame.
+            rate_hz, and optionally onset_s); usually the test phase.
+        frames: replay frames (trial_id, frame, t_s, intention, and optionally online_state)
+            sorted by trial and frame.
         names: configuration names in state order.
 
     Returns:
         One row per trial that has frames: subject, configuration (the target detected: the
         trial's target, or ``change_to`` in a change trial, counted from the change frame
         ``from_frame``), trial_id, frames_to_detection, frames_to_stable_detection, censored,
-        stable_censored, n_frames, from_frame, rate_hz, seconds_to_detection, switches,
-        false_switches; sorted by trial_id.
+        stable_censored, frames_to_state_detection, state_censored (NaN / False without an
+        ``online_state`` column), onset_frame, frames_to_detection_from_onset,
+        frames_to_state_detection_from_onset (NaN without an onset), n_frames, from_frame,
+        rate_hz, seconds_to_detection, switches, false_switches; sorted by trial_id.
     """
     info = trials.set_index("trial_id")
     rows = []
     t_by_trial = dict(iter_trials(frames, "t_s"))
+    state_by_trial = (
+        dict(iter_trials(frames, "online_state")) if "online_state" in frames.columns else {}
+    )
     for trial_id, intention in iter_trials(frames, "intention"):
         if trial_id not in info.index:
             continue
@@ -180,8 +194,13 @@ def detection_table(
         if start >= truth.size:
             start = 0
         det = detect(intention[start:], final)
+        state = state_by_trial.get(trial_id)
+        sdet = None if state is None else detect(state[start:], final)
         switches, false = false_switches(intention, truth)
         rate = float(tr["rate_hz"])
+        onset = tr["onset_s"] if "onset_s" in info.columns else None
+        onset_frame = None if onset is None or pd.isna(onset) else round(float(onset) * rate)
+        from_onset = onset_frame is not None and start == 0
         rows.append(
             {
                 "subject": str(tr["subject"]),
@@ -191,6 +210,19 @@ def detection_table(
                 "frames_to_stable_detection": det.frames_to_stable_detection,
                 "censored": det.censored,
                 "stable_censored": det.stable_censored,
+                "frames_to_state_detection": (np.nan if sdet is None else sdet.frames_to_detection),
+                "state_censored": False if sdet is None else sdet.censored,
+                "onset_frame": onset_frame,
+                "frames_to_detection_from_onset": (
+                    det.frames_to_detection - onset_frame
+                    if from_onset and onset_frame is not None
+                    else None
+                ),
+                "frames_to_state_detection_from_onset": (
+                    sdet.frames_to_detection - onset_frame
+                    if from_onset and onset_frame is not None and sdet is not None
+                    else None
+                ),
                 "n_frames": det.n_frames,
                 "from_frame": start,
                 "rate_hz": rate,
@@ -201,11 +233,17 @@ def detection_table(
         )
     columns = [
         "subject", "configuration", "trial_id", "frames_to_detection",
-        "frames_to_stable_detection", "censored", "stable_censored", "n_frames", "from_frame",
-        "rate_hz",
+        "frames_to_stable_detection", "censored", "stable_censored",
+        "frames_to_state_detection", "state_censored", "onset_frame",
+        "frames_to_detection_from_onset", "frames_to_state_detection_from_onset",
+        "n_frames", "from_frame", "rate_hz",
         "seconds_to_detection", "switches", "false_switches",
     ]  # fmt: skip
-    return pd.DataFrame(rows, columns=columns).sort_values("trial_id").reset_index(drop=True)
+    table = pd.DataFrame(rows, columns=columns)
+    for c in ("onset_frame", "frames_to_detection_from_onset",
+              "frames_to_state_detection_from_onset"):  # fmt: skip
+        table[c] = table[c].astype("Int64")
+    return table.sort_values("trial_id").reset_index(drop=True)
 
 
 def censored_quantiles(
@@ -260,16 +298,28 @@ def detection_summary(table: pd.DataFrame) -> dict[str, dict[str, dict[str, obje
     """
     out: dict[str, dict[str, dict[str, object]]] = {}
     for (subject, configuration), g in table.groupby(["subject", "configuration"], sort=True):
-        out.setdefault(str(subject), {})[str(configuration)] = {
-            "first": _summary(
-                g["frames_to_detection"].to_numpy(float), g["censored"].to_numpy(bool)
-            ),
+        censored = g["censored"].to_numpy(bool)
+        entry: dict[str, object] = {
+            "first": _summary(g["frames_to_detection"].to_numpy(float), censored),
             "stable": _summary(
                 g["frames_to_stable_detection"].to_numpy(float),
                 g["stable_censored"].to_numpy(bool),
             ),
             "false_switches_per_trial": float(g["false_switches"].mean()),
         }
+        if "frames_to_state_detection" in g.columns:
+            state = g["frames_to_state_detection"].to_numpy(float)
+            if np.isfinite(state).all():
+                entry["state_first"] = _summary(state, g["state_censored"].to_numpy(bool))
+        for key, column, cens in (
+            ("first_from_onset", "frames_to_detection_from_onset", "censored"),
+            ("state_from_onset", "frames_to_state_detection_from_onset", "state_censored"),
+        ):
+            if column in g.columns and g[column].notna().all() and len(g):
+                entry[key] = _summary(
+                    g[column].to_numpy(float, na_value=np.nan), g[cens].to_numpy(bool)
+                )
+        out.setdefault(str(subject), {})[str(configuration)] = entry
     return out
 
 

@@ -24,6 +24,7 @@ __all__ = [
     "ReplayRun",
     "StudyTables",
     "configuration_names",
+    "frame_columns",
     "load_replay",
     "load_tables",
     "read_frames",
@@ -48,6 +49,9 @@ TRIAL_COLUMNS = (
     "seed",
     "quality_flags",
 )
+#: Read when present (synthetic design fields, ``preshape.tables.TRIAL_DESIGN_FIELDS``); tables
+#: of recordings, or from before these columns existed, get them as nulls.
+TRIAL_OPTIONAL_COLUMNS = ("pair_id", "start_error_deg", "start_error_other_deg", "onset_s")
 CONFIGURATION_COLUMNS = ("trial_id", "index", "name")
 REPLAY_TRIAL_COLUMNS = ("trial_id", "replay_mode", "status", "error", "n_frames", "duration_s")
 
@@ -58,7 +62,8 @@ class StudyTables:
 
     Attributes:
         root: the tables directory.
-        trials: one row per trial (the columns of :data:`TRIAL_COLUMNS` at least).
+        trials: one row per trial (the columns of :data:`TRIAL_COLUMNS` and
+            :data:`TRIAL_OPTIONAL_COLUMNS`, the latter null when the tables lack them).
         configurations: one row per trial and configuration (trial_id, index, name, ...).
         ingest_report: the ingest report, or an empty frame when the file is absent.
         frames_path: path of ``frames.parquet`` (read lazily with :func:`read_frames`).
@@ -111,7 +116,10 @@ def load_tables(root: str | Path) -> StudyTables:
         AnalysisError: a file or a required column is missing, or trial ids repeat.
     """
     root = Path(root)
-    trials = _read_parquet(root / "trials.parquet", TRIAL_COLUMNS)
+    trials = _read_parquet(root / "trials.parquet", TRIAL_COLUMNS, TRIAL_OPTIONAL_COLUMNS)
+    for column in TRIAL_OPTIONAL_COLUMNS:
+        if column not in trials.columns:
+            trials[column] = None if column == "pair_id" else float("nan")
     if trials["trial_id"].duplicated().any():
         dup = sorted(trials.loc[trials["trial_id"].duplicated(), "trial_id"].unique())[:5]
         raise AnalysisError(f"{root / 'trials.parquet'}: trial_id repeats, e.g. {dup}")
@@ -151,6 +159,14 @@ def load_replay(root: str | Path) -> ReplayRun:
         run = loaded
     trials = trials.sort_values("trial_id", kind="stable").reset_index(drop=True)
     return ReplayRun(root, trials, run, root / "frames.parquet")
+
+
+def frame_columns(path: str | Path) -> list[str]:
+    """The column names of a frames table (empty when the file is absent or unreadable)."""
+    try:
+        return list(pq.read_schema(Path(path)).names)
+    except (OSError, pa.ArrowException):
+        return []
 
 
 def read_frames(

@@ -41,6 +41,11 @@ class TrialSpec:
     quality_flags: str = ""
     start_kind: str = "random"
     obs: np.ndarray | None = field(default=None, repr=False)
+    # the synthetic design fields of the trials table (None: a recording of people)
+    pair_id: str | None = None
+    start_error_deg: float | None = None
+    start_error_other_deg: float | None = None
+    onset_s: float | None = None
 
     @property
     def task(self) -> str:
@@ -101,7 +106,9 @@ def write_study(
             "t_start_ns": index * 10**11, "t_end_ns": index * 10**11 + int(s.duration_s * 1e9),
             "duration_s": s.duration_s, "completed": s.completed, "n_frames": n,
             "rate_hz": rate_hz, "source": f"{tid}.mcap", "source_format": "mcap", "seed": seed,
-            "has_arm": True, "quality_flags": s.quality_flags,
+            "has_arm": True, "quality_flags": s.quality_flags, "pair_id": s.pair_id,
+            "start_error_deg": s.start_error_deg, "start_error_other_deg": s.start_error_other_deg,
+            "onset_s": s.onset_s,
         }  # fmt: skip
         for key, value in row.items():
             trial_rows[key].append(value)

@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from preshape.analysis.analyze import analyze
 from preshape.cli import main
 from tests.analysis.fixtures import random_study_specs, write_study
 
@@ -39,10 +40,15 @@ def analysed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, list
 def test_outputs_exist_with_the_documented_columns(analysed: tuple[Path, dict, list[str]]) -> None:
     out, _, _ = analysed
     ct = pd.read_csv(out / "tables" / "completion_times.csv")
-    assert list(ct.columns) == ["subject", "task", "mode", "trial_id", "duration_s", "completed"]
+    assert list(ct.columns) == [
+        "subject", "task", "mode", "trial_id", "duration_s", "completed", "pair_id",
+        "start_error_deg", "start_error_other_deg",
+    ]  # fmt: skip
+    assert ct["pair_id"].isna().all()  # a study without pairs (as recordings of people)
     dt = pd.read_csv(out / "tables" / "detection.csv")
     for c in ["subject", "configuration", "trial_id", "frames_to_detection",
-              "frames_to_stable_detection", "censored"]:  # fmt: skip
+              "frames_to_stable_detection", "censored", "frames_to_state_detection",
+              "onset_frame"]:  # fmt: skip
         assert c in dt.columns
     sv = pd.read_csv(out / "tables" / "savings.csv")
     assert set(sv["analysis"]) == {"primary", "excluding_incomplete"}
@@ -165,3 +171,59 @@ def test_failed_logs_are_listed_and_cached_ones_are_not(tmp_path: Path) -> None:
     failed = json.loads((out / "stats.json").read_text())["failed_files"]
     assert [f["file"] for f in failed] == ["c.mcap", "d.mcap"]
     assert failed[0]["error"] == "truncated chunk"
+
+
+def _paired(specs: list) -> list:
+    """The comparison trials of ``specs`` in pairs: the k-th unassisted and the k-th assisted
+    trial of a subject and task share a pair id and a start error; test trials get an onset."""
+    seen: dict[tuple[str, str, str], int] = {}
+    out = []
+    for s in specs:
+        if s.phase == "compare":
+            key = (s.subject, s.task, s.mode)
+            k = seen.get(key, 0)
+            seen[key] = k + 1
+            pair = f"{s.subject}-{s.task}-{k}"
+            s = dataclasses.replace(
+                s, pair_id=pair, start_error_deg=30.0 + k, start_error_other_deg=50.0 - k
+            )
+        elif s.phase == "test":
+            s = dataclasses.replace(s, onset_s=0.1)  # 5 frames at 50 Hz
+        out.append(s)
+    return out
+
+
+def test_paired_estimates_sit_beside_the_unpaired_ones(tmp_path: Path) -> None:
+    w = write_study(tmp_path, _paired(random_study_specs(n_subjects=3)))
+    stats = analyze(w.tables, w.replay, tmp_path / "out", progress=False)
+    ct = pd.read_csv(tmp_path / "out" / "tables" / "completion_times.csv")
+    pairs = pd.read_csv(tmp_path / "out" / "tables" / "pairs.csv")
+    assert ct["pair_id"].notna().all()
+    assert len(pairs) == len(ct) // 2
+    # a pair's saving from its two rows of completion_times.csv
+    row = pairs.iloc[0]
+    g = ct[ct["pair_id"] == row["pair_id"]].set_index("mode")["duration_s"]
+    assert row["saving"] == pytest.approx(1 - g["assisted"] / g["unassisted"])
+    paired = stats["completion"]["paired"]
+    assert paired["n_pairs"] == len(pairs)
+    for task, block in paired["per_task"].items():
+        by_subject = pairs[pairs["task"] == task].groupby("subject")["saving"].mean()
+        assert block["mean"] == pytest.approx(by_subject.mean())
+    means = [b["mean"] for b in paired["per_task"].values()]
+    assert paired["overall"]["mean"] == pytest.approx(np.mean(means))
+    assert "per_task" in stats["completion"]["primary"]["savings"]  # the unpaired one stays
+    balance = stats["completion"]["start_balance"]["knob"]
+    assert (
+        balance["unassisted"]["mean_start_error_deg"] == balance["assisted"]["mean_start_error_deg"]
+    )
+    dt = pd.read_csv(tmp_path / "out" / "tables" / "detection.csv")
+    assert (dt["onset_frame"] == 5).all()
+    np.testing.assert_array_equal(
+        dt["frames_to_detection_from_onset"], dt["frames_to_detection"] - 5
+    )
+    # the fixture's replay records the same raw state as intention
+    np.testing.assert_array_equal(dt["frames_to_state_detection"], dt["frames_to_detection"])
+    knob = stats["detection"]["per_configuration"]["knob"]
+    assert knob["first_from_onset"]["median_frames"] == pytest.approx(
+        knob["first"]["median_frames"] - 5
+    )

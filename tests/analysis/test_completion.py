@@ -8,8 +8,12 @@ import pytest
 from scipy import stats as sps
 
 from preshape.analysis.completion import (
+    COMPLETION_COLUMNS,
     completion_table,
     overall_saving,
+    pair_table,
+    paired_savings,
+    start_balance,
     subject_savings,
     task_order,
     task_savings,
@@ -90,8 +94,41 @@ def test_completion_table_keeps_the_compare_phase_and_checks_durations() -> None
     trials = _compare([("S01", "knob", "unassisted", 10.0), ("S01", "knob", "assisted", 5.0)])
     trials = pd.concat([trials, trials.assign(trial_id="S01-test-000", phase="test")])
     table = completion_table(trials)
-    assert list(table.columns) == ["subject", "task", "mode", "trial_id", "duration_s", "completed"]
+    assert list(table.columns) == COMPLETION_COLUMNS
+    assert table["pair_id"].isna().all()  # recordings of people: no pairs
     assert len(table) == 2
     bad = trials.assign(duration_s=[10.0, np.nan, 1.0, 1.0])
     with pytest.raises(AnalysisError, match="duration_s"):
         completion_table(bad)
+
+
+def test_paired_savings_by_hand() -> None:
+    rows = [
+        # S01 knob: pair a 10 -> 5 (0.5), pair b 20 -> 15 (0.25): subject 0.375
+        ("S01", "knob", "unassisted", 10.0, "a", 30.0), ("S01", "knob", "assisted", 5.0, "a", 30.0),
+        ("S01", "knob", "unassisted", 20.0, "b", 40.0),
+        ("S01", "knob", "assisted", 15.0, "b", 40.0),
+        # S02 knob: one pair 8 -> 6 (0.25), and an assisted run without its twin (left out)
+        ("S02", "knob", "unassisted", 8.0, "c", 20.0), ("S02", "knob", "assisted", 6.0, "c", 20.0),
+        ("S02", "knob", "assisted", 1.0, "d", 25.0),
+    ]  # fmt: skip
+    trials = _compare([r[:4] for r in rows]).assign(
+        pair_id=[r[4] for r in rows],
+        start_error_deg=[r[5] for r in rows],
+        start_error_other_deg=[60.0 - r[5] for r in rows],
+    )
+    completion = completion_table(trials)
+    pairs = pair_table(completion)
+    assert sorted(pairs["pair_id"]) == ["a", "b", "c"]
+    got = paired_savings(completion, ["knob"])
+    assert got["n_pairs"] == 3
+    knob = got["per_task"]["knob"]
+    assert knob["mean"] == pytest.approx((0.375 + 0.25) / 2)
+    assert knob["n_subjects"] == 2
+    assert got["overall"]["mean"] == pytest.approx(knob["mean"])
+    # the unpaired estimand of the same trials differs: S02's stray assisted run counts there
+    unpaired = task_savings(subject_savings(completion, ["knob"]), ["knob"])["knob"]["mean"]
+    assert unpaired != pytest.approx(knob["mean"])
+    balance = start_balance(completion, ["knob"])["knob"]
+    assert balance["unassisted"]["mean_start_error_deg"] == pytest.approx(30.0)
+    assert balance["assisted"]["mean_start_error_deg"] == pytest.approx(115.0 / 4)

@@ -174,3 +174,29 @@ def test_censored_quantiles_equal_numpy_without_censoring(values: list[float]) -
     x = np.array(values)
     got = censored_quantiles(x, np.zeros(x.size, bool))
     np.testing.assert_allclose(got, np.quantile(x, [0.25, 0.5, 0.75]), rtol=1e-12, atol=1e-9)
+
+
+def test_state_and_onset_counts_by_hand() -> None:
+    trials = _trials(
+        [
+            {"trial_id": "S01-test-000", "subject": "S01", "target": "knob", "onset_s": 0.3},
+            {"trial_id": "S01-test-001", "subject": "S01", "target": "plate", "onset_s": None},
+        ]
+    )
+    f0 = _frames("S01-test-000", [-1, -1, -1, -1, 0, 0]).assign(online_state=[1, 0, 0, 0, 0, 0])
+    f1 = _frames("S01-test-001", [-1, 1, 1]).assign(online_state=[0, 0, 0])
+    table = detection_table(trials, pd.concat([f0, f1]), ("knob", "plate"))
+    a, b = table.iloc[0], table.iloc[1]
+    assert a["frames_to_detection"] == 5  # windowed intention at frame 4
+    assert a["frames_to_state_detection"] == 2  # the raw state is right from frame 1
+    assert a["onset_frame"] == 3  # 0.3 s at 10 Hz
+    assert a["frames_to_detection_from_onset"] == 2
+    assert a["frames_to_state_detection_from_onset"] == -1  # right before the operator moved
+    assert b["state_censored"]
+    assert b["frames_to_state_detection"] == 3
+    assert pd.isna(b["onset_frame"])
+    assert pd.isna(b["frames_to_detection_from_onset"])
+    summary = detection_summary(table)["S01"]
+    assert summary["knob"]["state_first"]["median_frames"] == 2
+    assert summary["knob"]["first_from_onset"]["median_frames"] == 2
+    assert "first_from_onset" not in summary["plate"]  # no onset: no from-onset count
