@@ -221,6 +221,7 @@ class Engine:
         self.wmra = WMRA(
             table=self.config.wmra_table,
             rate_clamp=self.config.wmra_rate_clamp,  # type: ignore[arg-type]
+            qdot_max=self.config.wmra_qdot_max,
         )
         self._C = np.ascontiguousarray(configurations.alignment_vectors, dtype=np.float64)
         self._R_desired = np.ascontiguousarray(configurations.desired_rotations, dtype=np.float64)

@@ -61,6 +61,8 @@ class EngineConfig:
         wmra_rate_clamp: how the WMRA limits |q̇_i| ≤ qdot_max: ``"scale"`` (the whole q̇,
             keeping the tool's direction of motion) or ``"per_joint"`` (each joint saturated
             alone, as the USF code does); see :class:`replay.wmra.WMRA`.
+        wmra_qdot_max: the WMRA's joint-rate limit (rad/s; the USF code's 0.9, DESIGN §3.3);
+            a sensitivity analysis may vary it.
         max_duration_s: closed-loop time-out (a trial still running then is not completed).
     """
 
@@ -75,6 +77,7 @@ class EngineConfig:
     wmra_table: str = "2014"
     max_duration_s: float = 60.0
     wmra_rate_clamp: str = "scale"
+    wmra_qdot_max: float = 0.9
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0.0):
@@ -105,6 +108,10 @@ class EngineConfig:
             raise ReplayError(
                 f"EngineConfig.wmra_rate_clamp: expected one of {WMRA_RATE_CLAMPS}, "
                 f"got {self.wmra_rate_clamp!r}"
+            )
+        if not (math.isfinite(self.wmra_qdot_max) and self.wmra_qdot_max > 0.0):
+            raise ReplayError(
+                f"EngineConfig.wmra_qdot_max: expected a positive rate, got {self.wmra_qdot_max}"
             )
         for name in ("s_up", "s_down", "filter_threshold"):
             value = getattr(self, name)
