@@ -37,6 +37,7 @@ from preshape.analysis.mixed_model import fit_mixed_model
 from preshape.analysis.paired import (
     PairedTest,
     holm,
+    overall_paired_test,
     paired_test,
     task_paired_tests,
     wilcoxon_floor,
@@ -336,6 +337,7 @@ def _completion_stats(
         },
         "mixed_model": fit_mixed_model(completion, tasks),
         "paired_t": task_paired_tests(completion, tasks),
+        "paired_t_overall": overall_paired_test(completion, tasks),  # issue 13
     }
     return per_subject, block
 
@@ -400,7 +402,10 @@ def analyze(
     pairs = comp.pair_table(completion)
     steps.update()
     complete_only = completion[completion["completed"]]
-    per_subject_c, sensitivity = _completion_stats(complete_only, tasks)
+    if len(complete_only) == len(completion):  # the same trials: the same fit, warned once
+        per_subject_c, sensitivity = per_subject, primary
+    else:
+        per_subject_c, sensitivity = _completion_stats(complete_only, tasks)
     steps.update()
 
     subjects = sorted(trials["subject"].astype(str).unique())

@@ -23,21 +23,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="write the report from the figures already drawn (make's report target)",
     )
+    parser.add_argument(
+        "--trials",
+        default="default",
+        metavar="WHICH",
+        help="single-trial figures to draw: default (a chosen few), all, none, or ID,ID,...",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Draw the figures and/or write the report; print a one-line summary."""
-    from preshape.analysis.figures import draw_figures
+    from preshape.analysis.figures import draw_figures, draw_trial_figures
     from preshape.analysis.report import write_report
 
     try:
         if not (args.tables / "trials.parquet").is_file():
             raise AnalysisError(f"{args.tables / 'trials.parquet'}: not found")
         drawn = [] if args.no_figures else draw_figures(args.out, args.replay)
+        trials = (
+            []
+            if args.no_figures
+            else draw_trial_figures(args.out, args.replay, args.tables, args.trials)
+        )
         if args.figures_only:
-            print(f"report: {len(drawn)} figures -> {args.out / 'figures'}")
+            print(
+                f"report: {len(drawn)} figures and {len(trials)} trial figures -> "
+                f"{args.out / 'figures'}"
+            )
             return 0
-        md, page = write_report(args.out)
+        md, page = write_report(args.out, args.tables)
     except AnalysisError as exc:
         print(f"preshape report: {exc}", file=sys.stderr)
         return 1

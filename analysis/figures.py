@@ -5,41 +5,74 @@ example trial only, the replay run's frames; each shows every subject and its ca
 the error bars are. Within-subject contrasts (assisted vs unassisted, per task) carry
 Cousineau–Morey within-subject standard errors on the across-subject summary. Files are written
 as PNG and PDF with fixed bytes (:mod:`analysis.style`); ``figures/figures.json`` lists them with
-their captions for the report.
+their captions for the report and the files behind each (``data``: the CSVs of the plotted
+numbers). Figures of a synthetic study carry a "simulated subjects" mark. The forest plot marks
+the paper's reported savings (display only: they enter no computation). Single-trial figures
+(``figures/trials/<trial>.png``, the replay figure of :mod:`replay.figure`) are drawn for a
+chosen few trials by default, for all on request.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.loading import read_frames
-from preshape.analysis.style import COLORS, MODE_COLORS, figure_style, save_figure
+from preshape.analysis.paper_reported import (
+    PAPER_REPORTED_OVERALL_SAVING_PCT,
+    PAPER_REPORTED_SAVING_PCT,
+)
+from preshape.analysis.style import (
+    COLORS,
+    MODE_COLORS,
+    SIMULATED_MARK,
+    figure_style,
+    save_figure,
+    task_label,
+)
 from preshape.analysis.within import cousineau_morey_se
-from preshape.io import atomic_write_json, contained
+from preshape.io import atomic_path, atomic_write_json, contained
 from preshape.tables import obs_columns
 
-__all__ = ["FigureInfo", "draw_figures", "read_manifest"]
+__all__ = [
+    "FigureInfo",
+    "draw_figures",
+    "draw_trial_figures",
+    "read_manifest",
+    "select_trials",
+    "trial_figure_name",
+]
 
 MODES = ("unassisted", "assisted")
 
 
 @dataclass(frozen=True)
 class FigureInfo:
-    """One figure: its stem under ``figures/``, a title and the caption (says what bars are)."""
+    """One figure: its stem under ``figures/``, a title, the caption (says what bars are), its
+    files under ``figures/`` and the data behind it (paths relative to the report folder)."""
 
     name: str
     title: str
     caption: str
     files: tuple[str, ...]
+    data: tuple[str, ...] = field(default=())
+
+
+def trial_figure_name(trial_id: str) -> str:
+    """The file name of a trial's figure under ``figures/trials/``: trial ids come from logs,
+    so anything but ``[A-Za-z0-9_.-]`` (and a leading dot or dash) becomes ``_``."""
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", trial_id)[:128] or "_"
+    return ("_" + name[1:] if name[0] in ".-" else name) + ".png"
 
 
 def _offsets(n: int, width: float) -> np.ndarray:
@@ -51,7 +84,9 @@ def _se(x: np.ndarray) -> float:
     return float(np.std(x, ddof=1) / np.sqrt(x.size)) if x.size > 1 else np.nan
 
 
-def _fig_detection(stats: dict[str, Any], detection: pd.DataFrame, out: Path) -> FigureInfo:
+def _fig_detection(
+    stats: dict[str, Any], detection: pd.DataFrame, out: Path, mark: str | None
+) -> FigureInfo:
     names = stats["study"]["configurations"]
     subjects = stats["study"]["subjects"]
     fig, axes = plt.subplots(1, 2, figsize=(7.2, 2.8), sharey=True)
@@ -87,7 +122,7 @@ def _fig_detection(stats: dict[str, Any], detection: pd.DataFrame, out: Path) ->
     axes[1].legend(uniq.values(), uniq.keys(), frameon=False)
     fig.tight_layout()
     stem = out / "fig6_frames_to_detection"
-    files = save_figure(fig, stem)
+    files = save_figure(fig, stem, mark)
     caption = (
         "Frames until the windowed intention equals the true target, per subject and "
         "configuration, test trials (the paper's Fig. 6). Left: first correct frame; right: "
@@ -96,12 +131,21 @@ def _fig_detection(stats: dict[str, Any], detection: pd.DataFrame, out: Path) ->
         "never detected, drawn at their length (right-censored, not in the mean)."
     )
     return FigureInfo(
-        stem.name, "Frames to detection (Fig. 6)", caption, tuple(f.name for f in files)
+        stem.name,
+        "Frames to detection (Fig. 6)",
+        caption,
+        tuple(f.name for f in files),
+        ("tables/detection.csv",),
     )
 
 
 def _fig_task(
-    stats: dict[str, Any], completion: pd.DataFrame, task: str, number: int, out: Path
+    stats: dict[str, Any],
+    completion: pd.DataFrame,
+    task: str,
+    number: int,
+    out: Path,
+    mark: str | None,
 ) -> FigureInfo:
     subjects = stats["study"]["subjects"]
     g = completion[completion["task"] == task]
@@ -138,79 +182,126 @@ def _fig_task(
             ax.plot(x_all + np.array([-0.5, 0.5]) * width, row, "-", color="#666666", lw=0.5)
     ax.set_xticks([*range(len(subjects)), x_all], [*subjects, "mean of\nsubjects"])
     ax.set_ylabel("completion time (s)")
-    ax.set_title(f"Task {task}")
+    ax.set_title(f"Task {task_label(task)}")
     handles, labels = ax.get_legend_handles_labels()
     uniq = dict(zip(labels, handles, strict=True))
     ax.legend(uniq.values(), uniq.keys(), frameon=False, loc="lower center",
               bbox_to_anchor=(0.5, 1.08), ncol=3)  # fmt: skip
     fig.tight_layout()
     stem = out / f"fig{number}_{task}"
-    files = save_figure(fig, stem)
+    files = save_figure(fig, stem, mark)
     caption = (
-        f"Completion time of task {task}, unassisted vs intention-based assistance, per subject "
+        f"Completion time of task {task_label(task)}, unassisted vs intention-based "
+        "assistance, per subject "
         f"(the paper's Fig. {number} re-made). Per subject: bars are the mean over that "
         "subject's trials, error bars ±1 standard error over those trials, dots single trials "
         "(crosses: did not complete, drawn at the time-out). Right: mean of the subject means "
         "with Cousineau–Morey within-subject standard errors (the error relevant to the "
         "within-subject mode contrast); grey lines join each subject's two means."
     )
-    return FigureInfo(stem.name, f"Completion time: {task} (Fig. {number})", caption,
-                      tuple(f.name for f in files))  # fmt: skip
+    return FigureInfo(stem.name, f"Completion time: {task_label(task)} (Fig. {number})", caption,
+                      tuple(f.name for f in files),
+                      ("tables/completion_times.csv", "tables/savings.csv"))  # fmt: skip
 
 
-def _fig_forest(stats: dict[str, Any], out: Path) -> FigureInfo:
+def _forest_rows(stats: dict[str, Any]) -> pd.DataFrame:
+    """The forest plot's numbers, one row per (estimator, task): saved as its CSV."""
     tasks = stats["study"]["tasks"]
     prim = stats["completion"]["primary"]
     mm = prim["mixed_model"]
-    rows = [*tasks, "overall"]
-    fig, ax = plt.subplots(figsize=(5.2, 0.45 * len(rows) + 1.0))
-    estimators = (
-        ("mixed model: 1 − exp(β)", COLORS[0], -0.2,
-         lambda t: (mm.get("overall") if t == "overall" else (mm.get("tasks") or {}).get(t))),
-        ("paired t on subject mean log times", COLORS[1], 0.0,
-         lambda t: None if t == "overall" else prim["paired_t"].get(t)),
-        ("mean of subject % savings", COLORS[2], 0.2,
-         lambda t: prim["savings"]["overall"] if t == "overall"
-         else prim["savings"]["per_task"].get(t)),
-    )  # fmt: skip
-    for label, color, dy, get in estimators:
+    sv = prim["savings"]
+    rows = []
+    for task in [*tasks, "overall"]:
+        overall = task == "overall"
+        m = mm.get("overall") if overall else (mm.get("tasks") or {}).get(task)
+        t = prim.get("paired_t_overall") if overall else prim["paired_t"].get(task)
+        sa = sv["overall"] if overall else sv["per_task"].get(task)
+        for estimator, r, keys in (
+            ("mixed model 1 - exp(beta)", m, ("saving", "saving_ci_low", "saving_ci_high")),
+            (
+                "paired t on subject mean log times",
+                t,
+                ("saving", "saving_ci_low", "saving_ci_high"),
+            ),
+            ("mean of subject % savings", sa, ("mean", "ci_low", "ci_high")),
+        ):
+            r = r or {}
+            rows.append({
+                "task": task, "estimator": estimator,
+                "saving": r.get(keys[0]), "ci_low": r.get(keys[1]), "ci_high": r.get(keys[2]),
+                "p": r.get("p"),
+            })  # fmt: skip
+        paper = (
+            PAPER_REPORTED_OVERALL_SAVING_PCT if overall else PAPER_REPORTED_SAVING_PCT.get(task)
+        )
+        rows.append({
+            "task": task, "estimator": "paper reported",
+            "saving": None if paper is None else paper / 100.0, "ci_low": None, "ci_high": None,
+            "p": None,
+        })  # fmt: skip
+    return pd.DataFrame(rows, columns=["task", "estimator", "saving", "ci_low", "ci_high", "p"])
+
+
+def _fig_forest(stats: dict[str, Any], out: Path, mark: str | None) -> FigureInfo:
+    data = _forest_rows(stats)
+    csv_path = out / "forest_savings.csv"
+    with atomic_path(csv_path) as tmp:
+        data.to_csv(tmp, index=False, lineterminator="\n", float_format="%.12g")
+    tasks = [*stats["study"]["tasks"], "overall"]
+    fig, ax = plt.subplots(figsize=(5.6, 0.5 * len(tasks) + 1.2))
+    styles = {
+        "mixed model 1 - exp(beta)": ("mixed model: 1 − exp(β)", COLORS[0], -0.24, "o"),
+        "paired t on subject mean log times": (
+            "paired t on subject mean log times (overall: per-subject mean over tasks)",
+            COLORS[1], -0.08, "o",
+        ),
+        "mean of subject % savings": ("mean of subject % savings", COLORS[2], 0.08, "o"),
+        "paper reported": ("paper reported (no CI published)", "black", 0.24, "D"),
+    }  # fmt: skip
+    for estimator, (label, color, dy, marker) in styles.items():
         first = True
-        for i, task in enumerate(rows):
-            r = get(task)
-            if not r:
+        for i, task in enumerate(tasks):
+            r = data[(data["task"] == task) & (data["estimator"] == estimator)]
+            if r.empty or pd.isna(r["saving"].iloc[0]):
                 continue
-            if "saving" in r:
-                est, lo, hi = r.get("saving"), r.get("saving_ci_low"), r.get("saving_ci_high")
-            else:
-                est, lo, hi = r.get("mean"), r.get("ci_low"), r.get("ci_high")
-            if est is None:
-                continue
-            y = len(rows) - 1 - i + dy
-            if lo is not None and hi is not None:
+            est, lo, hi = (r[c].iloc[0] for c in ("saving", "ci_low", "ci_high"))
+            y = len(tasks) - 1 - i + dy
+            if not pd.isna(lo) and not pd.isna(hi):
                 ax.plot([100 * lo, 100 * hi], [y, y], "-", color=color, lw=1.2)
-            ax.plot(100 * est, y, "o", color=color, ms=4, label=label if first else None)
+            ax.plot(
+                100 * est,
+                y,
+                marker,
+                color=color,
+                ms=4 if marker == "o" else 4.5,
+                mfc=color if marker == "o" else "none",
+                label=label if first else None,
+            )
             first = False
     ax.axvline(0.0, color="black", lw=0.6)
-    ax.set_yticks(range(len(rows)), list(reversed(rows)))
+    ax.set_yticks(range(len(tasks)), [task_label(t) for t in reversed(tasks)])
     ax.set_xlabel("time saving with assistance (%)")
     ax.grid(axis="x", color="#dddddd", lw=0.5)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(frameon=False, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=1)
     fig.tight_layout()
     stem = out / "forest_savings"
-    files = save_figure(fig, stem)
+    files = save_figure(fig, stem, mark)
     caption = (
         "Time saving with assistance per task and overall, three estimators: the mixed model "
         "on log time (saving = 1 − exp(β), 95 % CI from the Wald statistic referred to t with "
-        "n_subjects − 1 df), the paired t test on subject mean log times (95 % t CI), and the "
+        "n_subjects − 1 df), the paired t test on subject mean log times (95 % t CI; overall: "
+        "the subject-level test on each subject's mean log ratio over the tasks), and the "
         "paper's estimand, the mean over subjects of the percentage saving (95 % t CI over "
-        "subjects). Lines are 95 % confidence intervals."
+        "subjects). Lines are 95 % confidence intervals. Open diamonds: the savings the paper "
+        "reported (copied for comparison, no interval was published)."
     )
     return FigureInfo(stem.name, "Savings with confidence intervals", caption,
-                      tuple(f.name for f in files))  # fmt: skip
+                      tuple(f.name for f in files),
+                      ("figures/forest_savings.csv", "stats.json"))  # fmt: skip
 
 
-def _fig_recognition(recognition: pd.DataFrame, out: Path) -> FigureInfo:
+def _fig_recognition(recognition: pd.DataFrame, out: Path, mark: str | None) -> FigureInfo:
     fig, axes = plt.subplots(1, 2, figsize=(7.2, 2.6), sharey=True)
     for ax, curve, title in (
         (axes[0], "since_start", "Test trials: time since the start"),
@@ -235,7 +326,7 @@ def _fig_recognition(recognition: pd.DataFrame, out: Path) -> FigureInfo:
     axes[0].set_ylabel("fraction of running trials\nwith the right intention")
     fig.tight_layout()
     stem = out / "recognition_over_time"
-    files = save_figure(fig, stem)
+    files = save_figure(fig, stem, mark)
     caption = (
         "Recognition over time: among the trials still running at each time, the fraction whose "
         "decided (windowed) intention equals the true target; undecided counts as not right. "
@@ -244,10 +335,18 @@ def _fig_recognition(recognition: pd.DataFrame, out: Path) -> FigureInfo:
         "its trials (and at least 3) are still running. No error bars: every trial is counted "
         "in the fraction."
     )
-    return FigureInfo(stem.name, "Recognition over time", caption, tuple(f.name for f in files))
+    return FigureInfo(
+        stem.name,
+        "Recognition over time",
+        caption,
+        tuple(f.name for f in files),
+        ("tables/recognition.csv",),
+    )
 
 
-def _fig_example(stats: dict[str, Any], replay_frames: Path, out: Path) -> FigureInfo | None:
+def _fig_example(
+    stats: dict[str, Any], replay_frames: Path, out: Path, mark: str | None
+) -> FigureInfo | None:
     ex = stats.get("example_trial")
     if not ex:
         return None
@@ -256,6 +355,8 @@ def _fig_example(stats: dict[str, Any], replay_frames: Path, out: Path) -> Figur
     f = read_frames(replay_frames, cols, [ex["trial_id"]])
     if f.empty:
         raise AnalysisError(f"{replay_frames}: no frames for the example trial {ex['trial_id']}")
+    with atomic_path(out / "example_trial.csv") as tmp:
+        f[["trial_id", *cols]].to_csv(tmp, index=False, lineterminator="\n", float_format="%.12g")
     t = f["t_s"].to_numpy(float)
     fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(6.0, 3.6), sharex=True)
     for j, name in enumerate(names):
@@ -275,20 +376,125 @@ def _fig_example(stats: dict[str, Any], replay_frames: Path, out: Path) -> Figur
     ax1.set_yticks([-1, *range(len(names))], ["undecided", *names])
     ax1.set_xlabel("time since the trial start (s)")
     ax1.legend(frameon=False, loc="upper left", fontsize=6, ncol=3)
-    ax0.set_title(f"Example trial {ex['trial_id']} ({ex['task']}, {ex['mode']})")
+    ax0.set_title(f"Example trial {ex['trial_id']} ({task_label(ex['task'])}, {ex['mode']})")
     fig.tight_layout()
     stem = out / "example_trial"
-    files = save_figure(fig, stem)
+    files = save_figure(fig, stem, mark)
     caption = (
         f"One replayed trial ({ex['why']}): the observations z·C_j of eq. 1 (top), the online "
         "Viterbi state and the windowed intention (bottom), shaded where the scaling was "
         "applied; the dashed line marks the requested change of target, if any."
     )
-    return FigureInfo(stem.name, "An example trial", caption, tuple(f.name for f in files))
+    return FigureInfo(
+        stem.name,
+        "An example trial",
+        caption,
+        tuple(f.name for f in files),
+        ("figures/example_trial.csv",),
+    )
+
+
+def select_trials(stats: dict[str, Any], out_dir: Path, which: str) -> list[str]:
+    """The trials whose single-trial figures are drawn.
+
+    ``which``: ``"default"`` — the example trial, per task and mode the trial of median
+    completion time, and up to two trials each that never detected the target or did not
+    complete; ``"all"`` — every test and comparison trial; ``"none"``; or a comma-separated
+    list of trial ids. The result is sorted and deterministic.
+    """
+    tables = out_dir / "tables"
+    comp = pd.read_csv(tables / "completion_times.csv", dtype={"subject": str, "trial_id": str})
+    det = pd.read_csv(tables / "detection.csv", dtype={"subject": str, "trial_id": str})
+    known = sorted(set(comp["trial_id"]) | set(det["trial_id"]))
+    if which == "none":
+        return []
+    if which == "all":
+        return known
+    if which != "default":
+        wanted = [w.strip() for w in which.split(",") if w.strip()]
+        unknown = [w for w in wanted if w not in set(known)]
+        if unknown:
+            raise AnalysisError(
+                f"--trials: {', '.join(unknown)} not among the {len(known)} test and comparison "
+                "trials of this report"
+            )
+        return sorted(set(wanted))
+    chosen: set[str] = set()
+    ex = (stats.get("example_trial") or {}).get("trial_id")
+    if ex:
+        chosen.add(str(ex))
+    for _, g in comp.groupby(["task", "mode"], sort=True):
+        g = g.sort_values(["duration_s", "trial_id"])
+        chosen.add(str(g["trial_id"].iloc[(len(g) - 1) // 2]))
+    chosen.update(sorted(det.loc[det["censored"].astype(bool), "trial_id"])[:2])
+    chosen.update(sorted(comp.loc[~comp["completed"].astype(bool), "trial_id"])[:2])
+    return sorted(chosen)
+
+
+def draw_trial_figures(
+    out_dir: str | Path,
+    replay_dir: str | Path,
+    tables_dir: str | Path,
+    which: str = "default",
+) -> list[str]:
+    """Draw single-trial figures into ``figures/trials/`` (see :func:`select_trials`).
+
+    Figures of trials not selected are removed, so the report links exactly those drawn.
+    Returns the trial ids drawn.
+
+    Raises:
+        AnalysisError: missing inputs or an unknown trial id.
+    """
+    from preshape.replay.errors import ReplayError
+    from preshape.replay.figure import trial_figure
+    from preshape.replay.tables_io import load_configurations
+    from preshape.replay.types import TrialResult
+    from preshape.replay.wmra import W0
+
+    out_dir, replay_dir, tables_dir = Path(out_dir), Path(replay_dir), Path(tables_dir)
+    stats = json.loads((out_dir / "stats.json").read_text(encoding="utf-8"))
+    ids = select_trials(stats, out_dir, which)
+    folder = contained(out_dir, "figures", "trials")
+    folder.mkdir(parents=True, exist_ok=True)
+    keep = {trial_figure_name(t) for t in ids}
+    for old in sorted(folder.glob("*.png")):
+        if old.name not in keep:
+            old.unlink()
+    if not ids:
+        return []
+    trials = pd.read_parquet(tables_dir / "trials.parquet")
+    trials = trials[trials["trial_id"].isin(ids)]
+    info = {str(r["trial_id"]): r for r in trials.to_dict("records")}
+    try:
+        confs = load_configurations(tables_dir, ids)
+    except ReplayError as exc:
+        raise AnalysisError(str(exc)) from None
+    run = pd.read_parquet(replay_dir / "trials.parquet", columns=["trial_id", "replay_mode"])
+    modes = dict(zip(run["trial_id"].astype(str), run["replay_mode"].astype(str), strict=True))
+    mark = SIMULATED_MARK if stats["study"]["synthetic"] else None
+    drawn = []
+    frames_path = replay_dir / "frames.parquet"
+    if not frames_path.is_file():
+        raise AnalysisError(f"{frames_path}: file not found (run the replay first)")
+    columns = [c for c in pq.read_schema(frames_path).names if c not in {"trial_id", "frame"}]
+    for tid in ids:
+        f = read_frames(frames_path, columns, [tid])
+        if f.empty or tid not in confs or tid not in info:
+            continue
+        frames = {c: f[c].to_numpy() for c in f.columns if c != "trial_id"}
+        duration = float(len(f)) / float(stats["study"]["rate_hz"])
+        res = TrialResult(
+            tid, "ok", None, modes.get(tid, "fidelity"), None, duration, len(f), frames
+        )
+        with atomic_path(folder / trial_figure_name(tid), suffix=".png") as tmp:
+            trial_figure(res, confs[tid], info[tid], tmp, w0=W0, mark=mark)
+        drawn.append(tid)
+    return drawn
 
 
 def draw_figures(out_dir: str | Path, replay_dir: str | Path) -> list[FigureInfo]:
-    """Draw every figure into ``out_dir/figures`` and write ``figures/figures.json``.
+    """Draw every report figure into ``out_dir/figures`` and write ``figures/figures.json``
+    (single-trial figures: :func:`draw_trial_figures`).
 
     Args:
         out_dir: the report directory written by ``preshape analyze``.
@@ -313,14 +519,15 @@ def draw_figures(out_dir: str | Path, replay_dir: str | Path) -> list[FigureInfo
     fig_dir = contained(out_dir, "figures")
     fig_dir.mkdir(parents=True, exist_ok=True)
     infos: list[FigureInfo] = []
+    mark = SIMULATED_MARK if stats["study"]["synthetic"] else None
     with figure_style():
-        infos.append(_fig_detection(stats, csv("detection"), fig_dir))
+        infos.append(_fig_detection(stats, csv("detection"), fig_dir, mark))
         completion = csv("completion_times")
         for k, task in enumerate(stats["study"]["tasks"]):
-            infos.append(_fig_task(stats, completion, task, 7 + k, fig_dir))
-        infos.append(_fig_forest(stats, fig_dir))
-        infos.append(_fig_recognition(csv("recognition"), fig_dir))
-        example = _fig_example(stats, Path(replay_dir) / "frames.parquet", fig_dir)
+            infos.append(_fig_task(stats, completion, task, 7 + k, fig_dir, mark))
+        infos.append(_fig_forest(stats, fig_dir, mark))
+        infos.append(_fig_recognition(csv("recognition"), fig_dir, mark))
+        example = _fig_example(stats, Path(replay_dir) / "frames.parquet", fig_dir, mark)
         if example is not None:
             infos.append(example)
     atomic_write_json(fig_dir / "figures.json", {"figures": [asdict(i) for i in infos]})
@@ -337,7 +544,10 @@ def read_manifest(out_dir: str | Path) -> Sequence[FigureInfo]:
     if not path.is_file():
         raise AnalysisError(f"{path}: not found (run `preshape report --figures-only` first)")
     items = json.loads(path.read_text(encoding="utf-8"))["figures"]
-    infos = [FigureInfo(i["name"], i["title"], i["caption"], tuple(i["files"])) for i in items]
+    infos = [
+        FigureInfo(i["name"], i["title"], i["caption"], tuple(i["files"]), tuple(i.get("data", ())))
+        for i in items
+    ]
     for info in infos:
         for name in info.files:
             f = path.parent / name

@@ -32,6 +32,7 @@ __all__ = [
     "holm",
     "min_detectable_dz",
     "n_needed",
+    "overall_paired_test",
     "paired_t_power",
     "paired_test",
     "subject_mean_log_times",
@@ -244,3 +245,30 @@ def task_paired_tests(completion: pd.DataFrame, tasks: Sequence[str]) -> dict[st
     for task, p in zip(tasks, adjusted, strict=True):
         results[task]["p_holm"] = p
     return results
+
+
+def overall_paired_test(completion: pd.DataFrame, tasks: Sequence[str]) -> TaskPairedTest:
+    """The subject-level overall test: one pair per subject, over all tasks at once.
+
+    Per subject, the mean over ``tasks`` of its task mean log times, assisted and unassisted;
+    the paired test is on their difference, i.e. on each subject's mean log time ratio over
+    the tasks (a one-sample t test of those ratios against 0). Subjects are the independent
+    units, as in the per-task tests; only subjects with both modes in every task are used, so
+    each subject's ratio averages the same tasks.
+    """
+    means = subject_mean_log_times(completion)
+    means = means[means["task"].isin(list(tasks))].dropna(subset=["unassisted", "assisted"])
+    counts = means.groupby("subject")["task"].nunique()
+    keep = sorted(str(s) for s in counts[counts == len(tasks)].index) if len(tasks) else []
+    g = means[means["subject"].astype(str).isin(keep)]
+    per = g.groupby("subject")[["unassisted", "assisted"]].mean().sort_index()
+    res = paired_test(per["assisted"].to_numpy(float), per["unassisted"].to_numpy(float))
+    md, lo, hi = res["mean_diff"], res["ci_low"], res["ci_high"]
+    return {
+        **res,
+        "subjects": [str(s) for s in per.index],
+        "time_ratio": float(np.exp(md)) if md is not None else None,
+        "saving": 1.0 - float(np.exp(md)) if md is not None else None,
+        "saving_ci_low": 1.0 - float(np.exp(hi)) if hi is not None else None,
+        "saving_ci_high": 1.0 - float(np.exp(lo)) if lo is not None else None,
+    }

@@ -1,41 +1,63 @@
-"""``report.md`` and ``report.html`` from ``stats.json`` and the drawn figures.
+"""``report.md`` and ``report.html`` from ``stats.json``, the analysis tables and the figures.
 
-Every number in the report is read from ``stats.json`` (written by ``preshape analyze``); the
-only other numbers are the paper's reported savings, shown in their own "paper reported" column
-from :mod:`analysis.paper_reported`. Statistics are written in APA style
-(``t(4) = -4.46, p = .011, d_z = -2.19``).
+The report leads with its answer (the summary: savings beside the paper's, detection, how many
+trials completed, whether the subjects are simulated), then the statistics, the figures, a
+per-trial table that can be sorted and filtered in the page, and ends with the provenance.
+
+Every statistic is read from ``stats.json`` (written by ``preshape analyze``); the per-trial
+table is read from the analysis tables (``tables/*.csv``) and the ingest ``trials.parquet``.
+The only other numbers are the paper's reported savings, shown in their own "paper reported"
+column from :mod:`analysis.paper_reported`. Statistics are written in APA style
+(``t(4) = -4.46, p = .011, d_z = -2.19``). Task ids are shown as "plate → knob".
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from decimal import ROUND_HALF_UP, Decimal
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
+
 from preshape.analysis.document import (
     Banner,
     Block,
+    Cell,
+    Contents,
     Figure,
     Heading,
+    Link,
     Paragraph,
     Table,
     to_html,
     to_markdown,
 )
 from preshape.analysis.errors import AnalysisError
-from preshape.analysis.figures import FigureInfo, read_manifest
+from preshape.analysis.figures import FigureInfo, read_manifest, trial_figure_name
 from preshape.analysis.paper_reported import (
     PAPER_REPORTED_OVERALL_SAVING_PCT,
     PAPER_REPORTED_SAVING_PCT,
     PAPER_SOURCE,
 )
+from preshape.analysis.style import task_label
 from preshape.io import atomic_write_text, contained
 
-__all__ = ["build_blocks", "fmt_num", "fmt_p", "fmt_pct", "fmt_t", "write_report"]
+__all__ = [
+    "build_blocks",
+    "fmt_num",
+    "fmt_p",
+    "fmt_pct",
+    "fmt_t",
+    "task_label",
+    "trial_rows",
+    "write_report",
+]
 
 NA = "n/a"
+TRIALS_TABLE_ID = "trial-table"
 
 
 def fmt_num(x: float | None, digits: int = 2) -> str:
@@ -68,74 +90,121 @@ def _ci_pct(lo: float | None, hi: float | None) -> str:
     return NA if lo is None or hi is None else f"[{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
-def _provenance(stats: dict[str, Any]) -> list[Block]:
-    prov = stats["provenance"]
-    git = prov["git"]
-    rev = git.get("revision") or "unknown (not a git checkout)"
-    if git.get("dirty"):
-        rev += " (with uncommitted changes)"
-    rows = [
-        ["study", str(stats["study"]["name"])],
-        ["code revision (git)", rev],
-        ["replay configuration sha256", str(prov.get("config_sha256") or NA)],
-        ["model sha256", str(prov.get("model_sha256") or NA)],
-        ["replay mode", ", ".join(stats["study"]["replay_mode"]) or NA],
-        ["study seed(s)", ", ".join(str(s) for s in prov["seeds"]) or "none (recorded logs)"],
-        ["tables", str(stats["study"]["tables"])],
-        ["replay run", str(stats["study"]["replay"])],
-    ]
-    rows += [[f"sha256 of {k}", str(v or NA)] for k, v in prov["inputs_sha256"].items()]
-    rows += [[f"version of {k}", str(v or NA)] for k, v in prov["packages"].items()]
-    blocks: list[Block] = [Heading(2, "Study and provenance"), Table(["item", "value"], rows)]
+def _significant(p: float | None) -> bool | None:
+    return None if p is None else p < 0.05
+
+
+# ---- the summary (first screen) ---------------------------------------------------------------
+
+
+def _summary(stats: dict[str, Any]) -> list[Block]:
     s = stats["study"]
-    per_phase = ", ".join(f"{n} {p}" for p, n in s["trials_per_phase"].items())
-    blocks.append(
+    comp = stats["completion"]
+    prim = comp["primary"]
+    sv = prim["savings"]
+    overall_t = prim.get("paired_t_overall") or {}
+    rows: list[list[Cell]] = []
+    for task in s["tasks"]:
+        t = sv["per_task"][task]
+        r = prim["paired_t"].get(task) or {}
+        paper = PAPER_REPORTED_SAVING_PCT.get(task)
+        rows.append(
+            [
+                task_label(task),
+                f"{paper:.0f} %" if paper is not None else "-",
+                f"{fmt_pct(t['mean'])} {_ci_pct(t['ci_low'], t['ci_high'])}",
+                f"{fmt_p(r.get('p'))} (Holm: {fmt_p(r.get('p_holm'))})",
+            ]
+        )
+    o = sv["overall"]
+    rows.append(
+        [
+            "overall",
+            f"{PAPER_REPORTED_OVERALL_SAVING_PCT:.0f} %",
+            f"{fmt_pct(o['mean'])} {_ci_pct(o['ci_low'], o['ci_high'])}",
+            f"{fmt_p(overall_t.get('p'))} (subject-level)",
+        ]
+    )
+    n_compare = int(prim["n_trials"])
+    n_done = n_compare - int(prim["n_incomplete"])
+    rate = float(s["rate_hz"])
+    who = (
+        f"{s['n_subjects']} simulated subjects (the synthetic operator model, seed "
+        f"{', '.join(str(x) for x in stats['provenance']['seeds'])}): a test of the pipeline, "
+        "not evidence about people"
+        if s["synthetic"]
+        else f"{s['n_subjects']} recorded subjects"
+    )
+    lines: list[Block] = [
+        Heading(2, "Summary", "summary"),
         Paragraph(
-            f"{s['n_subjects']} subjects ({', '.join(s['subjects'])}); grasp configurations "
-            f"{', '.join(s['configurations'])}; tasks {', '.join(s['tasks'])}; trials: "
-            f"{per_phase}; control rate {fmt_num(s['rate_hz'], 1)} Hz."
+            f"Study {s['name']}: {who}. With assistance, completion took "
+            f"{fmt_pct(o['mean'])} less time overall (95 % CI {_ci_pct(o['ci_low'], o['ci_high'])}"
+            f" %; the paper reported {PAPER_REPORTED_OVERALL_SAVING_PCT:.0f} %). "
+            f"{n_done} of {n_compare} comparison trials completed within the time-out"
+            + (
+                f"; the {n_compare - n_done} others are kept at their time-out duration"
+                if n_done < n_compare
+                else ""
+            )
+            + "."
+        ),
+        Table(
+            ["task", "paper reported", "this run: saving [95 % CI]", "paired t on subjects"],
+            rows,
+            css_class="summary",
+            note="Saving = mean over subjects of (mean unassisted − mean assisted) / mean "
+            "unassisted; overall = unweighted mean of the task savings. The p values are the "
+            "paired t tests on subject mean log times (per task, with the Holm-adjusted p; "
+            "overall: each subject's mean log ratio over the tasks). The paper column is "
+            "copied from the paper for comparison only.",
+        ),
+    ]
+    d = stats["detection"]
+    lines.append(
+        Paragraph(
+            f"Intention detection, test trials: the windowed intention first equalled the true "
+            f"target after {_medians(d, rate)}; {d['n_censored']} of {d['n_trials']} test "
+            "trials never detected it."
+            + (
+                f" After a change of target ({d['change_trials']['n_trials']} comparison "
+                f"trials), counted from the change: {_medians(d['change_trials'], rate)}; "
+                f"{d['change_trials']['n_censored']} never."
+                if d["change_trials"]["n_trials"]
+                else ""
+            )
         )
     )
-    tr = stats.get("training")
-    if tr:
-        text = (
-            f"The model was trained on {tr['n_trials']} training trials of subjects "
-            f"{', '.join(tr['subjects'])} (transition matrix: {tr['transmat']}, ridge "
-            f"{tr['ridge']:g})"
-        )
-        if tr.get("holdout_subject"):
-            text += (
-                f"; subject {tr['holdout_subject']} was held out, so its detection results are "
-                "out of sample"
-            )
-        rec = tr.get("recorded")
-        if rec is None:
-            text += ". The logs came without a recorded model to compare with."
-        elif not rec.get("comparable"):
-            text += f". The recorded model cannot be compared: {rec.get('reason')}."
+    return lines
+
+
+def _medians(block: Mapping[str, Any], rate_hz: float) -> str:
+    """Median frames to first detection per configuration, with seconds at the control rate."""
+    parts = []
+    for conf, c in (block.get("per_configuration") or {}).items():
+        m = (c.get("first") or {}).get("median_frames")
+        if m is None:
+            parts.append(f"{conf}: median n/a")
         else:
-            verdict = "agrees with" if rec["agree"] else "differs from"
-            text += (
-                f". The trained model {verdict} the model the logs were recorded with: largest "
-                f"absolute parameter difference {rec['max_abs_diff_all']:.3g} (tolerance "
-                f"{rec['tolerance']:g})."
-            )
-        blocks.append(Paragraph(text))
-    return blocks
+            parts.append(f"{conf}: median {m:.0f} frames ({m / rate_hz:.2f} s)")
+    return "; ".join(parts) or "n/a"
+
+
+# ---- savings and statistics -------------------------------------------------------------------
 
 
 def _side_by_side(stats: dict[str, Any]) -> list[Block]:
     prim = stats["completion"]["primary"]
     sv = prim["savings"]
     mm = prim["mixed_model"]
-    rows = []
+    rows: list[list[Cell]] = []
     for task in stats["study"]["tasks"]:
         paper = PAPER_REPORTED_SAVING_PCT.get(task)
         t = sv["per_task"][task]
         m = (mm.get("tasks") or {}).get(task) or {}
         rows.append(
             [
-                task,
+                task_label(task),
                 f"{paper:.0f} %" if paper is not None else "-",
                 fmt_pct(t["mean"]),
                 _ci_pct(t["ci_low"], t["ci_high"]),
@@ -167,7 +236,7 @@ def _side_by_side(stats: dict[str, Any]) -> list[Block]:
         "subjects",
     ]
     return [
-        Heading(2, "Time savings: the paper's reported numbers and this run's"),
+        Heading(2, "Time savings: the paper's reported numbers and this run's", "savings"),
         Paragraph(
             "Saving per subject and task = (mean unassisted - mean assisted) / mean unassisted; "
             "the task figure is the mean over subjects, the overall figure the unweighted mean "
@@ -183,7 +252,7 @@ def _side_by_side(stats: dict[str, Any]) -> list[Block]:
     ]
 
 
-def _apa_paired(r: dict[str, Any], holm: bool = True) -> str:
+def _apa_paired(r: Mapping[str, Any], holm: bool = True) -> str:
     text = f"{fmt_t(r.get('t'), r.get('df'))}, {fmt_p(r.get('p'))}"
     if holm:
         text += f" (Holm-adjusted {fmt_p(r.get('p_holm'))})"
@@ -191,15 +260,87 @@ def _apa_paired(r: dict[str, Any], holm: bool = True) -> str:
     return text
 
 
-def _statistics(stats: dict[str, Any], key: str, title: str, intro: str) -> list[Block]:
+def _assumptions(mm: Mapping[str, Any]) -> str:
+    """What each per-task test assumes, stated without ranking them by a fixed claim."""
+    paired = (
+        "Two kinds of per-task test are reported, and they assume different things. The paired "
+        "t test uses one number per subject and task (the difference of the subject's mean log "
+        "times); it assumes the subjects are independent and these differences roughly normal, "
+        "and its error is how much the assistance effect varies between subjects in that task "
+        "alone. "
+    )
+    if mm.get("error"):
+        return paired
+    if mm.get("random_effects") == "intercept+mode slope":
+        mixed = (
+            "The mixed model uses every trial; with a random mode slope per subject it lets the "
+            "assistance effect vary between subjects (one variance shared by all tasks) and "
+            "assumes normal random effects and residuals. "
+        )
+    else:
+        mixed = (
+            "The mixed model uses every trial; with a random intercept only, it assumes that "
+            "every subject has the same assistance effect in a task, and it takes a task's "
+            "error from the trial-to-trial residual pooled over all tasks and modes: a task's "
+            "interval is as wide as the noisiest tasks make it, and differences between "
+            "subjects' effects are not in it. "
+        )
+    return (
+        paired + mixed + "Neither is the more conservative in general: which one gives the "
+        "wider interval depends on the data, compared task by task below."
+    )
+
+
+def _compare_tests(stats: dict[str, Any], block: Mapping[str, Any]) -> str:
+    """Where the two per-task tests agree and where they do not, from this run's numbers."""
+    mm = block["mixed_model"]
+    tasks = (mm.get("tasks") or {}) if not mm.get("error") else {}
+    wider, narrower, disagree = [], [], []
+    for task in stats["study"]["tasks"]:
+        m, r = tasks.get(task), block["paired_t"].get(task)
+        if not m or not r or r.get("ci_low") is None:
+            continue
+        w_mixed = float(m["ci_high"]) - float(m["ci_low"])
+        w_paired = float(r["ci_high"]) - float(r["ci_low"])
+        (wider if w_mixed > w_paired else narrower).append(task_label(task))
+        sm, sp = _significant(m.get("p")), _significant(r.get("p"))
+        if sm is not None and sp is not None and sm != sp:
+            disagree.append(
+                f"{task_label(task)} (paired t {fmt_p(r.get('p'))}, saving CI "
+                f"{_ci_pct(r.get('saving_ci_low'), r.get('saving_ci_high'))} %; mixed model "
+                f"{fmt_p(m.get('p'))}, CI "
+                f"{_ci_pct(m.get('saving_ci_low'), m.get('saving_ci_high'))} %)"
+            )
+    if not wider and not narrower:
+        return ""
+    text = "In this run the mixed model's interval is wider than the paired t interval for "
+    text += (
+        (", ".join(wider) or "no task") + " and narrower for " + (", ".join(narrower) or "no task")
+    )
+    text += ". "
+    if disagree:
+        text += (
+            "At α = .05 the two disagree on " + "; ".join(disagree) + ": read each by the "
+            "assumptions above (does the effect plausibly vary between subjects? is this task's "
+            "noise like the others'?) rather than picking the smaller p."
+        )
+    else:
+        text += "At α = .05 they agree on every task."
+    return text
+
+
+def _statistics(
+    stats: dict[str, Any], key: str, title: str, intro: str, anchor: str
+) -> list[Block]:
     block = stats["completion"][key]
     mm = block["mixed_model"]
-    blocks: list[Block] = [Heading(2, title), Paragraph(intro)]
+    blocks: list[Block] = [Heading(2, title, anchor), Paragraph(intro)]
     if key != "primary" and stats["completion"]["primary"]["n_incomplete"] == 0:
         blocks.append(
             Paragraph("Every comparison trial completed: this analysis equals the primary one.")
         )
         return blocks
+    blocks.append(Paragraph(_assumptions(mm)))
     if mm.get("error"):
         blocks.append(Paragraph(f"The mixed model could not be fitted: {mm['error']}."))
     else:
@@ -210,9 +351,7 @@ def _statistics(stats: dict[str, Any], key: str, title: str, intro: str) -> list
         )
         fallback = (
             f" The random-slope model was rejected ({mm['fallback_reason']}) and the model fell "
-            "back to a random intercept. Its per-task tests then rest on the trial-level residual, "
-            "not on how the assistance effect varies between subjects: read the paired t tests on "
-            "subject means below as the more conservative per-task tests."
+            "back to a random intercept."
             if mm.get("fallback_reason")
             else ""
         )
@@ -223,19 +362,20 @@ def _statistics(stats: dict[str, Any], key: str, title: str, intro: str) -> list
             )
         blocks.append(
             Paragraph(
-                f"Primary analysis: linear mixed model on log completion time with mode x task "
+                f"Mixed model: linear mixed model on log completion time with mode x task "
                 f"fixed effects and {re_text} (statsmodels MixedLM, REML), "
                 f"{mm['n_trials']} trials of {mm['n_subjects']} subjects. Wald statistics are "
                 f"referred to t with n_subjects - 1 = {mm['df']} df.{fallback}"
             )
         )
-        rows = []
+        rows: list[list[Cell]] = []
         for task in stats["study"]["tasks"]:
             r = (mm.get("tasks") or {}).get(task)
             if r:
                 rows.append(
-                    [task, f"{fmt_t(r['t'], r['df'])}, {fmt_p(r['p'])}", fmt_num(r["beta"], 3),
-                     fmt_pct(r["saving"]), _ci_pct(r["saving_ci_low"], r["saving_ci_high"])]
+                    [task_label(task), f"{fmt_t(r['t'], r['df'])}, {fmt_p(r['p'])}",
+                     fmt_num(r["beta"], 3), fmt_pct(r["saving"]),
+                     _ci_pct(r["saving_ci_low"], r["saving_ci_high"])]
                 )  # fmt: skip
         o = mm.get("overall")
         if o:
@@ -256,21 +396,17 @@ def _statistics(stats: dict[str, Any], key: str, title: str, intro: str) -> list
     rows = []
     for task in stats["study"]["tasks"]:
         r = block["paired_t"][task]
-        w = (
-            f"W = {fmt_num(r['wilcoxon_statistic'], 1)}, {fmt_p(r['wilcoxon_p'])} "
-            f"({r['wilcoxon_method']})"
-            if r.get("wilcoxon_p") is not None
-            else NA
-        )
+        rows.append(_paired_row(task_label(task), r, holm=True))
+    overall = block.get("paired_t_overall")
+    if overall:
         rows.append(
-            [task, str(r["n"]), _apa_paired(r), fmt_pct(r.get("saving")),
-             _ci_pct(r.get("saving_ci_low"), r.get("saving_ci_high")), w,
-             str(r["n_needed_80"]) if r.get("n_needed_80") is not None else NA]
-        )  # fmt: skip
+            _paired_row("overall (each subject's mean log ratio over tasks)", overall, False)
+        )
     any_task: dict[str, Any] = next(iter(block["paired_t"].values()), {})
     floor = any_task.get("wilcoxon_p_floor")
     mdz = any_task.get("min_detectable_dz")
     n = any_task.get("n")
+    n_tasks = len(block["paired_t"])
     blocks.append(
         Table(
             [
@@ -284,16 +420,39 @@ def _statistics(stats: dict[str, Any], key: str, title: str, intro: str) -> list
             ],
             rows,
             note=(
-                f"Holm's correction across the {len(rows)} tasks. With n = {n} pairs the exact "
-                f"two-sided Wilcoxon p can never be below {fmt_num(floor, 4)}, so it cannot "
-                "reach .05 whatever the data. Sensitivity power: with n = "
+                f"Holm's correction across the {n_tasks} tasks (the overall row is one test of "
+                "its own, not adjusted). With n = "
+                f"{n} pairs the exact two-sided Wilcoxon p can never be below "
+                f"{fmt_num(floor, 4)}, so it cannot reach .05 whatever the data when that floor "
+                "is above .05. Sensitivity power: with n = "
                 f"{n}, a two-sided paired t test at alpha = .05 detects |d_z| >= "
                 f"{fmt_num(mdz)} with 80 % power. The last column is the number of subjects a "
                 "follow-up study would need to detect the observed d_z with 80 % power."
             ),
         )
     )
+    compared = _compare_tests(stats, block)
+    if compared:
+        blocks.append(Paragraph(compared))
     return blocks
+
+
+def _paired_row(label: str, r: Mapping[str, Any], holm: bool) -> list[Cell]:
+    w = (
+        f"W = {fmt_num(r['wilcoxon_statistic'], 1)}, {fmt_p(r['wilcoxon_p'])} "
+        f"({r['wilcoxon_method']})"
+        if r.get("wilcoxon_p") is not None
+        else NA
+    )
+    return [
+        label,
+        str(r["n"]),
+        _apa_paired(r, holm=holm),
+        fmt_pct(r.get("saving")),
+        _ci_pct(r.get("saving_ci_low"), r.get("saving_ci_high")),
+        w,
+        str(r["n_needed_80"]) if r.get("n_needed_80") is not None else NA,
+    ]
 
 
 def _detection(stats: dict[str, Any]) -> list[Block]:
@@ -317,7 +476,7 @@ def _detection(stats: dict[str, Any]) -> list[Block]:
                  fmt_num(s["false_switches_per_trial"], 2)]
             )  # fmt: skip
     blocks: list[Block] = [
-        Heading(2, "Frames to detection (Fig. 6)"),
+        Heading(2, "Frames to detection (Fig. 6)", "detection"),
         Paragraph(
             "Definition: "
             + d["definition"]
@@ -386,7 +545,7 @@ def _recognition(stats: dict[str, Any]) -> list[Block]:
                 )
             rows.append([curve.replace("_", " "), group, str(g["n_trials"]), *cells])
     return [
-        Heading(2, "Recognition over time"),
+        Heading(2, "Recognition over time", "recognition"),
         Paragraph(
             "Among the trials still running at each time, the fraction whose decided intention "
             "equals the true target (n = trials still running)."
@@ -397,7 +556,7 @@ def _recognition(stats: dict[str, Any]) -> list[Block]:
 
 def _exclusions(stats: dict[str, Any]) -> list[Block]:
     blocks: list[Block] = [
-        Heading(2, "Failed, excluded and flagged trials"),
+        Heading(2, "Failed, excluded and flagged trials", "exclusions"),
         Paragraph("Rule for incomplete trials: " + stats["completion"]["rule"] + "."),
     ]
     ex = stats["excluded_trials"]
@@ -427,8 +586,304 @@ def _exclusions(stats: dict[str, Any]) -> list[Block]:
     return blocks
 
 
-def build_blocks(stats: dict[str, Any], figures: Sequence[FigureInfo]) -> list[Block]:
-    """The report as document blocks, every number taken from ``stats``."""
+def _provenance(stats: dict[str, Any]) -> list[Block]:
+    prov = stats["provenance"]
+    git = prov["git"]
+    rev = git.get("revision") or "unknown (not a git checkout)"
+    if git.get("dirty"):
+        rev += " (with uncommitted changes)"
+    s = stats["study"]
+    per_phase = ", ".join(f"{n} {p}" for p, n in s["trials_per_phase"].items())
+    blocks: list[Block] = [
+        Heading(2, "Study and provenance", "provenance"),
+        Paragraph(
+            f"{s['n_subjects']} subjects ({', '.join(s['subjects'])}); grasp configurations "
+            f"{', '.join(s['configurations'])}; tasks "
+            f"{', '.join(task_label(t) for t in s['tasks'])}; trials: {per_phase}; control "
+            f"rate {fmt_num(s['rate_hz'], 1)} Hz."
+        ),
+    ]
+    tr = stats.get("training")
+    if tr:
+        text = (
+            f"The model was trained on {tr['n_trials']} training trials of subjects "
+            f"{', '.join(tr['subjects'])} (transition matrix: {tr['transmat']}, ridge "
+            f"{tr['ridge']:g})"
+        )
+        if tr.get("holdout_subject"):
+            text += (
+                f"; subject {tr['holdout_subject']} was held out, so its detection results are "
+                "out of sample"
+            )
+        rec = tr.get("recorded")
+        if rec is None:
+            text += ". The logs came without a recorded model to compare with."
+        elif not rec.get("comparable"):
+            text += f". The recorded model cannot be compared: {rec.get('reason')}."
+        else:
+            verdict = "agrees with" if rec["agree"] else "differs from"
+            text += (
+                f". The trained model {verdict} the model the logs were recorded with: largest "
+                f"absolute parameter difference {rec['max_abs_diff_all']:.3g} (tolerance "
+                f"{rec['tolerance']:g})."
+            )
+        blocks.append(Paragraph(text))
+    rows: list[list[Cell]] = [
+        ["study", str(s["name"])],
+        ["code revision (git)", rev],
+        ["replay configuration sha256", str(prov.get("config_sha256") or NA)],
+        ["model sha256", str(prov.get("model_sha256") or NA)],
+        ["replay mode", ", ".join(s["replay_mode"]) or NA],
+        ["study seed(s)", ", ".join(str(x) for x in prov["seeds"]) or "none (recorded logs)"],
+        ["tables", str(s["tables"])],
+        ["replay run", str(s["replay"])],
+    ]
+    rows += [[f"sha256 of {k}", str(v or NA)] for k, v in prov["inputs_sha256"].items()]
+    rows += [[f"version of {k}", str(v or NA)] for k, v in prov["packages"].items()]
+    blocks.append(Table(["item", "value"], rows))
+    return blocks
+
+
+# ---- figures, data files and the per-trial table ---------------------------------------------
+
+
+def _figures(figures: Sequence[FigureInfo]) -> list[Block]:
+    blocks: list[Block] = [Heading(2, "Figures", "figures")]
+    entries: list[Cell] = ["Jump to: "]
+    for f in figures:
+        if any(n.endswith(".png") for n in f.files):
+            entries += [Link(f.title, f"#fig-{f.name}"), " · "]
+    blocks.append(Paragraph(entries[:-1] if len(entries) > 1 else "No figures."))
+    for f in figures:
+        png = next((n for n in f.files if n.endswith(".png")), None)
+        if png is None:
+            continue
+        pdf = next((n for n in f.files if n.endswith(".pdf")), None)
+        links = [Link("PNG", f"figures/{png}")]
+        if pdf:
+            links.append(Link("PDF", f"figures/{pdf}"))
+        links += [Link(f"data: {Path(d).name}", d) for d in f.data]
+        blocks.append(Figure(f"figures/{png}", f.title, f.caption, links, f"fig-{f.name}"))
+    return blocks
+
+
+def _data_files(out_dir: Path) -> list[Block]:
+    """Links to every table behind the report (the CSVs and stats.json)."""
+    files = [
+        "stats.json",
+        *(f"tables/{p.name}" for p in sorted((out_dir / "tables").glob("*.csv"))),
+    ]
+    files += [f"figures/{p.name}" for p in sorted((out_dir / "figures").glob("*.csv"))]
+    entries: list[Cell] = ["Every number above comes from these files: "]
+    for f in files:
+        entries += [Link(f, f), ", "]
+    entries[-1] = "."
+    return [Heading(2, "Data files", "data"), Paragraph(entries)]
+
+
+def _read_csv(path: Path) -> pd.DataFrame:
+    if not path.is_file():
+        raise AnalysisError(f"{path}: not found (run `preshape analyze` first)")
+    return pd.read_csv(path, dtype={"subject": str, "trial_id": str})
+
+
+def _trials_table(tables_dir: Path | None) -> pd.DataFrame | None:
+    """The ingest trials (test and comparison phases), with the columns the table shows."""
+    if tables_dir is None:
+        return None
+    path = tables_dir / "trials.parquet"
+    if not path.is_file():
+        return None
+    import pyarrow.parquet as pq
+
+    want = [
+        "trial_id",
+        "phase",
+        "subject",
+        "mode",
+        "task",
+        "start_kind",
+        "duration_s",
+        "completed",
+        "quality_flags",
+        "pair_id",
+        "start_error_deg",
+    ]
+    have = set(pq.read_schema(path).names)
+    df = pd.read_parquet(path, columns=[c for c in want if c in have])
+    return df[df["phase"].isin(["test", "compare"])]
+
+
+def _num_key(x: object) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return ""
+    try:
+        return repr(float(x))  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return ""
+
+
+def _present(x: object) -> bool:
+    return x is not None and not (isinstance(x, float) and math.isnan(x)) and str(x) != ""
+
+
+def trial_rows(
+    stats: dict[str, Any], out_dir: Path, tables_dir: Path | None
+) -> tuple[list[list[Cell]], list[list[str]]]:
+    """The per-trial table: one row per test and comparison trial, and its sort keys.
+
+    Columns: trial (a link to its figure when drawn), phase, subject, task, mode, pair, start,
+    completion, frames to detection, flags. Comparison trials come from
+    ``tables/completion_times.csv``, test trials from ``tables/detection.csv``; the ingest
+    ``trials.parquet`` adds the test trials' durations, the start kind and quality flags
+    when the tables are at hand. ``pair_id`` / ``start_error_deg`` are shown where a table
+    has them.
+    """
+    comp = _read_csv(out_dir / "tables" / "completion_times.csv")
+    det = _read_csv(out_dir / "tables" / "detection.csv")
+    change_path = out_dir / "tables" / "change_detection.csv"
+    change = _read_csv(change_path) if change_path.is_file() else det.iloc[0:0]
+    ingest = _trials_table(tables_dir)
+    info: dict[str, dict[str, Any]] = {}
+    if ingest is not None:
+        info = {str(r["trial_id"]): r for r in ingest.to_dict("records")}
+    base: dict[str, dict[str, Any]] = {}
+    for r in det.to_dict("records"):
+        tid = str(r["trial_id"])
+        base[tid] = {
+            "phase": "test",
+            "subject": r["subject"],
+            "task": r["configuration"],
+            "mode": "unassisted",
+            **info.get(tid, {}),
+            "det": r,
+        }
+    for r in comp.to_dict("records"):
+        tid = str(r["trial_id"])
+        base[tid] = {**info.get(tid, {}), "phase": "compare", **r}
+    for r in change.to_dict("records"):
+        if str(r["trial_id"]) in base:
+            base[str(r["trial_id"])]["det"] = r
+    excluded = {str(e["trial_id"]): str(e["reason"]) for e in stats.get("excluded_trials", [])}
+    example = (stats.get("example_trial") or {}).get("trial_id")
+    rows: list[list[Cell]] = []
+    keys: list[list[str]] = []
+    for tid in sorted(base):
+        r = base[tid]
+        fig = contained(out_dir, "figures", "trials", trial_figure_name(tid))
+        trial: Cell = Link(tid, f"figures/trials/{fig.name}") if fig.is_file() else tid
+        pair = str(r.get("pair_id")) if _present(r.get("pair_id")) else "-"
+        start = str(r.get("start_kind") or "-")
+        err = r.get("start_error_deg")
+        if _present(err):
+            start += f", {float(err):.1f}°"
+        dur = r.get("duration_s")
+        done = r.get("completed")
+        if _present(dur):
+            completion = f"{float(dur):.2f} s" + (
+                "" if done is None or bool(done) else " (time-out)"
+            )
+        else:
+            completion = "-"
+        d = r.get("det")
+        flags = []
+        if d is not None:
+            if bool(d["censored"]):
+                detection, dkey = "never", ""
+                flags.append("never detected")
+            else:
+                after = " from the change" if r["phase"] == "compare" else ""
+                detection, dkey = (
+                    f"{int(d['frames_to_detection'])}{after}",
+                    _num_key(d["frames_to_detection"]),
+                )
+        else:
+            detection, dkey = "-", ""
+        if done is not None and _present(done) and not bool(done):
+            flags.append("did not complete")
+        if _present(r.get("quality_flags")):
+            flags.append(str(r["quality_flags"]))
+        if tid in excluded:
+            flags.append(f"excluded: {excluded[tid]}")
+        if tid == example:
+            flags.append("example trial")
+        rows.append(
+            [
+                trial,
+                r["phase"],
+                str(r["subject"]),
+                task_label(str(r["task"])),
+                str(r["mode"]),
+                pair,
+                start,
+                completion,
+                detection,
+                "; ".join(flags),
+            ]
+        )
+        keys.append(
+            [
+                tid,
+                r["phase"],
+                str(r["subject"]),
+                task_label(str(r["task"])),
+                str(r["mode"]),
+                _num_key(r.get("pair_id")) or pair,
+                _num_key(err) if _present(err) else start,
+                _num_key(dur),
+                dkey,
+                "; ".join(flags),
+            ]
+        )
+    return rows, keys
+
+
+def _per_trial(stats: dict[str, Any], out_dir: Path, tables_dir: Path | None) -> list[Block]:
+    rows, keys = trial_rows(stats, out_dir, tables_dir)
+    n_figs = sum(isinstance(r[0], Link) for r in rows)
+    return [
+        Heading(2, "Every trial", "trials"),
+        Paragraph(
+            "Test and comparison trials, one row each: click a column heading to sort, type in "
+            'the box to filter (every word must occur in the row, e.g. "S02 assisted"). Frames '
+            "to detection count online Viterbi runs to the first correct windowed intention "
+            "(for a change trial, from the change). "
+            f"{n_figs} of {len(rows)} trials have a figure (their id is a link); "
+            "`make figures TRIALS=all` draws every trial's."
+        ),
+        Table(
+            [
+                "trial",
+                "phase",
+                "subject",
+                "task",
+                "mode",
+                "pair",
+                "start",
+                "completion",
+                "frames to detection",
+                "flags",
+            ],
+            rows,
+            interactive=TRIALS_TABLE_ID,
+            sort_keys=keys,
+        ),
+    ]
+
+
+# ---- the document -----------------------------------------------------------------------------
+
+
+def build_blocks(
+    stats: dict[str, Any],
+    figures: Sequence[FigureInfo],
+    out_dir: Path | None = None,
+    tables_dir: Path | None = None,
+) -> list[Block]:
+    """The report as document blocks, every statistic taken from ``stats``.
+
+    ``out_dir`` (the report folder) adds the per-trial table and the list of data files.
+    """
     s = stats["study"]
     blocks: list[Block] = [Heading(1, f"preshape report: study {s['name']}")]
     if s["synthetic"]:
@@ -439,13 +894,29 @@ def build_blocks(stats: dict[str, Any], figures: Sequence[FigureInfo]) -> list[B
                 "The numbers test the pipeline; they are not evidence about human users."
             )
         )
-    blocks += _provenance(stats)
+    blocks += _summary(stats)
+    sections = [
+        ("savings", "Time savings beside the paper's"),
+        ("primary", "Statistics (primary analysis)"),
+        ("excluding", "Sensitivity analysis: incomplete trials excluded"),
+        ("detection", "Frames to detection"),
+        ("recognition", "Recognition over time"),
+        ("figures", "Figures"),
+        ("trials", "Every trial (sortable, filterable)"),
+        ("exclusions", "Failed, excluded and flagged trials"),
+        ("data", "Data files"),
+        ("provenance", "Study and provenance"),
+    ]
+    if out_dir is None:
+        sections = [x for x in sections if x[0] not in {"trials", "data"}]
+    blocks.append(Contents([Link(text, f"#{a}") for a, text in sections]))
     blocks += _side_by_side(stats)
     blocks += _statistics(
         stats,
         "primary",
         "Statistics (primary analysis)",
         "All comparison trials, incomplete trials kept at their time-out duration.",
+        "primary",
     )
     blocks += _statistics(
         stats,
@@ -453,32 +924,38 @@ def build_blocks(stats: dict[str, Any], figures: Sequence[FigureInfo]) -> list[B
         "Sensitivity analysis: incomplete trials excluded",
         f"The same analyses without the {stats['completion']['primary']['n_incomplete']} "
         "comparison trials that did not complete.",
+        "excluding",
     )
     blocks += _detection(stats)
     blocks += _recognition(stats)
-    blocks.append(Heading(2, "Figures"))
-    for f in figures:
-        png = next((n for n in f.files if n.endswith(".png")), None)
-        if png is not None:
-            pdf = next((n for n in f.files if n.endswith(".pdf")), None)
-            extra = f" (PDF: figures/{pdf})" if pdf else ""
-            blocks.append(Figure(f"figures/{png}", f.title, f.caption + extra))
+    blocks += _figures(figures)
+    if out_dir is not None:
+        blocks += _per_trial(stats, out_dir, tables_dir)
     blocks += _exclusions(stats)
+    if out_dir is not None:
+        blocks += _data_files(out_dir)
+    blocks += _provenance(stats)
     return blocks
 
 
-def write_report(out_dir: str | Path) -> tuple[Path, Path]:
+def write_report(out_dir: str | Path, tables_dir: str | Path | None = None) -> tuple[Path, Path]:
     """Write ``report.md`` and ``report.html`` in ``out_dir`` from its stats.json and figures.
 
+    Args:
+        out_dir: the report folder (``stats.json``, ``tables/``, ``figures/``).
+        tables_dir: the ingest tables (for the per-trial table's durations and flags); by
+            default the folder ``stats.json`` names.
+
     Raises:
-        AnalysisError: ``stats.json`` or the figures are missing.
+        AnalysisError: ``stats.json``, the analysis tables or the figures are missing.
     """
     out_dir = Path(out_dir)
     stats_path = out_dir / "stats.json"
     if not stats_path.is_file():
         raise AnalysisError(f"{stats_path}: not found (run `preshape analyze` first)")
     stats = json.loads(stats_path.read_text(encoding="utf-8"))
-    blocks = build_blocks(stats, read_manifest(out_dir))
+    tables = Path(tables_dir) if tables_dir is not None else out_dir / str(stats["study"]["tables"])
+    blocks = build_blocks(stats, read_manifest(out_dir), out_dir, tables)
     md, page = contained(out_dir, "report.md"), contained(out_dir, "report.html")
     atomic_write_text(md, to_markdown(blocks))
     atomic_write_text(page, to_html(blocks, f"preshape report: {stats['study']['name']}", out_dir))

@@ -27,9 +27,22 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
     from matplotlib.typing import RcKeyType
 
-__all__ = ["COLORS", "DPI", "MODE_COLORS", "RC", "figure_style", "save_figure"]
+__all__ = [
+    "COLORS",
+    "DPI",
+    "MODE_COLORS",
+    "RC",
+    "SIMULATED_MARK",
+    "figure_style",
+    "save_figure",
+    "task_label",
+]
 
-DPI = 150
+#: 200 dpi: a 7.2 in figure is 1440 px, drawn at half that width in the report (sharp on HiDPI)
+DPI = 200
+
+#: stamped on every figure of a synthetic study, so an exported figure keeps its context
+SIMULATED_MARK = "simulated subjects (synthetic study)"
 
 #: Okabe–Ito colours (distinguishable with colour-vision deficiencies).
 COLORS = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#F0E442", "#000000")
@@ -62,6 +75,12 @@ RC: dict[RcKeyType, Any] = {
 }
 
 
+def task_label(task: str) -> str:
+    """A task id as a reader says it: ``plate_to_knob`` -> ``plate → knob``."""
+    start, sep, final = task.partition("_to_")
+    return f"{start} → {final}" if sep and start and final else task
+
+
 @contextmanager
 def figure_style() -> Iterator[None]:
     """Draw inside the fixed style (nothing leaks into the caller's rcParams)."""
@@ -69,8 +88,14 @@ def figure_style() -> Iterator[None]:
         yield
 
 
-def save_figure(fig: Figure, stem: Path) -> list[Path]:
-    """Save ``fig`` as ``stem.png`` and ``stem.pdf`` atomically, without varying metadata."""
+def save_figure(fig: Figure, stem: Path, mark: str | None = None) -> list[Path]:
+    """Save ``fig`` as ``stem.png`` and ``stem.pdf`` atomically, without varying metadata.
+
+    ``mark`` (e.g. :data:`SIMULATED_MARK`) is written in the bottom right corner.
+    """
+    if mark:
+        fig.text(0.995, 0.005, mark, ha="right", va="bottom", fontsize=6.0, color="#D55E00",
+                 fontstyle="italic")  # fmt: skip
     written = []
     for fmt, metadata in (
         ("png", {"Software": None}),

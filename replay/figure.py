@@ -1,9 +1,20 @@
 """The figure of one replayed trial: what a researcher looks at to understand it.
 
-Seven stacked panels over time: orientation error to each grasp configuration, the
-observations (eq. 1), online state and windowed intention against the true target, the
-user's toggle and when scaling was applied, |ω_i| against |ω_new| (eqs. 11–13), the arm's
-manipulability (with the damping threshold w0) and the smallest joint-limit margin.
+Seven stacked panels over time: orientation error to each grasp configuration (with the
+tolerance the supervisor accepts), the observations (eq. 1), online state and windowed
+intention against the true target, the user's toggle and when scaling was applied, |ω_i|
+against |ω_new| (eqs. 11–13; |ω_i| is drawn on top, so where the scaling leaves the command
+unchanged both are seen), the arm's manipulability and the smallest joint-limit margin.
+Vertical lines across every panel mark the change of intention and the completion.
+
+The manipulability panel shows Yoshikawa's measure sqrt(det(J Jᵀ)) of the arm's pose (J with
+translation rows in mm and rotation rows in rad, so the unit is mm³ up to the rad factors):
+a property of the pose alone. The controller's damping law uses the *weighted* measure
+sqrt(det(J W⁻¹ Jᵀ)) whose joint-limit weights W switch as joints approach their limits, so it
+jumps from frame to frame; it is drawn (with the damping threshold w0) only on request.
+
+A second run (``compare``, e.g. the closed-loop re-simulation of the same trial with changed
+parameters) is overlaid dashed on the error, state and angular-speed panels.
 
 A trial whose master stream was resampled or estimated also gets a figure of the master's
 angular speed (:func:`master_estimate_figure`): the recorded samples, slerp and the Kalman
@@ -22,11 +33,23 @@ from preshape.model import matrix_to_quat, quat_to_matrix, rotation_vector
 from preshape.replay.frame_math import quat_angle, rotation_increment_rows
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
     from preshape.model import GraspConfigurations
     from preshape.replay.master_estimate import MasterEstimate
     from preshape.replay.types import TrialResult
 
-__all__ = ["master_estimate_figure", "omega_i_speed", "target_index_over_time", "trial_figure"]
+__all__ = [
+    "MANIPULABILITY_UNIT",
+    "master_estimate_figure",
+    "omega_i_speed",
+    "target_index_over_time",
+    "trial_figure",
+    "unweighted_manipulability",
+]
+
+#: the manipulability panel's scale: values are divided by this and labelled with it
+MANIPULABILITY_UNIT = 1.0e8
 
 
 def target_index_over_time(
@@ -49,6 +72,39 @@ def _vec(frames: dict[str, np.ndarray], name: str) -> NDArray[np.float64]:
     return np.stack([frames[f"{name}_{c}"] for c in "xyz"], axis=1)
 
 
+def unweighted_manipulability(
+    frames: dict[str, np.ndarray], wmra_table: str = "2014"
+) -> NDArray[np.float64]:
+    """sqrt(det(J Jᵀ)) of each frame's joint angles (mm units of :mod:`replay.wmra`)."""
+    from preshape.replay.wmra import WMRA
+
+    q = np.stack([np.asarray(frames[f"q_{j}"], dtype=np.float64) for j in range(7)], axis=1)
+    return np.asarray(WMRA(wmra_table).manipulability(q), dtype=np.float64)
+
+
+def _errors_deg(
+    frames: dict[str, np.ndarray], configurations: GraspConfigurations
+) -> NDArray[np.float64]:
+    quat = np.stack([frames[f"gripper_q{c}"] for c in "xyzw"], axis=1)
+    desired_q = matrix_to_quat(configurations.desired_rotations)
+    return np.stack(
+        [
+            np.degrees(quat_angle(quat, np.broadcast_to(desired_q[j], quat.shape)))
+            for j in range(configurations.n)
+        ],
+        axis=1,
+    )
+
+
+def _end_time(result: TrialResult, info: dict[str, Any]) -> float | None:
+    """When the trial completed: a closed-loop run's own end, else the logged completion."""
+    if result.completed is not None:
+        return float(result.duration_s) if result.completed else None
+    if info.get("completed") and info.get("duration_s") is not None:
+        return float(info["duration_s"])
+    return None
+
+
 def trial_figure(
     result: TrialResult,
     configurations: GraspConfigurations,
@@ -56,15 +112,29 @@ def trial_figure(
     path: str | os.PathLike[str],
     *,
     w0: float | None = None,
+    weighted: bool = False,
+    tolerance_deg: float | None = None,
+    wmra_table: str = "2014",
+    compare: TrialResult | None = None,
+    compare_label: str = "",
+    title: str | None = None,
+    mark: str | None = None,
 ) -> None:
     """Draw the trial's figure to ``path`` (PNG, matplotlib's Agg backend).
 
     Args:
         result: the replayed trial (status ok).
         configurations: its grasp configurations.
-        info: the trial's row of ``trials.parquet`` (target, change, mode, phase).
+        info: the trial's row of ``trials.parquet`` (target, change, mode, phase, completion).
         path: the output file (written as given; the caller keeps it inside its output dir).
-        w0: the damping threshold of the WMRA controller, drawn on the manipulability panel.
+        w0: the damping threshold of the WMRA controller, drawn with the weighted measure.
+        weighted: also draw the weighted manipulability the damping law uses.
+        tolerance_deg: the orientation error accepted as aligned (a line on the error panel).
+        wmra_table: the DH table of the arm (for the unweighted manipulability).
+        compare: a second run of the same trial, overlaid dashed (e.g. closed loop).
+        compare_label: what the second run is (legend text).
+        title: the figure's title (default: trial id, replay mode and trial kind).
+        mark: a note in the bottom right corner (e.g. "simulated subjects").
     """
     import matplotlib
 
@@ -75,25 +145,37 @@ def trial_figure(
     t = f["t_s"]
     names = configurations.names
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    quat = np.stack([f[f"gripper_q{c}"] for c in "xyzw"], axis=1)
-    desired_q = matrix_to_quat(configurations.desired_rotations)
     truth = target_index_over_time(info, configurations, t)
+    other = compare.frames if compare is not None and compare.status == "ok" else None
+    label_b = compare_label or (compare.replay_mode if compare is not None else "")
 
     fig, axes = plt.subplots(7, 1, figsize=(10, 15), sharex=True, constrained_layout=True)
     ax = axes[0]
+    err = _errors_deg(f, configurations)
     for j, name in enumerate(names):
-        err = quat_angle(quat, np.broadcast_to(desired_q[j], quat.shape))
-        ax.plot(t, np.degrees(err), color=colors[j % len(colors)], label=name)
+        ax.plot(t, err[:, j], color=colors[j % len(colors)], label=name)
+    if other is not None:
+        err_b = _errors_deg(other, configurations)
+        for j, name in enumerate(names):
+            ax.plot(other["t_s"], err_b[:, j], color=colors[j % len(colors)], ls="--", lw=0.9,
+                    label=f"{name} ({label_b})")  # fmt: skip
+    if tolerance_deg is not None:
+        ax.axhline(tolerance_deg, color="k", ls=":", lw=0.8, label=f"tolerance {tolerance_deg:g}°")
     ax.set_ylabel("orientation error (deg)")
     ax.legend(loc="upper right", fontsize="small")
-    if info.get("phase") is None:
-        kind = "master-only recording" if not info.get("has_arm", True) else "trial"
-        ax.set_title(f"{result.trial_id} — {result.replay_mode} replay of a {kind}")
-    else:
-        ax.set_title(
-            f"{result.trial_id} — {result.replay_mode} replay, {info.get('mode')} "
-            f"{info.get('phase')} trial, task {info.get('task') or info.get('target')}"
-        )
+    if title is None:
+        if info.get("phase") is None:
+            kind = "master-only recording" if not info.get("has_arm", True) else "trial"
+            title = f"{result.trial_id} — {result.replay_mode} replay of a {kind}"
+        else:
+            task = str(info.get("task") or info.get("target"))
+            start, sep, final = task.partition("_to_")
+            task = f"{start} → {final}" if sep else task
+            title = (
+                f"{result.trial_id} — {result.replay_mode} replay, {info.get('mode')} "
+                f"{info.get('phase')} trial, task {task}"
+            )
+    ax.set_title(title)
 
     ax = axes[1]
     for j, name in enumerate(names):
@@ -104,6 +186,9 @@ def trial_figure(
     ax = axes[2]
     ax.step(t, f["online_state"], where="post", color="0.6", lw=0.8, label="online state")
     ax.step(t, f["intention"], where="post", color="C0", lw=1.6, label="windowed intention")
+    if other is not None:
+        ax.step(other["t_s"], other["intention"], where="post", color="C1", lw=1.0, ls="--",
+                label=f"windowed intention ({label_b})")  # fmt: skip
     if (truth >= 0).any():
         ax.step(t, truth, where="post", color="k", ls="--", lw=1.0, label="true target")
     ax.set_yticks(range(-1, len(names)), ["undecided", *names])
@@ -127,16 +212,34 @@ def trial_figure(
     ax.legend(loc="upper right", fontsize="small")
 
     ax = axes[4]
-    ax.plot(t, np.linalg.norm(_vec(f, "omega_i"), axis=1), color="0.4", label="|ω_i| (master)")
-    ax.plot(t, np.linalg.norm(_vec(f, "omega_new"), axis=1), color="C1", label="|ω_new| (sent)")
+    # |ω_new| first, |ω_i| on top and thinner: where the scaling leaves the command as it is
+    # (unassisted, or not applied) the two coincide and both stay visible
+    ax.plot(t, np.linalg.norm(_vec(f, "omega_new"), axis=1), color="C1", lw=1.8,
+            label="|ω_new| (sent)", zorder=2)  # fmt: skip
+    ax.plot(t, np.linalg.norm(_vec(f, "omega_i"), axis=1), color="0.2", lw=0.8,
+            label="|ω_i| (master)", zorder=3)  # fmt: skip
+    if other is not None:
+        ax.plot(other["t_s"], np.linalg.norm(_vec(other, "omega_new"), axis=1), color="C4",
+                lw=0.8, ls="--", label=f"|ω_new| ({label_b})", zorder=1)  # fmt: skip
     ax.set_ylabel("angular speed (rad/s)")
     ax.legend(loc="upper right", fontsize="small")
 
     ax = axes[5]
-    ax.plot(t, f["manipulability"], color="C4", label="w = sqrt(det(J W⁻¹ Jᵀ))")
-    if w0 is not None:
-        ax.axhline(w0, color="k", ls=":", lw=0.8, label="w0 (damping below)")
-    ax.set_ylabel("manipulability")
+    w = unweighted_manipulability(f, wmra_table) / MANIPULABILITY_UNIT
+    ax.plot(t, w, color="C4", label="sqrt(det(J Jᵀ)) of the pose")
+    damped = np.asarray(f.get("damping", np.zeros(len(t))), dtype=float) > 0
+    if damped.any():
+        ax.fill_between(t, 0, float(np.nanmax(w)) if np.isfinite(w).any() else 1.0,
+                        where=damped, step="post", color="C3", alpha=0.15, lw=0,
+                        label="damping on (weighted w < w0)")  # fmt: skip
+    if weighted:
+        ax.plot(t, f["manipulability"] / MANIPULABILITY_UNIT, color="0.5", lw=0.6,
+                label="weighted sqrt(det(J W⁻¹ Jᵀ)) (damping law)")  # fmt: skip
+        if w0 is not None:
+            ax.axhline(w0 / MANIPULABILITY_UNIT, color="k", ls=":", lw=0.8,
+                       label="w0 (damping below)")  # fmt: skip
+    ax.set_ylabel("manipulability\n(10⁸ mm³; J in mm, rad)")
+    ax.set_ylim(bottom=0.0)
     ax.legend(loc="upper right", fontsize="small")
 
     ax = axes[6]
@@ -145,8 +248,38 @@ def trial_figure(
     ax.set_ylabel("min joint-limit margin (deg)")
     ax.set_xlabel("time since trial start (s)")
 
-    fig.savefig(path, dpi=110, metadata={"Software": None})
+    _event_lines(axes, info, _end_time(result, info), compare, label_b)
+    if mark:
+        fig.text(0.995, 0.002, mark, ha="right", va="bottom", fontsize=7, color="#D55E00",
+                 fontstyle="italic")  # fmt: skip
+    fig.savefig(path, format="png", dpi=110, metadata={"Software": None})
     plt.close(fig)
+
+
+def _event_lines(
+    axes: Any,
+    info: dict[str, Any],
+    end_s: float | None,
+    compare: TrialResult | None,
+    label_b: str,
+) -> None:
+    """Change of intention and completion as vertical lines on every panel (labelled once)."""
+    change_t = info.get("change_time_s")
+    lines: list[tuple[float, str, str, str]] = []
+    if change_t is not None and np.isfinite(change_t):
+        lines.append((float(change_t), "#D55E00", "--", "change of intention"))
+    if end_s is not None:
+        lines.append((end_s, "#009E73", "-", "completed"))
+    if compare is not None and compare.completed:
+        lines.append((float(compare.duration_s), "#CC79A7", "-.", f"completed ({label_b})"))
+    first: Axes = axes[0]
+    for x, color, ls, label in lines:
+        for k, ax in enumerate(axes):
+            ax.axvline(
+                x, color=color, ls=ls, lw=0.9, label=label if ax is first and k == 0 else None
+            )
+    if lines:
+        first.legend(loc="upper right", fontsize="small")
 
 
 def omega_i_speed(t_s: NDArray[np.float64], quat: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -9,6 +9,7 @@ import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from preshape.analysis.report import fmt_p, fmt_t
@@ -72,8 +73,11 @@ def test_figures_are_byte_identical_on_a_second_run(report: Path, tmp_path: Path
     tables = report.parent / "tables"
     argv = ["report", "--tables", str(tables), "--replay", str(replay), "--out", str(again)]
     assert main(argv) == 0
-    for f in sorted((report / "figures").iterdir()):
-        assert (again / "figures" / f.name).read_bytes() == f.read_bytes(), f.name
+    files = sorted(f for f in (report / "figures").rglob("*") if f.is_file())
+    assert any(f.parent.name == "trials" for f in files)
+    for f in files:
+        rel = f.relative_to(report)
+        assert (again / rel).read_bytes() == f.read_bytes(), rel
     assert (again / "report.html").read_bytes() == (report / "report.html").read_bytes()
 
 
@@ -85,7 +89,12 @@ def test_html_is_self_contained(report: Path) -> None:
     assert srcs
     assert all(s.startswith("data:image/png;base64,") for s in srcs)
     assert "<link" not in page
-    assert "<script" not in page
+    # one inline script (the table's sorting and filtering), nothing loaded from elsewhere
+    assert page.count("<script") == 1
+    assert "<script>" in page
+    # links are relative paths inside the report folder, or anchors in the page
+    for href in re.findall(r'href="([^"]*)"', page):
+        assert href.startswith("#") or (report / href).is_file(), href
 
 
 def test_synthetic_study_says_so_on_top(report: Path, tmp_path: Path) -> None:
@@ -103,7 +112,7 @@ def test_side_by_side_table_has_the_papers_column_and_this_runs(report: Path) ->
     rows = {r.split("|")[1].strip(): r for r in section.splitlines() if r.startswith("| ")}
     sv = stats["completion"]["primary"]["savings"]
     for task, paper in {"knob": 45, "plate": 34, "plate_to_knob": 25, "knob_to_plate": 39}.items():
-        cells = [c.strip() for c in rows[task].split("|")[1:-1]]
+        cells = [c.strip() for c in rows[task.replace("_to_", " → ")].split("|")[1:-1]]
         assert cells[1] == f"{paper} %"
         assert cells[2] == f"{100 * sv['per_task'][task]['mean']:.1f} %"
     overall = [c.strip() for c in rows["overall (unweighted mean of tasks)"].split("|")[1:-1]]
@@ -144,7 +153,8 @@ def test_the_papers_numbers_are_never_used_in_a_computation() -> None:
             }
         )
         if "preshape.analysis.paper_reported" in imported:
-            assert path.name == "report.py", path
+            # the report's column and the forest plot's marks: display, no computation
+            assert path.name in {"report.py", "figures.py"}, path
 
 
 def test_report_needs_stats_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -160,3 +170,98 @@ def test_apa_formatting() -> None:
     assert fmt_p(0.2) == "p = .200"
     assert fmt_p(None) == "p = n/a"
     assert fmt_t(-4.4567, 4) == "t(4) = -4.46"
+
+
+def test_summary_leads_and_provenance_ends(report: Path) -> None:
+    md = (report / "report.md").read_text()
+    headings = re.findall(r"^## (.*)$", md, re.M)
+    assert headings[0] == "Summary"
+    assert headings[-1] == "Study and provenance"
+    summary = md.split("## Summary")[1].split("\n## ")[0]
+    stats = json.loads((report / "stats.json").read_text())
+    o = stats["completion"]["primary"]["savings"]["overall"]
+    assert f"{100 * o['mean']:.1f} % less time overall" in summary
+    assert "the paper reported 36 %" in summary
+    n = stats["completion"]["primary"]["n_trials"]
+    assert (
+        f"{n - stats['completion']['primary']['n_incomplete']} of {n} comparison trials" in summary
+    )
+    assert "simulated subjects" in summary
+    assert "plate → knob" in summary
+    visible = re.sub(r"\]\([^)]*\)", "]", md)  # link targets are file names, not text
+    assert "plate_to_knob" not in visible
+
+
+def test_subject_level_overall_test_is_reported(report: Path) -> None:
+    stats = json.loads((report / "stats.json").read_text())
+    o = stats["completion"]["primary"]["paired_t_overall"]
+    assert o["n"] == 3
+    assert o["subjects"] == ["S01", "S02", "S03"]
+    md = (report / "report.md").read_text()
+    row = next(r for r in md.splitlines() if r.startswith("| overall (each subject's mean log"))
+    assert f"t({o['df']}) = {o['t']:.2f}" in row
+    forest = (report / "figures" / "forest_savings.csv").read_text().splitlines()
+    assert forest[0] == "task,estimator,saving,ci_low,ci_high,p"
+    paired = [r for r in forest if r.startswith("overall,paired t")]
+    assert len(paired) == 1
+    assert float(paired[0].split(",")[2]) == pytest.approx(o["saving"], rel=1e-9)
+    assert "overall,paper reported,0.36,,," in forest
+
+
+def test_statistics_text_states_assumptions_not_a_fixed_ranking(report: Path) -> None:
+    md = (report / "report.md").read_text()
+    assert "the more conservative per-task tests" not in md
+    assert "Neither is the more conservative in general" in md
+    assert "it assumes the subjects are independent" in md
+
+
+def test_every_figure_links_its_pdf_and_data(report: Path) -> None:
+    manifest = json.loads((report / "figures" / "figures.json").read_text())["figures"]
+    md = (report / "report.md").read_text()
+    for f in manifest:
+        assert f["data"], f["name"]
+        pdf = next(n for n in f["files"] if n.endswith(".pdf"))
+        assert f"[PDF](figures/{pdf})" in md
+        for d in f["data"]:
+            assert (report / d).is_file(), d
+            assert f"({d})" in md
+
+
+def test_per_trial_table_lists_every_trial_and_links_drawn_figures(report: Path) -> None:
+    md = (report / "report.md").read_text()
+    section = md.split("## Every trial")[1].split("\n## ")[0]
+    rows = [r for r in section.splitlines() if r.startswith("| ") and "---" not in r][1:]
+    comp = (report / "tables" / "completion_times.csv").read_text().splitlines()[1:]
+    det = (report / "tables" / "detection.csv").read_text().splitlines()[1:]
+    assert len(rows) == len(comp) + len(det)
+    drawn = sorted(p.name for p in (report / "figures" / "trials").glob("*.png"))
+    assert drawn
+    for name in drawn:
+        assert f"(figures/trials/{name})" in section
+
+
+def test_figures_of_a_synthetic_study_are_marked(report: Path, tmp_path: Path) -> None:
+    from PIL import Image
+
+    def corner(path: Path) -> int:
+        im = Image.open(path).convert("RGB")
+        w, h = im.size
+        box = im.crop((int(0.6 * w), int(0.95 * h), w, h))
+        # the mark is orange (#D55E00): count its pixels
+        px = np.asarray(box, dtype=np.int64)
+        r, g, b = px[..., 0], px[..., 1], px[..., 2]
+        return int(((r > 180) & (g > 60) & (g < 140) & (b < 60)).sum())
+
+    assert corner(report / "figures" / "fig7_knob.png") > 20
+    real = _pipeline(tmp_path, seed=None)
+    assert corner(real / "figures" / "fig7_knob.png") == 0
+
+
+def test_outputs_get_the_users_permissions(report: Path) -> None:
+    import os
+    import stat
+
+    mask = os.umask(0)
+    os.umask(mask)
+    for name in ("report.html", "report.md", "stats.json", "tables/completion_times.csv"):
+        assert stat.S_IMODE((report / name).stat().st_mode) == 0o666 & ~mask, name
