@@ -24,10 +24,12 @@ EXECUTOR ?= sequential
 WORKERS ?= 2
 HOLDOUT ?=
 
-.PHONY: help setup test lint typecheck format bench clean analysis data tables model replay stats figures report replay-trial
+.PHONY: help setup browser test lint typecheck format bench clean analysis data tables model replay stats figures report replay-trial
 
+# colour only on a terminal (and not with NO_COLOR): piped or logged help is plain text
 help: ## list the targets
-	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
+	@if [ -t 1 ] && [ -z "$${NO_COLOR:-}" ]; then on=$$'\033[36m'; off=$$'\033[0m'; else on=; off=; fi; \
+	grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -v on="$$on" -v off="$$off" 'BEGIN {FS = ":.*## "}; {printf "  %s%-14s%s %s\n", on, $$1, off, $$2}'
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -37,7 +39,15 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP) ## create .venv and install the project with its test extra (redone when pyproject.toml changes)
 
-test: $(STAMP) ## run ruff, mypy and the test suite
+# The browser test renders the report in Debian's chromium: installed here when missing and
+# apt-get can (root, Debian); otherwise skipped quietly, and the test says why it skipped.
+browser: ## install Debian's chromium for the report's browser test, if missing and possible
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || \
+	{ command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ] && \
+	  { apt-get update -qq >/dev/null && apt-get install -y -qq chromium >/dev/null; } || \
+	  echo "make: chromium not installed; the report's browser test will be skipped" >&2; }
+
+test: $(STAMP) browser ## run ruff, mypy and the test suite
 	$(BIN)/ruff check --quiet .
 	$(BIN)/ruff format --check --quiet .
 	@$(MAKE) --no-print-directory typecheck
@@ -135,12 +145,19 @@ $(REPORT)/stats.json: $(REPLAY)/.complete $(TABLES)/.complete $(MODEL) $(call co
 
 stats: $(REPORT)/stats.json ## compute the estimands and statistics
 
-$(REPORT)/figures/.complete: $(REPORT)/stats.json $(REPLAY)/.complete $(call code,analysis) | $(STAMP)
+# TRIALS=all draws every trial's figure (linked from the report's per-trial table); the default
+# draws a chosen few; TRIALS=ID,ID names them.
+TRIALS ?= default
+ifneq ($(filter $(PIPELINE_GOALS),$(MAKECMDGOALS)),)
+FIGURES_SETTINGS := $(call settings,figures,trials=$(TRIALS))
+endif
+
+$(REPORT)/figures/.complete: $(REPORT)/stats.json $(REPLAY)/.complete $(FIGURES_SETTINGS) $(call code,analysis) | $(STAMP)
 	@rm -f $@
-	$(PRESHAPE) report --figures-only --tables $(TABLES) --replay $(REPLAY) --out $(REPORT)
+	$(PRESHAPE) report --figures-only --tables $(TABLES) --replay $(REPLAY) --out $(REPORT) --trials $(TRIALS)
 	@touch $@
 
-figures: $(REPORT)/figures/.complete ## draw the report figures
+figures: $(REPORT)/figures/.complete ## draw the report figures (TRIALS=all: every trial's too)
 
 $(REPORT)/report.html: $(REPORT)/figures/.complete $(REPORT)/stats.json $(call code,analysis) | $(STAMP)
 	$(PRESHAPE) report --no-figures --tables $(TABLES) --replay $(REPLAY) --out $(REPORT)

@@ -61,7 +61,13 @@ PAPER_FALLBACK: dict[str, Any] = {
 
 
 def _mark_paper(
-    ax: Any, x: Any, y: Any, *, ms: float = 16, mew: float | None = None, label: str = "paper"
+    ax: Any,
+    x: Any,
+    y: Any,
+    *,
+    ms: float = 16,
+    mew: float | None = None,
+    label: str = "paper's setting (this run's value at it)",
 ) -> None:
     """The paper's setting (s_up = 3, s_down = 0.2, W = 100, A_ii = 0.9): one open star."""
     style: dict[str, Any] = {"marker": "*", "ms": ms, "mfc": "none", "mec": "k", "ls": "none"}
@@ -337,7 +343,9 @@ def _latency(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> str:
     if math.isfinite(y):
         _mark_paper(ax, paper["window"], y)
     else:
-        ax.axvline(paper["window"], color="k", ls=":", label="paper (W = 100, A_ii = 0.9)")
+        ax.axvline(
+            paper["window"], color="k", ls=":", label="paper's setting (W = 100, A_ii = 0.9)"
+        )
     ax.set_xlabel("window length W (frames)")
     ax.set_ylabel("median frames to detection\n(∞ when half never detected: not drawn)")
     ax.set_title(f"detection latency ({how})", fontsize=9)
@@ -373,7 +381,7 @@ def _tradeoff(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> None:
     if is_paper.any():
         _mark_paper(ax, est.loc[is_paper, "wrong_assist_s"], y[is_paper.to_numpy()])
     else:
-        _mark_paper(ax, [], [], ms=12, label="paper (not in this sweep)")
+        _mark_paper(ax, [], [], ms=12, label="paper's setting (not in this sweep)")
     ax.set_xlabel("assistance toward a wrong configuration (s per trial)")
     ax.set_ylabel("mean saving (%) [95% bootstrap CI]" if closed else "median frames to detection")
     ax.set_title(
