@@ -179,6 +179,12 @@ _JIT = {"fastmath": False, "error_model": "numpy", "nogil": True}
 #: nothing (its work arrays come from the drivers), and the atomic reference-count updates of
 #: the arrays it passes around otherwise cost several times its arithmetic
 _HOT = {**_JIT, "_nrt": False}
+#: the pieces of the frame (kinematics, solve, decoder, quaternion) are inlined into the frame
+#: (numba's IR inlining): a call between compiled functions passes every field of every record
+#: as a separate argument, which cost about as much as the kinematics, the solve and the
+#: decoder together. The frame itself stays one call from its driver: inlining it too saves
+#: another ~90 ns per frame-step but doubles the cold compile time (10 s → 17 s here).
+_INLINE = {**_HOT, "inline": "always"}
 
 
 def _jit(options: dict) -> Callable[[Callable], Callable]:
@@ -201,13 +207,13 @@ def _jit(options: dict) -> Callable[[Callable], Callable]:
 _NAN = math.nan
 
 
-@_jit(_HOT)
+@_jit(_INLINE)
 def _nan_max(a, b):  # pragma: no cover - compiled
     """max(a, b) that propagates NaN, as ``np.maximum`` (and ``ndarray.max``) do."""
     return a if math.isnan(a) or a >= b else b
 
 
-@_jit(_HOT)
+@_jit(_INLINE)
 def _chain(q, table, Rg, pg, J, sc):  # pragma: no cover - compiled
     """Gripper pose (Rg 3×3, pg mm) and Jacobian J (6×7, [v; ω]) of one trial's q (7,).
 
@@ -262,7 +268,7 @@ def _chain(q, table, Rg, pg, J, sc):  # pragma: no cover - compiled
         pg[c] = r[c, 0]
 
 
-@_jit(_HOT)
+@_jit(_INLINE)
 def _forward(M, f):  # pragma: no cover - compiled
     """Forward elimination of [A | b] stored transposed (7 × 6), as ``WMRA._forward``."""
     for j in range(5):
@@ -276,7 +282,7 @@ def _forward(M, f):  # pragma: no cover - compiled
                 M[c, j + 1 + m] = M[c, j + 1 + m] - mcj * f[m]
 
 
-@_jit(_HOT)
+@_jit(_INLINE)
 def _step(q, xd, gprev, J, arm, dt, sc):  # pragma: no cover - compiled
     """One USF resolved-rate step of one trial (``WMRA.step``'s law); returns (λ², w).
 
@@ -376,10 +382,10 @@ def _step(q, xd, gprev, J, arm, dt, sc):  # pragma: no cover - compiled
 
 
 #: the windowed-intention rule, the online decoder's own function compiled (one source)
-_windowed_intention = _jit(_HOT)(windowed_intention)
+_windowed_intention = _jit(_INLINE)(windowed_intention)
 
 
-@_jit(_HOT)
+@_jit(_INLINE)
 def _decode(obs, b, con, st, sc):  # pragma: no cover - compiled
     """One online step of trial b (``OnlineDecoder._batch_step``); returns (state, intention).
 
@@ -467,7 +473,6 @@ def _decode(obs, b, con, st, sc):  # pragma: no cover - compiled
 @_jit(_HOT)
 def _frame(
     b,
-    t,
     omega_i,
     v_mm,
     master_p,
@@ -482,7 +487,7 @@ def _frame(
     st,
     sc,
 ):  # pragma: no cover - compiled
-    """Frame t of trial b from the pose and Jacobian of its current q (the engine's frame).
+    """One frame of trial b from the pose and Jacobian of its current q (the engine's frame).
 
     Writes the record row (layout ``con.offsets``), irow and brow; leaves q_{t+1} in
     sc.q_new and |∂H/∂q| in sc.grad_abs, and copies them into the trial's state.
@@ -641,41 +646,19 @@ def frame_batch(
     the record rows rec_f (B, width), rec_i (B, 2), rec_b (B, 3); the constants ``con``
     (:class:`KernelConstants`) and the state ``st`` (:class:`TrialArrays`). State arrays are
     updated in place; rows that are not active are neither read nor written.
+
+    It is the open loop's driver run for one frame: every stream is a (B, 1, ·) view.
     """
-    _frame_rows(
-        t, omega_i, v_mm, master_p, master_q, clutch, toggle, active, available, rec_f, rec_i,
-        rec_b, con, st, _scratch(con.C.shape[0]),
+    B = active.shape[0]
+    lengths = np.empty(B, dtype=np.int64)
+    for b in range(B):
+        lengths[b] = 1 if active[b] else 0
+    _run(
+        lengths, omega_i.reshape(B, 1, 3), v_mm.reshape(B, 1, 3), master_p.reshape(B, 1, 3),
+        np.empty((1, 1, 3, 3)), master_q.reshape(B, 1, 4), clutch.reshape(B, 1),
+        toggle.reshape(B, 1), available, rec_f.reshape(B, 1, rec_f.shape[1]),
+        rec_i.reshape(B, 1, 2), rec_b.reshape(B, 1, 3), con, st, _scratch(con.C.shape[0]),
     )  # fmt: skip
-
-
-@_jit(_HOT)
-def _frame_rows(
-    t,
-    omega_i,
-    v_mm,
-    master_p,
-    master_q,
-    clutch,
-    toggle,
-    active,
-    available,
-    rec_f,
-    rec_i,
-    rec_b,
-    con,
-    st,
-    sc,
-):  # pragma: no cover - compiled
-    q, Rg, pg, J = st.q, st.Rg, st.pg, st.J
-    table = con.arm.table
-    for b in range(q.shape[0]):
-        if not active[b]:
-            continue
-        _frame(
-            b, t, omega_i[b], v_mm[b], master_p[b], master_q[b], clutch[b], toggle[b],
-            available[b], rec_f[b], rec_i[b], rec_b[b], con, st, sc,
-        )  # fmt: skip
-        _chain(q[b], table, Rg[b], pg[b], J[b], sc)
 
 
 @_jit(_JIT)
@@ -704,19 +687,20 @@ def open_loop_batch(
     stylus quaternion columns are derived from R_all (B, T_max, 3, 3) with Shepperd's method,
     as the gripper's are.
     """
-    _open_loop_rows(
-        lengths, omega_all, v_all, p_all, R_all, clutch_all, toggle_all, available, rec_f, rec_i,
-        rec_b, con, st, _scratch(con.C.shape[0]),
+    _run(
+        lengths, omega_all, v_all, p_all, R_all, np.empty((1, 0, 4)), clutch_all,
+        toggle_all, available, rec_f, rec_i, rec_b, con, st, _scratch(con.C.shape[0]),
     )  # fmt: skip
 
 
 @_jit(_HOT)
-def _open_loop_rows(
+def _run(
     lengths,
     omega_all,
     v_all,
     p_all,
     R_all,
+    mq_all,
     clutch_all,
     toggle_all,
     available,
@@ -727,25 +711,36 @@ def _open_loop_rows(
     st,
     sc,
 ):  # pragma: no cover - compiled
+    """The one driver of the frame: trial b runs frames 0..lengths[b]−1 of its streams.
+
+    After each frame the pose and Jacobian of q_{t+1} (what the next frame and the operator
+    see). The stylus quaternion is read from mq_all (B, T, 4), or derived from R_all when
+    mq_all holds no frames (a run-time test: a flag argument would be typed as a literal and
+    compile the driver once per value).
+    """
+    derive_mq = mq_all.shape[1] == 0
     q, Rg, pg, J = st.q, st.Rg, st.pg, st.J
     table = con.arm.table
-    mq = sc.mq
     for b in range(q.shape[0]):
         for t in range(lengths[b]):
-            R = R_all[b, t]
-            _quat(
-                R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1],
-                R[2, 2], mq, 0,
-            )  # fmt: skip
+            if derive_mq:
+                R = R_all[b, t]
+                _quat(
+                    R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1],
+                    R[2, 2], sc.mq, 0,
+                )  # fmt: skip
+                mq = sc.mq
+            else:
+                mq = mq_all[b, t]
             _frame(
-                b, t, omega_all[b, t], v_all[b, t], p_all[b, t], mq, clutch_all[b, t],
+                b, omega_all[b, t], v_all[b, t], p_all[b, t], mq, clutch_all[b, t],
                 toggle_all[b, t], available[b], rec_f[b, t], rec_i[b, t], rec_b[b, t], con, st,
                 sc,
             )  # fmt: skip
             _chain(q[b], table, Rg[b], pg[b], J[b], sc)
 
 
-@_jit(_HOT)
+@_jit(_INLINE)
 def _quat(m00, m01, m02, m10, m11, m12, m20, m21, m22, out, o):  # pragma: no cover - compiled
     """Unit quaternion (x, y, z, w), w ≥ 0, of a rotation into out[o:o+4].
 
