@@ -76,9 +76,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--mode",
-        choices=("fidelity", "counterfactual"),
+        choices=("fidelity", "counterfactual", "closed-loop"),
         default=None,
-        help="default fidelity; any override below makes it counterfactual",
+        help="default fidelity; any override below makes it counterfactual (open loop: the "
+        "logged stylus); closed-loop re-simulates a synthetic trial's operator against the "
+        "changed system",
+    )
+    # issue 13: the closed-loop "what if", the toggle of recordings without one, the figure
+    parser.add_argument(
+        "--study", default=None, help="closed loop: the trial's study (name or file)"
+    )
+    parser.add_argument(
+        "--assist-toggle",
+        default=None,
+        metavar="on|off|T0-T1,...",
+        help="set the assistance toggle (always on, off, or on in these intervals, seconds)",
+    )
+    parser.add_argument(
+        "--weighted-manipulability",
+        action="store_true",
+        help="figure: also the weighted manipulability the damping law uses",
     )
     over = parser.add_argument_group("parameter overrides (counterfactual replay)")
     over.add_argument("--s-up", type=float, default=None, help="eq. 12 factor along ω_d")
@@ -371,6 +388,8 @@ def _replay(args: argparse.Namespace) -> int:
         raise ReplayError("give either a TRIAL_ID or --all")
     if args.out_mcap is not None and not args.trial_id:
         raise ReplayError("--out-mcap is for one trial (TRIAL_ID)")
+    if args.mode == "closed-loop" and not args.trial_id:
+        raise ReplayError("--mode closed-loop is for one trial (TRIAL_ID)")
     hmm = _load_model(args.model, args.transmat_diag)
     overrides = _overrides(args)
     counterfactual = bool(overrides) or args.transmat_diag is not None
@@ -379,6 +398,8 @@ def _replay(args: argparse.Namespace) -> int:
             "parameter overrides make the replay counterfactual; drop --mode fidelity"
         )
     mode = "counterfactual" if counterfactual else (args.mode or "fidelity")
+    if args.mode == "closed-loop":
+        mode = "closed-loop"
     phases = [p.strip() for p in args.phase.split(",")] if args.phase else None
     trials = load_trials(
         args.tables,
@@ -401,6 +422,13 @@ def _replay(args: argparse.Namespace) -> int:
                 "fidelity"
             )
         mode = "counterfactual"
+    if args.assist_toggle is not None:  # issue 13: a recording replayed with the toggle set
+        from preshape.replay.whatif import with_assist_toggle
+
+        if args.mode == "fidelity":
+            raise ReplayError("--assist-toggle changes the logged input; drop --mode fidelity")
+        trials = [with_assist_toggle(tt, args.assist_toggle) for tt in trials]
+        mode = "closed-loop" if args.mode == "closed-loop" else "counterfactual"
     groups = _groups(trials)
     n_conf = {conf.n for conf, _, _ in groups}
     if len(n_conf) != 1:
@@ -420,15 +448,22 @@ def _replay(args: argparse.Namespace) -> int:
     if args.trial_id:
         tt = trials[0]
         config = configs[0]
+        if args.mode == "closed-loop":  # issue 13: re-simulate the trial's operator
+            from preshape.replay.whatif import closed_loop_replay
+
+            return closed_loop_replay(args, hmm, tt, config, overrides, meta)
         res = EngineFactory.from_parts(hmm, tt.configurations, config)().run_open_loop(
             [tt.trial], mode
         )[0]
 
         def extra(tmp: Path, _rows: list[TrialResult]) -> None:
             if res.status == "ok":
+                from preshape.replay.whatif import figure_options
                 from preshape.replay.wmra import W0
 
-                trial_figure(res, tt.configurations, tt.info, tmp / f"{res.trial_id}.png", w0=W0)
+                opts = figure_options(tt, args)
+                png = tmp / f"{res.trial_id}.png"
+                trial_figure(res, tt.configurations, tt.info, png, w0=W0, **opts)
                 if tt.info.get("recorded_rate_hz") is not None or estimation["trials"]:
                     master_png = tmp / f"{res.trial_id}_master.png"
                     _master_figure(master_png, loaded[0], tt, config.rate_hz, estimation)

@@ -1,0 +1,147 @@
+"""``preshape replay TRIAL --mode closed-loop``: a synthetic trial's operator re-simulated against
+a changed system, and ``--assist-toggle`` for recordings without a toggle (issue 13)."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from preshape.cli import main
+from preshape.replay import ReplayError
+from preshape.replay.whatif import parse_toggle
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """A one-subject synthetic study: logs, tables and the study's own model."""
+    root = tmp_path_factory.mktemp("whatif")
+    text = (REPO / "datasets" / "studies" / "smoke.toml").read_text(encoding="utf-8")
+    text = re.sub(r"(?m)^subjects = \d+", "subjects = 1", text)
+    text = re.sub(r'(?m)^name = "smoke"', 'name = "whatif"', text)
+    study = root / "whatif.toml"
+    study.write_text(text, encoding="utf-8")
+    raw, tables = root / "raw", root / "tables"
+    assert main(["synth", "--study", str(study), "--out", str(raw)]) == 0
+    assert main(["ingest", str(raw), "--out", str(tables), "--study", "whatif"]) == 0
+    trials = pq.read_table(tables / "trials.parquet").to_pandas()
+    return {"root": root, "study": study, "tables": tables, "model": raw / "hmm.json",
+            "trials": trials}  # fmt: skip
+
+
+def _trial(synth: dict[str, Any], mode: str) -> Any:
+    t = synth["trials"]
+    rows = t[(t["phase"] == "compare") & (t["mode"] == mode) & t["completed"]]
+    return rows.sort_values("trial_id").iloc[0]
+
+
+def _closed_loop(synth: dict[str, Any], trial_id: str, out: Path, *extra: str) -> int:
+    argv = ["replay", trial_id, "--tables", str(synth["tables"]), "--model", str(synth["model"])]
+    argv += ["--out", str(out), "--mode", "closed-loop", "--study", str(synth["study"])]
+    return main([*argv, *extra])
+
+
+def test_closed_loop_without_changes_reproduces_the_logged_completion(
+    synth: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    row = _trial(synth, "assisted")
+    assert _closed_loop(synth, row["trial_id"], tmp_path / "same") == 0
+    out = capsys.readouterr().out
+    assert f"completion (logged):      completed in {row['duration_s']:.2f} s" in out
+    assert (
+        f"completion (closed loop): completed in {row['duration_s']:.2f} s (the same time)" in out
+    )
+    run = pq.read_table(tmp_path / "same" / "trials.parquet").to_pylist()[0]
+    assert run["replay_mode"] == "closed-loop"
+    assert run["duration_s"] == pytest.approx(row["duration_s"], abs=1e-9)
+
+
+def test_closed_loop_with_changed_scaling_prints_both_times_and_draws_both(
+    synth: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    row = _trial(synth, "assisted")
+    out_dir = tmp_path / "changed"
+    assert _closed_loop(synth, row["trial_id"], out_dir, "--s-up", "1", "--s-down", "1") == 0
+    out = capsys.readouterr().out
+    assert "with s_up = 1, s_down = 1" in out
+    logged = re.search(r"completion \(logged\): +completed in ([0-9.]+) s", out)
+    new = re.search(
+        r"completion \(closed loop\): +(?:completed|not completed \(time-out\)) in ([0-9.]+) s", out
+    )
+    assert logged
+    assert new
+    assert float(logged.group(1)) == pytest.approx(row["duration_s"], abs=0.01)
+    run = pq.read_table(out_dir / "trials.parquet").to_pylist()[0]
+    assert float(new.group(1)) == pytest.approx(run["duration_s"], abs=0.01)
+    # without the scaling the re-simulated operator needs a different time than the logged one
+    assert run["duration_s"] != pytest.approx(row["duration_s"], abs=1e-6)
+    meta = json.loads((out_dir / "run.json").read_text())
+    assert meta["changes"] == "s_up = 1, s_down = 1"
+    png = out_dir / f"{row['trial_id']}.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_closed_loop_on_a_recording_of_a_person_says_why_not(
+    synth: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    tables = tmp_path / "human"
+    tables.mkdir()
+    for f in synth["tables"].glob("*.parquet"):
+        t = pq.read_table(f)
+        if f.name == "trials.parquet":
+            i = t.schema.get_field_index("seed")
+            t = t.set_column(i, t.schema.field(i), pa.nulls(t.num_rows, t.schema.field(i).type))
+        pq.write_table(t, tables / f.name)
+    row = _trial(synth, "assisted")
+    argv = ["replay", row["trial_id"], "--tables", str(tables), "--model", str(synth["model"])]
+    assert main([*argv, "--out", str(tmp_path / "o"), "--mode", "closed-loop"]) == 2
+    err = capsys.readouterr().err
+    assert "is a recording of a person" in err
+    assert "only the open-loop replay is possible" in err
+
+
+def test_closed_loop_refuses_a_study_that_does_not_describe_the_trial(
+    synth: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    other = tmp_path / "other.toml"
+    text = synth["study"].read_text(encoding="utf-8")
+    other.write_text(re.sub(r"(?m)^near_deg = .*$", "near_deg = [14.0, 22.0]", text))
+    text2 = re.sub(r"(?m)^random_deg = .*$", "random_deg = [15.0, 39.0]", other.read_text())
+    other.write_text(text2, encoding="utf-8")
+    row = _trial(synth, "assisted")
+    argv = ["replay", row["trial_id"], "--tables", str(synth["tables"]), "--model"]
+    argv += [str(synth["model"]), "--out", str(tmp_path / "o"), "--mode", "closed-loop"]
+    assert main([*argv, "--study", str(other)]) == 2
+    assert "start pose" in capsys.readouterr().err
+
+
+def test_assist_toggle_schedules() -> None:
+    assert parse_toggle("on") == [(0.0, float("inf"))]
+    assert parse_toggle("off") == []
+    assert parse_toggle("1-2.5, 4-") == [(1.0, 2.5), (4.0, float("inf"))]
+    for bad in ("2-1", "soon", "1-2,x"):
+        with pytest.raises(ReplayError, match="--assist-toggle"):
+            parse_toggle(bad)
+
+
+def test_assist_toggle_replays_a_trial_assisted(
+    synth: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    row = _trial(synth, "unassisted")
+    argv = ["replay", row["trial_id"], "--tables", str(synth["tables"]), "--model"]
+    argv += [str(synth["model"]), "--out", str(tmp_path / "t"), "--assist-toggle", "0.5-"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    frames = pq.read_table(tmp_path / "t" / "frames.parquet").to_pandas()
+    t, on = frames["t_s"].to_numpy(), frames["assist_enabled"].to_numpy(bool)
+    np.testing.assert_array_equal(on, t >= 0.5)
+    assert frames["assist_active"].any()  # the toggle makes the trial assisted
+    assert json.loads((tmp_path / "t" / "run.json").read_text())["replay_mode"] == "counterfactual"
