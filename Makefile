@@ -24,7 +24,7 @@ EXECUTOR ?= sequential
 WORKERS ?= 2
 HOLDOUT ?=
 
-.PHONY: help setup browser test lint typecheck format bench clean analysis data tables model replay stats figures report replay-trial
+.PHONY: help setup browser test lint typecheck format bench clean analysis data tables model replay stats figures report replay-trial sensitivity
 
 # colour only on a terminal (and not with NO_COLOR): piped or logged help is plain text
 help: ## list the targets
@@ -171,6 +171,18 @@ TRIAL ?=
 replay-trial: $(MODEL) | $(STAMP) ## replay one trial: make replay-trial TRIAL=<trial_id>
 	@test -n "$(TRIAL)" || { echo "usage: make replay-trial TRIAL=<trial_id>" >&2; exit 2; }
 	$(PRESHAPE) replay $(TRIAL) --tables $(TABLES) --model $(MODEL) --out $(REPORT)/trials/$(TRIAL)
+
+# ---- the sensitivity analysis -------------------------------------------------------------------
+# Every operator parameter, the start poses, the arm's rate clamp and the study's tolerance and
+# dwell drawn from the priors of SENSITIVITY (each with its source), the comparison phase run for
+# every sample (Morris by default; METHOD=sobol for S1/ST), on a Dask LocalCluster of WORKERS
+# processes or SCHEDULER=tcp://HOST:PORT. Resumable: the runs stay in data/sensitivity/<name>/;
+# the report goes to reports/sensitivity/<name>/. The default prior takes ~15 min on 2 cores.
+SENSITIVITY ?= sweeps/specs/sensitivity.toml
+METHOD ?=
+SCHEDULER ?=
+sensitivity: $(STAMP) ## global sensitivity analysis (SENSITIVITY=FILE, METHOD=sobol, SCHEDULER=...)
+	$(PRESHAPE) sensitivity $(SENSITIVITY) --no-progress $(if $(METHOD),--method $(METHOD),) $(if $(SCHEDULER),--scheduler $(SCHEDULER),--workers $(WORKERS))
 
 clean: ## remove generated data, reports and the virtual environment
 	rm -rf $(DATA) $(REPORTS) $(VENV) .pytest_cache .ruff_cache .hypothesis *.egg-info

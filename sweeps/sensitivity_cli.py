@@ -1,0 +1,138 @@
+"""``preshape sensitivity``: the global sensitivity analysis of the synthetic study.
+
+Examples::
+
+    preshape sensitivity sweeps/specs/sensitivity.toml                  # Morris, LocalCluster
+    preshape sensitivity sweeps/specs/sensitivity.toml --method sobol --scheduler tcp://HOST:8786
+    preshape sensitivity FILE --status                                   # progress, no run
+
+The runs (one sweep-results row per pair of trials of every sample) go to
+``data/sensitivity/<name>[-sobol]/`` (``--runs``) and resume there: re-running the same command
+keeps the finished samples. When every sample is done, the report is written to
+``reports/sensitivity/<name>[-sobol]/`` (``--out``): ``samples.parquet``, ``indices.csv``,
+``summary.json``, ``report.md``, ``report.html`` and ``figures/``
+(:mod:`preshape.sweeps.sensitivity_report`). Exit code: 0 when the report was written, 1 when
+samples failed or the run stopped early (resumable), 2 on invalid input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from preshape.sweeps.errors import SweepError
+
+__all__ = ["DEFAULT_FILE", "add_arguments", "run"]
+
+DEFAULT_FILE = Path("sweeps") / "specs" / "sensitivity.toml"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``preshape sensitivity``."""
+    parser.add_argument(
+        "priors",
+        type=Path,
+        nargs="?",
+        default=DEFAULT_FILE,
+        help=f"the prior file (TOML; default {DEFAULT_FILE})",
+    )
+    parser.add_argument(
+        "--method",
+        choices=("morris", "sobol"),
+        default=None,
+        help="override the file's method (morris screening, or Sobol S1/ST)",
+    )
+    parser.add_argument(
+        "--runs", type=Path, default=None, help="runs directory (default data/sensitivity/<name>)"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="report directory (default reports/sensitivity/<name>)",
+    )
+    parser.add_argument(
+        "--executor",
+        choices=("dask", "sequential"),
+        default="dask",
+        help="dask (default: a LocalCluster, or --scheduler) or sequential (one process)",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, help="LocalCluster workers (default: one per CPU)"
+    )
+    parser.add_argument(
+        "--scheduler", default=None, help="address of an existing Dask scheduler, tcp://HOST:PORT"
+    )
+    parser.add_argument("--status", action="store_true", help="report progress and exit")
+    parser.add_argument(
+        "--stop-after", type=int, default=None, help="stop after K samples (resume later)"
+    )
+    parser.add_argument(
+        "--retry-failed", action="store_true", help="redo the samples that recorded failures"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``preshape sensitivity`` (module docstring for the exit codes)."""
+    # lazy: the engine, the operator model, SALib and matplotlib are not paid for by --help
+    from preshape.datasets.errors import DatasetError
+    from preshape.model.errors import ModelError
+    from preshape.replay.errors import ReplayError
+    from preshape.sweeps.results import sweep_status
+    from preshape.sweeps.sensitivity import (
+        load_sensitivity,
+        plan_sensitivity,
+        run_sensitivity,
+        sample_table,
+    )
+    from preshape.sweeps.sensitivity_report import write_sensitivity_report
+
+    prog = "preshape sensitivity"
+    try:
+        spec = load_sensitivity(args.priors)
+        if args.method is not None:
+            spec = spec.with_method(args.method)
+        name = spec.name if spec.method == "morris" else f"{spec.name}-{spec.method}"
+        runs = args.runs or Path("data") / "sensitivity" / name
+        out = args.out or Path("reports") / "sensitivity" / name
+        if args.status:
+            print(sweep_status(runs).summary())
+            return 0
+        if args.workers is not None and args.workers < 1:
+            print(f"{prog}: --workers must be >= 1", file=sys.stderr)
+            return 2
+        plan = plan_sensitivity(spec, out=runs, log=lambda m: print(m, file=sys.stderr))
+        print(
+            f"sensitivity {name}: {len(plan.points)} samples × {plan.pairs_per_sample} pairs "
+            f"({spec.method}, {len(spec.priors)} parameters)",
+            file=sys.stderr,
+        )
+        summary = run_sensitivity(
+            plan,
+            runs,
+            executor=args.executor,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            stop_after=args.stop_after,
+            retry_failed=args.retry_failed,
+            progress=not args.no_progress,
+        )
+        status = sweep_status(runs)
+        print(summary.summary(name))
+        print(status.summary())
+        if not status.complete:
+            print(f"{prog}: not every sample has run; re-run to resume", file=sys.stderr)
+            return 1
+        report = write_sensitivity_report(plan, sample_table(plan, runs), out)
+    except (SweepError, DatasetError, ModelError, ReplayError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2
+    for output in ("saving_overall", "saving_paired_overall"):
+        o = report["outputs"][output]
+        q = o["quantiles"]
+        paper = "" if o["paper_percentile"] is None else f", paper at {o['paper_percentile']:.0f}th"
+        print(f"{output}: 90 % prior-predictive [{100 * q['5']:.1f}, {100 * q['95']:.1f}] %{paper}")
+    print(f"report: {out / 'report.html'}")
+    return 1 if status.trials_failed else 0

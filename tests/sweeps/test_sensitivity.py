@@ -1,0 +1,166 @@
+"""``preshape sensitivity``: the prior file, the design, the per-sample runs, determinism."""
+
+from __future__ import annotations
+
+import ast
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from preshape.cli import main
+from preshape.datasets.operator.params import POPULATION_CENTRES, draw_subject, subject_rng
+from preshape.sweeps.errors import SweepError
+from preshape.sweeps.sensitivity import (
+    Prior,
+    _subjects,
+    load_sensitivity,
+    sample_outputs,
+    unit_design,
+)
+from preshape.sweeps.sensitivity_report import INDEX_COLUMNS
+
+REPO = Path(__file__).resolve().parents[2]
+SMOKE = REPO / "sweeps" / "specs" / "sensitivity_smoke.toml"
+DEFAULT = REPO / "sweeps" / "specs" / "sensitivity.toml"
+
+
+def _edit(tmp_path: Path, old: str, new: str) -> Path:
+    text = SMOKE.read_text(encoding="utf-8")
+    assert old in text
+    p = tmp_path / "priors.toml"
+    p.write_text(text.replace(old, new, 1), encoding="utf-8")
+    return p
+
+
+def test_the_default_prior_covers_every_operator_parameter_with_a_source() -> None:
+    spec = load_sensitivity(DEFAULT)
+    subject = {p.field for p in spec.priors if p.group == "subject"}
+    assert subject == set(POPULATION_CENTRES)  # every parameter of datasets/operator/params
+    groups = {p.name for p in spec.priors}
+    for name in ("study.tolerance_deg", "study.dwell_s", "study.home_spread_max_deg",
+                 "arm.qdot_max"):  # fmt: skip
+        assert name in groups
+    assert all(p.source.strip() for p in spec.priors)
+    # every default centre lies inside its prior
+    for p in spec.priors:
+        if p.group == "subject":
+            assert p.low <= POPULATION_CENTRES[p.field] <= p.high, p.name
+    assert len(unit_design(spec)) == spec.trajectories * (len(spec.priors) + 1)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "needle"),
+    [
+        ('source = "assumption (test)"', 'source = ""', "mapping_sd].source"),
+        ("[prior.subject.mapping_sd]", "[prior.subject.mapping_error]", "mapping_error"),
+        ('dist = "uniform"\nlow = 0.05', 'dist = "normal"\nlow = 0.05', "mapping_sd].dist"),
+        ("low = 0.05\nhigh = 0.3", "low = 0.3\nhigh = 0.05", "low < high"),
+        ("levels = 4", "levels = 3", "levels"),
+        ("[prior.arm.qdot_max]", "[prior.hand.qdot_max]", "unknown group"),
+    ],
+)
+def test_bad_prior_files_name_the_file_and_field(
+    tmp_path: Path, old: str, new: str, needle: str
+) -> None:
+    with pytest.raises(SweepError, match=r"priors\.toml") as info:
+        load_sensitivity(_edit(tmp_path, old, new))
+    assert needle in str(info.value)
+
+
+def test_priors_map_unit_coordinates_through_their_inverse_cdf() -> None:
+    u = np.array([0.0, 0.5, 1.0])
+    lin = Prior("subject", "sub_a_s", "uniform", 0.1, 0.3, "x").value(u)
+    np.testing.assert_allclose(lin, [0.1, 0.2, 0.3])
+    log = Prior("subject", "peak_speed", "loguniform", 0.25, 1.0, "x").value(u)
+    np.testing.assert_allclose(log, [0.25, 0.5, 1.0])
+
+
+def test_a_subject_prior_moves_the_population_centre_keeping_the_spread() -> None:
+    centre = POPULATION_CENTRES["peak_speed"]
+    base = [draw_subject(subject_rng(3, s)) for s in range(4)]
+    moved = _subjects(3, 4, {"subject.peak_speed": 2.0 * centre, "arm.qdot_max": 0.7})
+    for b, m in zip(base, moved, strict=True):
+        assert m.peak_speed == pytest.approx(2.0 * b.peak_speed)
+        assert m.feedback_delay_s == b.feedback_delay_s
+    capped = _subjects(3, 4, {"subject.primary_gain": 0.97})
+    assert all(s.primary_gain <= 0.99 for s in capped)
+
+
+def test_sample_outputs_by_hand() -> None:
+    rows = pd.DataFrame(
+        {
+            "status": ["ok"] * 4,
+            "subject": [0, 0, 1, 1],
+            "task": ["knob", "knob_to_plate", "knob", "knob_to_plate"],
+            "duration_unassisted_s": [10.0, 20.0, 8.0, 10.0],
+            "duration_assisted_s": [5.0, 20.0, 6.0, 12.0],
+            "saving": [0.5, 0.0, 0.25, -0.2],
+            "frames_to_detection": [100, 300, None, 500],
+            "detected": [True, True, False, True],
+            "completed_unassisted": [True] * 4,
+            "completed_assisted": [True, True, True, False],
+        }
+    )
+    out = sample_outputs(rows, ["knob", "knob_to_plate"], ["knob", "plate"], 9000.0)
+    assert out["saving_knob"] == pytest.approx((0.5 + 0.25) / 2)
+    assert out["saving_knob_to_plate"] == pytest.approx((0.0 - 0.2) / 2)
+    assert out["saving_overall"] == pytest.approx(np.mean([0.375, -0.1]))
+    assert out["detection_median_knob"] == 9000.0  # 100 and a censored one: the cap
+    assert math.isnan(out["detection_median_plate"])  # no direct plate runs
+    assert out["change_latency_median"] == pytest.approx(400.0)
+    assert out["timeout_fraction"] == pytest.approx(0.25)
+
+
+def _run(tmp_path: Path, name: str, *extra: str) -> Path:
+    out = tmp_path / name
+    argv = ["sensitivity", str(SMOKE), "--runs", str(out / "runs"), "--out", str(out / "rep")]
+    assert main([*argv, "--no-progress", *extra]) == 0
+    return out / "rep"
+
+
+def test_a_tiny_run_is_bit_identical_sequentially_and_on_two_dask_workers(
+    tmp_path: Path,
+) -> None:
+    seq = _run(tmp_path, "seq", "--executor", "sequential")
+    dask = _run(tmp_path, "dask", "--executor", "dask", "--workers", "2")
+    for name in ("samples.parquet", "indices.csv", "summary.json", "report.md"):
+        assert (seq / name).read_bytes() == (dask / name).read_bytes(), name
+    samples = pd.read_parquet(seq / "samples.parquet")
+    spec = load_sensitivity(SMOKE)
+    assert len(samples) == spec.trajectories * (len(spec.priors) + 1)
+    for column in ("subject.peak_speed", "saving_knob", "saving_overall",
+                   "detection_median_knob", "change_latency_median"):  # fmt: skip
+        assert column in samples.columns
+    indices = pd.read_csv(seq / "indices.csv")
+    assert list(indices.columns) == INDEX_COLUMNS
+    assert set(indices["parameter"]) == {p.name for p in spec.priors}
+    summary = json.loads((seq / "summary.json").read_text())
+    o = summary["outputs"]["saving_overall"]
+    assert o["quantiles"]["5"] <= o["quantiles"]["50"] <= o["quantiles"]["95"]
+    assert 0.0 <= o["paper_percentile"] <= 100.0
+    assert summary["outputs"]["detection_median_knob"]["paper"] is None  # not reported
+    assert 0.0 <= summary["conclusions"]["plate_detected_faster_than_knob"]["probability"] <= 1
+    assert "data:image/png;base64," in (seq / "report.html").read_text()  # self-contained
+
+
+def test_an_interrupted_run_resumes_to_the_same_samples(tmp_path: Path) -> None:
+    full = _run(tmp_path, "full", "--executor", "sequential")
+    out = tmp_path / "part"
+    argv = ["sensitivity", str(SMOKE), "--runs", str(out / "runs"), "--out", str(out / "rep")]
+    argv += ["--no-progress", "--executor", "sequential"]
+    assert main([*argv, "--stop-after", "3"]) == 1
+    assert not (out / "rep" / "samples.parquet").exists()
+    assert main(argv) == 0
+    assert (out / "rep" / "samples.parquet").read_bytes() == (full / "samples.parquet").read_bytes()
+
+
+def test_only_the_report_module_reads_the_papers_numbers() -> None:
+    for path in sorted((REPO / "sweeps").glob("sensitivity*.py")):
+        tree = ast.parse(path.read_text())
+        modules = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        if "preshape.analysis.paper_reported" in modules:
+            assert path.name == "sensitivity_report.py", path
