@@ -42,6 +42,7 @@ from preshape.analysis.paper_reported import (
     PAPER_REPORTED_SAVING_PCT,
     PAPER_SOURCE,
 )
+from preshape.analysis.sensitivity_summary import sensitivity_blocks
 from preshape.analysis.style import task_label
 from preshape.io import atomic_write_text, contained
 
@@ -911,6 +912,8 @@ def build_blocks(
         sections = [x for x in sections if x[0] not in {"trials", "data"}]
     blocks.append(Contents([Link(text, f"#{a}") for a, text in sections]))
     blocks += _side_by_side(stats)
+    if out_dir is not None:  # each saving beside its prior-predictive interval (issue 11)
+        blocks += sensitivity_blocks(stats, out_dir)
     blocks += _statistics(
         stats,
         "primary",

@@ -164,3 +164,45 @@ def test_only_the_report_module_reads_the_papers_numbers() -> None:
         modules = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
         if "preshape.analysis.paper_reported" in modules:
             assert path.name == "sensitivity_report.py", path
+
+
+def test_the_study_report_finds_its_sensitivity_analysis_and_shows_each_interval(
+    tmp_path: Path,
+) -> None:
+    from preshape.analysis.document import Table, to_markdown
+    from preshape.analysis.sensitivity_summary import find_sensitivity, sensitivity_blocks
+
+    reports = tmp_path / "reports"
+    summary = {
+        "sensitivity": {"study": "paper", "method": "morris"},
+        "n_samples": 88,
+        "outputs": {
+            "saving_knob": {"quantiles": {"5": 0.02, "95": 0.31}, "paper_percentile": 99.0},
+            "saving_overall": {"quantiles": {"5": 0.01, "95": 0.2}, "paper_percentile": 100.0},
+            "saving_paired_knob": {"quantiles": {"5": 0.03, "95": 0.3}},
+        },
+        "most_influential": {"saving_paired_overall": ["subject.peak_speed", "arm.qdot_max"]},
+    }
+    for name, study in (("other", "smoke"), ("default", "paper")):
+        (reports / "sensitivity" / name).mkdir(parents=True)
+        doc = {**summary, "sensitivity": {"study": study, "method": "morris"}}
+        (reports / "sensitivity" / name / "summary.json").write_text(json.dumps(doc))
+    view = find_sensitivity(reports / "paper", "paper")
+    assert view is not None
+    assert view.name == "default"
+    assert view.link == "../sensitivity/default/report.html"
+    assert view.interval("saving_knob") == (0.02, 0.31)
+    assert find_sensitivity(reports / "mug", "mug") is None
+    stats = {
+        "study": {"name": "paper", "synthetic": True, "tasks": ["knob"]},
+        "completion": {
+            "primary": {"savings": {"per_task": {"knob": {"mean": 0.1}}, "overall": {"mean": 0.1}}},
+            "paired": {"per_task": {"knob": {"mean": 0.12}}, "overall": {"mean": 0.12}},
+        },
+    }
+    blocks = sensitivity_blocks(stats, reports / "paper")
+    table = next(b for b in blocks if isinstance(b, Table))
+    assert table.rows[0] == ["knob", "10.0 %", "[2.0, 31.0] %", "99", "12.0 %", "[3.0, 30.0] %"]
+    assert "../sensitivity/default/report.html" in to_markdown(blocks)
+    stats["study"]["name"] = "mug"
+    assert "make sensitivity" in to_markdown(sensitivity_blocks(stats, reports / "mug"))
