@@ -296,7 +296,9 @@ def _compare_tests(stats: dict[str, Any], block: Mapping[str, Any]) -> str:
     """Where the two per-task tests agree and where they do not, from this run's numbers."""
     mm = block["mixed_model"]
     tasks = (mm.get("tasks") or {}) if not mm.get("error") else {}
-    wider, narrower, disagree = [], [], []
+    wider: list[str] = []
+    narrower: list[str] = []
+    disagree: list[str] = []
     for task in stats["study"]["tasks"]:
         m, r = tasks.get(task), block["paired_t"].get(task)
         if not m or not r or r.get("ci_low") is None:
@@ -775,10 +777,10 @@ def trial_rows(
         trial: Cell = Link(tid, f"figures/trials/{fig.name}") if fig.is_file() else tid
         pair = str(r.get("pair_id")) if _present(r.get("pair_id")) else "-"
         start = str(r.get("start_kind") or "-")
-        err = r.get("start_error_deg")
+        err = r.get("start_error_deg", "")  # "" (no value) where the column is absent
         if _present(err):
             start += f", {float(err):.1f}°"
-        dur = r.get("duration_s")
+        dur = r.get("duration_s", "")
         done = r.get("completed")
         if _present(dur):
             completion = f"{float(dur):.2f} s" + (
