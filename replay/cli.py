@@ -66,7 +66,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scene", default=None, help="scene (name or file) for trials without configurations"
     )
-    parser.add_argument("--out-mcap", type=Path, default=None, help="one trial: write an MCAP")
+    parser.add_argument(
+        "--out-mcap",
+        type=Path,
+        default=None,
+        help="one trial: write an MCAP for Foxglove (a relative path is inside --out)",
+    )
     parser.add_argument(
         "--master-estimator",
         choices=MASTER_ESTIMATORS,
@@ -289,29 +294,17 @@ def _master_figure(
 def _write_mcap(
     path: Path, res: TrialResult, tt: TableTrial, hmm: GaussianHMM, config: EngineConfig
 ) -> None:
+    """The replay as an MCAP for Foxglove: one tf tree, the URDF, the scene's markers and the
+    figure's signals (``datasets.recording.foxglove``)."""
     try:
-        from preshape.datasets.recording import LogWriter
+        from preshape.datasets.recording.foxglove import write_replay_mcap
     except ImportError as exc:
         raise ReplayError(f"--out-mcap needs datasets.recording ({exc})") from None
-    from preshape.model import matrix_to_quat
-    from preshape.replay.wmra import WMRA
+    from preshape.replay.omni import MASTER_TO_WMRA
 
     f = res.frames
     t0 = int(tt.info.get("t_start_ns") or 0)
     t_ns = t0 + np.round(f["t_s"] * 1e9).astype(np.int64)
-    q = np.stack([f[f"q_{j}"] for j in range(7)], axis=1)
-    gp = np.stack([f[f"gripper_p{c}"] for c in "xyz"], axis=1)
-    gq = np.stack([f[f"gripper_q{c}"] for c in "xyzw"], axis=1)
-    mp = np.stack([f[f"master_p{c}"] for c in "xyz"], axis=1)
-    mq = np.stack([f[f"master_q{c}"] for c in "xyzw"], axis=1)
-    # /tf of the arm links at about 30 Hz, each link relative to its parent
-    every = max(1, round(config.rate_hz / 30.0))
-    sub = np.arange(0, res.n_frames, every)
-    links = WMRA(config.wmra_table).link_frames(q[sub])  # (S, 8, 4, 4), mm
-    R_par, R_ch = links[:, :-1, :3, :3], links[:, 1:, :3, :3]
-    R_rel = np.swapaxes(R_par, -1, -2) @ R_ch
-    p_rel = np.einsum("slji,slj->sli", R_par, links[:, 1:, :3, 3] - links[:, :-1, :3, 3]) / 1000.0
-    frames = ["wmra_base", *[f"wmra_link{i}" for i in range(1, 8)]]
     meta = {
         "replay": {
             "trial_id": res.trial_id,
@@ -321,26 +314,33 @@ def _write_mcap(
         }
     }
     try:
-        with LogWriter(
-            path, "mcap", metadata=meta, attachments={"hmm.json": hmm.to_json().encode()}
-        ) as w:
-            w.write_pose_stamped("/omni/pose", t_ns, "omni_base", mp, mq)
-            w.write_joint_states("/wmra/joint_states", t_ns, [f"joint_{i}" for i in range(1, 8)], q)
-            w.write_pose_stamped("/wmra/gripper_pose", t_ns, "wmra_base", gp, gq)
-            w.write_intention(
-                "/intention",
-                t_ns,
-                f["online_state"],
-                f["intention"],
-                f["assist_active"],
-                np.nan_to_num(f["online_log_scores"], nan=0.0),
-            )
-            w.write_bool("/assist/enabled", t_ns, f["assist_enabled"])
-            w.write_tf("/tf", t_ns[sub], frames[:-1], frames[1:], p_rel, matrix_to_quat(R_rel))
+        write_replay_mcap(
+            path,
+            f,
+            t_ns,
+            tt.configurations,
+            wmra_table=config.wmra_table,
+            rate_hz=config.rate_hz,
+            master_to_wmra=np.array(MASTER_TO_WMRA),
+            metadata=meta,
+            attachments={"hmm.json": hmm.to_json().encode()},
+        )
     except ReplayError:
         raise
     except Exception as exc:
         raise ReplayError(f"{path}: could not write the MCAP ({exc})") from exc
+
+
+def _mcap_path(out: Path, mcap: Path) -> Path:
+    """Where ``--out-mcap`` goes: a relative path inside the output folder (never outside it),
+    an absolute path as given."""
+    if mcap.is_absolute():
+        return mcap
+    base = out.resolve()
+    target = (base / mcap).resolve()
+    if target != base and base not in target.parents:
+        raise ReplayError(f"--out-mcap {mcap}: a relative path must stay inside --out {out}")
+    return target
 
 
 # ---- the command ------------------------------------------------------------------------------
@@ -388,6 +388,8 @@ def _replay(args: argparse.Namespace) -> int:
         raise ReplayError("give either a TRIAL_ID or --all")
     if args.out_mcap is not None and not args.trial_id:
         raise ReplayError("--out-mcap is for one trial (TRIAL_ID)")
+    if args.out_mcap is not None:  # relative: inside --out (issue 13)
+        args.out_mcap = _mcap_path(args.out, args.out_mcap)
     if args.mode == "closed-loop" and not args.trial_id:
         raise ReplayError("--mode closed-loop is for one trial (TRIAL_ID)")
     hmm = _load_model(args.model, args.transmat_diag)

@@ -18,6 +18,7 @@ from preshape.datasets.recording.rows import Encoding, RowBuilder, numeric
 
 __all__ = [
     "encode_bool",
+    "encode_float64",
     "encode_intention",
     "encode_joint_state",
     "encode_joy",
@@ -87,6 +88,16 @@ def encode_bool(encoding: Encoding, values: ArrayLike) -> NDArray[np.uint8]:
         raise DatasetError(f"data: expected a 1-d array of bools, got shape {arr.shape}")
     b = RowBuilder(len(arr), encoding)
     b.column(arr.astype(bool), "u1", "data")
+    return b.build()
+
+
+def encode_float64(encoding: Encoding, values: ArrayLike) -> NDArray[np.uint8]:
+    """``std_msgs/Float64`` for each value (a signal for a plot)."""
+    arr = numeric(values, "data")
+    if arr.ndim != 1:
+        raise DatasetError(f"data: expected a 1-d array of numbers, got shape {arr.shape}")
+    b = RowBuilder(len(arr), encoding)
+    b.column(arr.astype(np.float64), "<f8", "data")
     return b.build()
 
 

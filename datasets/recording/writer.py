@@ -407,6 +407,18 @@ class LogWriter:
             )
         self._push(topic, msgtype, t, self._encode(topic, encoders.encode_bool, values))
 
+    def write_float64(self, topic: str, t_ns: ArrayLike, values: ArrayLike) -> None:
+        """``std_msgs/Float64`` at each time (a plotted signal, e.g. ``/signals/omega_i``)."""
+        msgtype = "std_msgs/msg/Float64"
+        t = self._times(topic, t_ns)
+        self._key(topic, msgtype)
+        values = numeric(values, f"{self.path}: topic {topic}: values")
+        if values.shape != t.shape:
+            raise DatasetError(
+                f"{self.path}: topic {topic}: values: expected shape {t.shape}, got {values.shape}"
+            )
+        self._push(topic, msgtype, t, self._encode(topic, encoders.encode_float64, values))
+
     def write_joy(
         self,
         topic: str,

@@ -145,3 +145,17 @@ def test_assist_toggle_replays_a_trial_assisted(
     np.testing.assert_array_equal(on, t >= 0.5)
     assert frames["assist_active"].any()  # the toggle makes the trial assisted
     assert json.loads((tmp_path / "t" / "run.json").read_text())["replay_mode"] == "counterfactual"
+
+
+def test_out_mcap_relative_lands_in_the_output_folder_and_cannot_leave_it(
+    synth: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    row = _trial(synth, "assisted")
+    argv = ["replay", row["trial_id"], "--tables", str(synth["tables"]), "--model"]
+    argv += [str(synth["model"]), "--out", str(tmp_path / "run")]
+    assert main([*argv, "--out-mcap", "trial.mcap"]) == 0
+    assert (tmp_path / "run" / "trial.mcap").read_bytes()[:8] == b"\x89MCAP0\r\n"
+    assert "trial.mcap" in capsys.readouterr().out
+    assert main([*argv, "--out-mcap", "../escape.mcap"]) == 2
+    assert "must stay inside --out" in capsys.readouterr().err
+    assert not (tmp_path / "escape.mcap").exists()
