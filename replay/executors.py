@@ -21,6 +21,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from preshape.dask_client import dask_client, error_text
 from preshape.replay.errors import ReplayError
 from preshape.replay.types import (
     BatchOperator,
@@ -84,10 +85,6 @@ class EngineFactory:
         )
 
 
-def _error_text(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}"
-
-
 def _run_batch(
     engine: Engine,
     trials: list[Trial],
@@ -124,19 +121,19 @@ def run_chunk(
     try:
         engine = engine_factory()
     except Exception as exc:  # every trial of the chunk fails the same way
-        return [TrialResult.failed(t.trial_id, mode, _error_text(exc), t.seed) for t in trials]
+        return [TrialResult.failed(t.trial_id, mode, error_text(exc), t.seed) for t in trials]
     try:
         return _run_batch(engine, trials, replay_mode, operator_factory)
     except Exception as exc:
         if len(trials) == 1:
-            return [TrialResult.failed(trials[0].trial_id, mode, _error_text(exc), trials[0].seed)]
+            return [TrialResult.failed(trials[0].trial_id, mode, error_text(exc), trials[0].seed)]
     # isolate the failing trial(s): alone, each gives the numbers it would give in the batch
     results = []
     for t in trials:
         try:
             results.extend(_run_batch(engine, [t], replay_mode, operator_factory))
         except Exception as exc:  # recorded, the run goes on
-            results.append(TrialResult.failed(t.trial_id, mode, _error_text(exc), t.seed))
+            results.append(TrialResult.failed(t.trial_id, mode, error_text(exc), t.seed))
     return results
 
 
@@ -272,7 +269,7 @@ def _iter_processes(
         try:
             return fut.result()
         except Exception as exc:
-            raise ReplayError(f"processes executor: a worker failed ({_error_text(exc)})") from exc
+            raise ReplayError(f"processes executor: a worker failed ({error_text(exc)})") from exc
 
     with pool:
         yield from _iter_in_order(
@@ -292,36 +289,13 @@ def _iter_dask(
     scheduler: str | None,
     progress: Callable[[int], None] | None,
 ) -> Iterator[TrialResult]:
-    import logging
-
-    from dask.distributed import Client, LocalCluster
-
-    cluster = None
-    try:
-        if scheduler is None:
-            cluster = LocalCluster(
-                n_workers=n_workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=":0",  # no fixed port to collide with
-                silence_logs=logging.ERROR,
-            )
-            client = Client(cluster)
-        else:
-            client = Client(scheduler)
-    except Exception as exc:
-        if cluster is not None:
-            cluster.close()
-        where = "a LocalCluster" if scheduler is None else f"the scheduler at {scheduler}"
-        raise ReplayError(f"dask executor: could not connect to {where} ({exc})") from exc
-
     def get(fut: Any) -> list[TrialResult]:
         try:
             return fut.result()
         except Exception as exc:
-            raise ReplayError(f"dask executor: a task failed ({_error_text(exc)})") from exc
+            raise ReplayError(f"dask executor: a task failed ({error_text(exc)})") from exc
 
-    try:
+    with dask_client(n_workers, scheduler, error=ReplayError) as client:
         n_slots = sum(client.nthreads().values()) or n_workers
         yield from _iter_in_order(
             lambda c: client.submit(run_chunk, engine_factory, c, *args, pure=False),
@@ -330,10 +304,6 @@ def _iter_dask(
             2 * n_slots,
             progress,
         )
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
 
 
 def run_trials(

@@ -13,23 +13,22 @@ keyed by (point hash, trial) and each trial's randomness by its trial index.
 
 from __future__ import annotations
 
-import contextlib
-import logging
-import os
 import time
-import traceback
-import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
 from tqdm import tqdm
 
+from preshape.dask_client import dask_client, error_text
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.results import failed_rows, write_task_result
 from preshape.sweeps.tasks import Task
+
+if TYPE_CHECKING:
+    from dask.distributed import Client
 
 __all__ = ["EXECUTORS", "ExecSummary", "TaskFn", "execute", "run_guarded"]
 
@@ -86,12 +85,6 @@ class ExecSummary:
         )
 
 
-def _error_text(exc: BaseException) -> str:
-    last = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
-    where = f" (at {Path(last[0].filename).name}:{last[0].lineno})" if last else ""
-    return f"{type(exc).__name__}: {exc}{where}"
-
-
 def run_guarded(fn: TaskFn, context: Mapping[str, Any], task: Task) -> pa.Table:
     """Run ``fn`` on one task; if it raises, return failed rows that carry the error.
 
@@ -103,47 +96,12 @@ def run_guarded(fn: TaskFn, context: Mapping[str, Any], task: Task) -> pa.Table:
         table = fn(context, task)
     except Exception as exc:
         return failed_rows(
-            task.point.hash, task.trials, kind=kind, seed=seed, error=_error_text(exc)
+            task.point.hash, task.trials, kind=kind, seed=seed, error=error_text(exc)
         )
     return table
 
 
-@contextlib.contextmanager
-def _dask_client(workers: int | None, scheduler: str | None) -> Iterator[Any]:
-    from dask.distributed import Client, LocalCluster
-
-    if scheduler is not None:
-        client = Client(scheduler, timeout="30s")
-        try:
-            yield client
-        finally:
-            client.close()
-        return
-    n = workers or os.cpu_count() or 1
-    with warnings.catch_warnings():
-        # the scheduler's HTTP endpoint moves to a free port when 8787 is taken: harmless
-        warnings.filterwarnings("ignore", message=r"Port \d+ is already in use")
-        cluster = _local_cluster(LocalCluster, n)
-    client = Client(cluster)
-    try:
-        yield client
-    finally:
-        client.close()
-        cluster.close()
-
-
-def _local_cluster(cls: Any, n: int) -> Any:
-    return cls(
-        n_workers=n,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        silence_logs=logging.ERROR,
-        env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
-    )
-
-
-def _worker_cpu_s(client: Any) -> float:
+def _worker_cpu_s(client: Client) -> float:
     """Total CPU seconds the workers' processes have used so far."""
     return float(sum(client.run(time.process_time).values()))
 
@@ -189,7 +147,8 @@ def execute(
         name: the sweep's name, for the bar and the summary.
 
     Raises:
-        SweepError: unknown executor.
+        SweepError: unknown executor, ``workers`` < 1, or the Dask cluster could not be
+            started or reached (names the scheduler's address).
     """
     if executor not in EXECUTORS:
         raise SweepError(f"executor must be one of {list(EXECUTORS)}, got {executor!r}")
@@ -219,7 +178,8 @@ def execute(
                 written, ok, failed = written + 1, ok + a, failed + b
                 bar.update(len(task.trials))
         elif tasks:
-            with _dask_client(workers, scheduler) as client:
+            with dask_client(workers, scheduler, error=SweepError) as client:
+                # lazy, as in preshape.dask_client: only the dask executor needs the library
                 from dask.distributed import as_completed
 
                 n_workers = len(client.scheduler_info()["workers"])
@@ -240,7 +200,7 @@ def execute(
                             task.trials,
                             kind=kind,
                             seed=seed,
-                            error=f"worker lost: {_error_text(exc)}",
+                            error=f"worker lost: {error_text(exc)}",
                         )
                     a, b = _record(out, task, table, kind, seed)
                     fut.release()  # the rows are on disk: let the cluster forget them

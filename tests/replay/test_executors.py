@@ -116,6 +116,8 @@ def test_invalid_arguments_are_refused(factory, trials):
         run_trials(factory, [trials[0], trials[0]])
     with pytest.raises(ReplayError, match="all open-loop or all closed-loop"):
         run_trials(factory, [trials[0], *kit.closed_loop_trials(1)])
+    with pytest.raises(ReplayError, match="could not connect to the Dask scheduler at nowhere"):
+        run_trials(factory, trials, scheduler="nowhere")
 
 
 def test_engine_factory_rebuilds_the_same_engine(factory):

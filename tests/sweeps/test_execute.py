@@ -164,6 +164,13 @@ def test_existing_scheduler_by_address(tmp_path: Path, sequential: pd.DataFrame)
     pd.testing.assert_frame_equal(got, sequential)
 
 
+def test_a_scheduler_that_is_not_one_is_a_sweep_error_naming_it(tmp_path: Path):
+    tasks = plan_tasks(POINTS[:1], TRIALS, {}, batch_size=3)
+    with pytest.raises(SweepError, match="could not connect to the Dask scheduler at nowhere"):
+        execute(tasks, toy_task, CONTEXT, tmp_path, executor="dask", scheduler="nowhere")
+    assert not (tmp_path / "results").exists()
+
+
 def test_plan_batches_in_the_given_order_and_skips_what_is_done():
     order = [6, 0, 5, 1, 4, 2, 3]
     tasks = plan_tasks(POINTS[:1], TRIALS, {POINTS[0].hash: {5}}, batch_size=2, order=order)

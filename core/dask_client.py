@@ -1,0 +1,166 @@
+"""One way to get a Dask client, for every stage that runs work on Dask (``replay``, ``sweeps``).
+
+:func:`dask_client` either starts a ``LocalCluster`` of single-threaded worker processes or
+connects, with a time-out, to an existing scheduler by address; a failure to do either is raised
+as the caller's own error type, naming the cluster or the address. :func:`error_text` is how an
+exception becomes the one line a failed trial or task records.
+
+Why the workers are pinned: each worker is one process running one task at a time, and the
+machine's cores are shared out by the number of workers. A BLAS, OpenMP or numba thread pool
+inside a worker would oversubscribe the cores the other workers use (the engine's work is many
+small matrix products, which threads slow down rather than speed up). BLAS reads its variable
+when numpy loads, so the variables are set before a worker process is spawned (Dask's
+``distributed.nanny.pre-spawn-environ``, which sets them in this process too, as Dask already
+does by default for the three BLAS ones) and again in the worker's environment. Workers of an
+existing cluster are started by someone else: start them with ``--nthreads 1`` and the variables
+of :data:`PINNED_ENV`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import traceback
+import warnings
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from dask.distributed import Client
+
+__all__ = ["CONNECT_TIMEOUT_S", "PINNED_ENV", "dask_client", "error_text"]
+
+#: the thread pools of a worker process, each pinned to one thread (see the module docstring)
+PINNED_ENV: dict[str, str] = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "VECLIB_MAXIMUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+    "NUMBA_NUM_THREADS": "1",
+}
+
+#: how long to wait for an existing scheduler before giving up
+CONNECT_TIMEOUT_S = 30.0
+
+
+def error_text(exc: BaseException) -> str:
+    """``"Type: message (at file.py:line)"``: an exception as one line, with where it was raised.
+
+    The location is the innermost frame of the traceback (file name only, so the text does not
+    depend on where the code is installed); it is what is left of the traceback once the error
+    has crossed from a worker into a results table.
+    """
+    last = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
+    where = f" (at {Path(last[0].filename).name}:{last[0].lineno})" if last else ""
+    return f"{type(exc).__name__}: {exc}{where}"
+
+
+async def _handshake(address: str, timeout_s: float) -> None:
+    """Open a comm to ``address`` and complete Dask's handshake, or raise.
+
+    ``distributed.comm.connect`` retries the TCP connection until its time-out, then waits for
+    the peer's handshake without one, so a ``Client`` of an address that accepts connections
+    and says nothing (a wrong port, a tunnel to a dead host) would wait forever. Here the
+    handshake gets as long again as the connection.
+
+    Raises:
+        OSError: no connection within ``timeout_s`` (Dask's own message).
+        TimeoutError: connected, but no handshake came back.
+    """
+    from distributed.comm import connect
+
+    try:
+        comm = await asyncio.wait_for(connect(address, timeout=timeout_s), 2 * timeout_s)
+    except TimeoutError:
+        raise TimeoutError(
+            f"{address} accepts connections but sent no Dask handshake within {timeout_s:g} s"
+        ) from None
+    await comm.close()
+
+
+@contextlib.contextmanager
+def dask_client(
+    workers: int | None,
+    scheduler: str | None,
+    *,
+    error: type[Exception],
+    timeout_s: float = CONNECT_TIMEOUT_S,
+) -> Iterator[Client]:
+    """A Dask client: of a new ``LocalCluster``, or of the scheduler at ``scheduler``.
+
+    The local cluster has ``workers`` processes (default: one per CPU) of one thread each, the
+    thread pools of :data:`PINNED_ENV` pinned to one thread, no dashboard and only errors
+    logged. Client and cluster are closed when the block ends, however it ends.
+
+    Args:
+        workers: ``LocalCluster`` worker processes (ignored with ``scheduler``).
+        scheduler: address of an existing scheduler (``tcp://HOST:PORT``), or None.
+        error: the caller's error type, raised when the cluster cannot be started or reached.
+        timeout_s: how long to wait for the scheduler at ``scheduler``.
+
+    Yields:
+        The connected client.
+
+    Raises:
+        error: ``workers`` < 1, the cluster could not start, or no scheduler answered at
+            ``scheduler`` within ``timeout_s`` (the message names the address and the cause).
+            Errors raised inside the block are not wrapped.
+    """
+    # dask.distributed takes a good fraction of a second to import: paid only when a cluster is
+    # wanted, not by every importer of the executors (the sequential ones, `preshape --help`)
+    import dask
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        try:
+            # in a thread of its own, whether or not this one runs an event loop
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                pool.submit(asyncio.run, _handshake(scheduler, timeout_s)).result()
+            client = Client(scheduler, timeout=f"{timeout_s:g}s")
+        except Exception as exc:
+            where = f"the Dask scheduler at {scheduler} (time-out {timeout_s:g} s)"
+            raise error(f"could not connect to {where}: {error_text(exc)}") from exc
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+
+    if workers is not None and workers < 1:
+        raise error(f"workers: expected >= 1, got {workers}")
+    n = workers or os.cpu_count() or 1
+    pre_spawn = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **PINNED_ENV}
+    cluster = None
+    try:
+        with (
+            warnings.catch_warnings(),
+            dask.config.set({"distributed.nanny.pre-spawn-environ": pre_spawn}),
+        ):
+            # with the dashboard off the scheduler still serves /health over HTTP, on another
+            # port when 8787 is taken: harmless
+            warnings.filterwarnings("ignore", message=r"Port \d+ is already in use")
+            cluster = LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+                env=dict(PINNED_ENV),
+            )
+        client = Client(cluster)
+    except Exception as exc:
+        if cluster is not None:
+            cluster.close()
+        raise error(
+            f"could not start a Dask LocalCluster of {n} worker(s) ({error_text(exc)})"
+        ) from exc
+    try:
+        yield client
+    finally:
+        client.close()
+        cluster.close()
