@@ -260,6 +260,25 @@ def _detection_comparison(
     return out
 
 
+def _start_errors(trials: pd.DataFrame) -> list[dict[str, object]]:
+    """The start-pose design as run: per phase, mode and start kind, the start error to the
+    trial's first target and to the nearest other configuration (mean and 5/50/95 %)."""
+    have = trials[np.isfinite(trials["start_error_deg"].to_numpy(float, na_value=np.nan))]
+    out: list[dict[str, object]] = []
+    for (phase, mode, kind), g in have.groupby(["phase", "mode", "start_kind"], sort=True):
+        row: dict[str, object] = {"phase": phase, "mode": mode, "start_kind": kind, "n": len(g)}
+        for column in ("start_error_deg", "start_error_other_deg"):
+            x = g[column].to_numpy(float, na_value=np.nan)
+            x = x[np.isfinite(x)]
+            q = np.quantile(x, (0.05, 0.5, 0.95)) if x.size else (None, None, None)
+            row[column] = {
+                "mean": float(x.mean()) if x.size else None,
+                "q05": q[0], "median": q[1], "q95": q[2],
+            }  # fmt: skip
+        out.append(row)
+    return out
+
+
 def _run_config(run: Mapping[str, object]) -> dict[str, Any]:
     """The replay's effective engine configuration from ``run.json`` (empty when absent)."""
     config = run.get("config")
@@ -445,6 +464,13 @@ def analyze(
             seeds,
         ),
         "training": training,
+        "design": {
+            "start_errors": _start_errors(trials),
+            "definition": (
+                "start error: orientation error of the start pose to the trial's first target, "
+                "and to the nearest other configuration (deg); synthetic studies only"
+            ),
+        },
         "detection": {
             "definition": (
                 "frames (online Viterbi runs) up to and including the first frame whose windowed "

@@ -23,7 +23,7 @@ from typing import Any
 from preshape.analysis.document import Block, Heading, Link, Paragraph, Table
 from preshape.analysis.style import task_label
 
-__all__ = ["SensitivityView", "find_sensitivity", "sensitivity_blocks"]
+__all__ = ["SensitivityView", "design_blocks", "find_sensitivity", "sensitivity_blocks"]
 
 
 @dataclass(frozen=True)
@@ -107,6 +107,45 @@ def _percentile(view: SensitivityView, output: str) -> str:
     return "-" if not isinstance(p, int | float) else f"{p:.0f}"
 
 
+def _num(x: object) -> str:
+    return "-" if not isinstance(x, int | float) else f"{x:.1f}"
+
+
+def design_blocks(stats: Mapping[str, Any]) -> list[Block]:
+    """The start poses as run (per phase, mode and kind): error to the target and to the
+    nearest other configuration; with target-independent, paired starts the two modes match."""
+    rows = []
+    for r in (stats.get("design") or {}).get("start_errors") or []:
+        t, o = r["start_error_deg"], r["start_error_other_deg"]
+        rows.append(
+            [
+                str(r["phase"]), str(r["mode"]), str(r["start_kind"]), str(r["n"]),
+                f"{_num(t['mean'])} ({_num(t['q05'])}-{_num(t['q95'])})",
+                f"{_num(o['mean'])} ({_num(o['q05'])}-{_num(o['q95'])})",
+            ]
+        )  # fmt: skip
+    if not rows:
+        return []
+    return [
+        Paragraph(
+            "Start poses as run: drawn about a neutral orientation between the configurations, "
+            "independent of the trial's target; near and far bound the error to the target and "
+            "to the other configuration; the two runs of a comparison pair share their start."
+        ),
+        Table(
+            [
+                "phase",
+                "mode",
+                "start",
+                "trials",
+                "error to target, deg: mean (5-95 %)",
+                "error to the other configuration",
+            ],
+            rows,
+        ),
+    ]
+
+
 def sensitivity_blocks(stats: Mapping[str, Any], out_dir: str | Path) -> list[Block]:
     """The report section: each saving of ``stats`` beside its prior-predictive interval.
 
@@ -117,8 +156,10 @@ def sensitivity_blocks(stats: Mapping[str, Any], out_dir: str | Path) -> list[Bl
         return []
     view = find_sensitivity(out_dir, str(study["name"]))
     head: list[Block] = [
-        Heading(2, "How much of each saving is the operator model", "prior-predictive")
-    ]
+        Heading(2, "The synthetic design, and how much of each saving is the operator model",
+                "prior-predictive"),
+        *design_blocks(stats),
+    ]  # fmt: skip
     if view is None:
         return [
             *head,

@@ -216,6 +216,11 @@ def test_paired_estimates_sit_beside_the_unpaired_ones(tmp_path: Path) -> None:
     assert (
         balance["unassisted"]["mean_start_error_deg"] == balance["assisted"]["mean_start_error_deg"]
     )
+    design = {(r["phase"], r["mode"]): r for r in stats["design"]["start_errors"]}
+    assert set(design) == {("compare", "unassisted"), ("compare", "assisted")}  # only they have
+    u, a = design[("compare", "unassisted")], design[("compare", "assisted")]
+    assert u["n"] == a["n"] == len(pairs)
+    assert u["start_error_deg"] == a["start_error_deg"]  # paired starts: the modes match
     dt = pd.read_csv(tmp_path / "out" / "tables" / "detection.csv")
     assert (dt["onset_frame"] == 5).all()
     np.testing.assert_array_equal(

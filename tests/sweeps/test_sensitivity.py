@@ -204,5 +204,16 @@ def test_the_study_report_finds_its_sensitivity_analysis_and_shows_each_interval
     table = next(b for b in blocks if isinstance(b, Table))
     assert table.rows[0] == ["knob", "10.0 %", "[2.0, 31.0] %", "99", "12.0 %", "[3.0, 30.0] %"]
     assert "../sensitivity/default/report.html" in to_markdown(blocks)
+    stats["design"] = {
+        "start_errors": [
+            {"phase": "compare", "mode": m, "start_kind": "random", "n": 6,
+             "start_error_deg": {"mean": 50.0, "q05": 30.0, "q95": 70.0},
+             "start_error_other_deg": {"mean": 45.0, "q05": 25.0, "q95": 68.0}}
+            for m in ("unassisted", "assisted")
+        ]
+    }  # fmt: skip
+    md = to_markdown(sensitivity_blocks(stats, reports / "paper"))
+    assert "50.0 (30.0-70.0)" in md
+    assert "45.0 (25.0-68.0)" in md
     stats["study"]["name"] = "mug"
     assert "make sensitivity" in to_markdown(sensitivity_blocks(stats, reports / "mug"))
