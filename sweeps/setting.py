@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from preshape.model.hmm import GaussianHMM
 from preshape.replay.types import EngineConfig
+from preshape.sweeps.errors import SweepError
 
 __all__ = [
     "code_fingerprint",
@@ -28,10 +29,12 @@ __all__ = [
 
 
 _REPLAY = tuple(
-    f"replay/{m}.py" for m in ("engine", "frame_math", "omni", "seeds", "types", "wmra")
+    f"replay/{m}.py"
+    for m in ("engine", "kernel", "frame_math", "omni", "seeds", "types", "wmra", "urdf")
 )
-_SWEEP = tuple(f"datasets/sweep/{m}.py" for m in ("metrics", "setting"))
-#: the code a sweep's results come from (relative to the repository root), by kind
+_SWEEP = tuple(f"sweeps/{m}.py" for m in ("metrics", "setting"))
+#: the code a sweep's results come from, by kind: relative to the folder that holds the stages,
+#: which is the checkout's root and, installed, the ``preshape`` package's folder alike
 _SOURCES = {
     "closed-loop": (
         "model",
@@ -40,11 +43,17 @@ _SOURCES = {
         "datasets/startposes.py",
         "datasets/study.py",
         "datasets/scene.py",
+        "datasets/synth.py",
         *_SWEEP,
-        "datasets/sweep/closed_loop.py",
+        "sweeps/closed_loop.py",
     ),
-    "open-loop": ("model", *_REPLAY, *_SWEEP, "datasets/sweep/open_loop.py"),
+    "open-loop": ("model", *_REPLAY, "replay/tables_io.py", *_SWEEP, "sweeps/open_loop.py"),
 }
+
+
+def _stages_root() -> Path:
+    """The folder that holds ``model/``, ``replay/``, ``sweeps/``, ...: this file's grandparent."""
+    return Path(__file__).resolve().parents[1]
 
 
 def code_fingerprint(kind: str) -> str:
@@ -52,17 +61,22 @@ def code_fingerprint(kind: str) -> str:
 
     Part of every point's hash, so that resuming after the engine, the operator model or the
     metrics changed recomputes instead of mixing results of two versions.
+
+    Raises:
+        SweepError: a source the fingerprint covers is missing (a fingerprint of fewer files
+            would silently stop telling versions apart).
     """
-    root = Path(__file__).resolve().parents[2]
+    root = _stages_root()
     files: list[Path] = []
     for rel in _SOURCES[kind]:
         p = root / rel
+        if not p.exists():
+            raise SweepError(f"{p}: a source of the {kind} sweep's code fingerprint is missing")
         files += sorted(p.rglob("*.py")) if p.is_dir() else [p]
     h = hashlib.sha256()
     for f in files:
-        if f.is_file():
-            h.update(f.relative_to(root).as_posix().encode("utf-8") + b"\0")
-            h.update(f.read_bytes() + b"\0")
+        h.update(f.relative_to(root).as_posix().encode("utf-8") + b"\0")
+        h.update(f.read_bytes() + b"\0")
     return h.hexdigest()
 
 
@@ -91,17 +105,7 @@ def hmm_for_point(hmm: GaussianHMM, params: Mapping[str, Any]) -> GaussianHMM:
     labelled fit with that A would give.
     """
     A = diagonal_transmat(hmm.n_states, float(params["transmat_diagonal"]))
-    return GaussianHMM(
-        hmm.startprob_,
-        A,
-        hmm.means_,
-        hmm.covars_,
-        names=hmm.names,
-        ridge=hmm.ridge_,
-        n_train=hmm.n_train_,
-        transmat_source="given",
-        training=hmm.training_,
-    )
+    return hmm.replace(transmat=A, transmat_source="given")
 
 
 def engine_config(
