@@ -23,11 +23,17 @@ import argparse
 import sys
 from pathlib import Path
 
+from preshape.sweeps.errors import SweepError
+from preshape.sweeps.results import sweep_status
+from preshape.sweeps.spec import load_sweep
+
 __all__ = ["add_arguments", "population_fields", "run"]
 
 
 def population_fields() -> frozenset[str]:
     """Field names of the synthetic operator population (``population.<field>`` overrides)."""
+    # lazy: the closed loop pulls in the engine and the operator model, which building
+    # `preshape --help` (this module's import) must not pay for
     from preshape.sweeps.closed_loop import population_field_names
 
     return population_field_names()
@@ -72,6 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _report(out: Path, report_dir: Path) -> str:
+    # lazy: matplotlib, only when a report is written
     from preshape.sweeps.report import write_sweep_report
 
     return str(write_sweep_report(out, report_dir))
@@ -79,12 +86,12 @@ def _report(out: Path, report_dir: Path) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``preshape sweep``; exit code 0 on success, 1 if trials failed, 2 on bad input."""
-    from preshape.analysis.errors import AnalysisError
+    # lazy: the runner imports the engine, the operator model and the tables' readers, which
+    # `preshape --help` must not pay for (see population_fields)
     from preshape.datasets.errors import DatasetError
     from preshape.model.errors import ModelError
     from preshape.replay.errors import ReplayError
-    from preshape.sweeps.results import sweep_status
-    from preshape.sweeps.spec import load_sweep
+    from preshape.sweeps.runner import prepare, run_sweep
 
     prog = "preshape sweep"
     try:
@@ -100,8 +107,6 @@ def run(args: argparse.Namespace) -> int:
         if args.workers is not None and args.workers < 1:
             print(f"{prog}: --workers must be >= 1", file=sys.stderr)
             return 2
-        from preshape.sweeps.runner import prepare, run_sweep
-
         plan = prepare(spec, out=out, log=lambda m: print(m, file=sys.stderr))
         summary = run_sweep(
             plan,
@@ -118,7 +123,9 @@ def run(args: argparse.Namespace) -> int:
         print(status.summary())
         if status.complete and not args.no_report:
             print(f"report: {_report(out, report_dir)}")
-    except (DatasetError, ModelError, ReplayError, AnalysisError) as exc:
+    except (SweepError, DatasetError, ModelError, ReplayError) as exc:
+        # SweepError names the sweep file; the stages' own errors are those a sweep does not
+        # wrap (e.g. the engine refusing a configuration while the study's HMM is fitted)
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     return 1 if status.trials_failed else 0

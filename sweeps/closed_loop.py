@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -34,11 +35,31 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from preshape.datasets.errors import DatasetError
+from preshape.datasets.operator.params import (
+    SubjectParams,
+    draw_subject,
+    subject_rng,
+    trial_streams,
+)
+from preshape.datasets.startposes import sample_start_poses
+from preshape.datasets.study import STUDIES_DIR, Study, load_study
+from preshape.datasets.synth import (
+    OperatorFactory,
+    fit_study_hmm,
+    operator_rows,
+    operator_settings,
+)
+from preshape.io import atomic_write_text, contained
 from preshape.model.configurations import GraspConfigurations
 from preshape.model.errors import ModelError
 from preshape.model.hmm import GaussianHMM
+from preshape.replay.engine import Engine
+from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
+from preshape.replay.wmra import WMRA
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.metrics import closed_loop_metrics, target_per_frame
+from preshape.sweeps.points import canonical_json
 from preshape.sweeps.results import rows_table
 from preshape.sweeps.setting import (
     code_fingerprint,
@@ -60,12 +81,10 @@ __all__ = [
 
 def population_field_names() -> frozenset[str]:
     """The subject parameters a sweep may scale (``population.<field>`` factors)."""
-    from preshape.datasets.operator.params import SubjectParams
-
     return frozenset(f.name for f in dataclasses.fields(SubjectParams))
 
 
-def sweep_tasks(study: Any) -> list[tuple[int, int]]:
+def sweep_tasks(study: Study) -> list[tuple[int, int]]:
     """The (target, change_to) cycle of a simulated subject's trials (−1: no change)."""
     n = len(study.configurations)
     tasks = [(k, -1) for k in range(n)]
@@ -78,11 +97,9 @@ def _task_name(names: Sequence[str], target: int, change_to: int) -> str:
     return names[target] if change_to < 0 else f"{names[target]}_to_{names[change_to]}"
 
 
-def _study_ref(study: Any) -> str:
+def _study_ref(study: Study) -> str:
     """How workers find the study: its name when it is one of the package's studies (so a
     cluster's own installation resolves it), else its absolute path."""
-    from preshape.datasets.study import STUDIES_DIR
-
     path = Path(study.path).resolve()
     if path.parent == STUDIES_DIR.resolve():
         return path.stem
@@ -90,16 +107,16 @@ def _study_ref(study: Any) -> str:
 
 
 @functools.lru_cache(maxsize=4)
-def _study(ref: str) -> tuple[Any, GraspConfigurations]:
-    from preshape.datasets.study import load_study
+def _study(ref: str) -> tuple[Study, GraspConfigurations]:
+    """The study a task names (loaded once per worker process)."""
+    try:
+        study = load_study(ref)
+        return study, study.grasp_configurations()
+    except DatasetError as exc:
+        raise SweepError(f"study {ref!r}, as this worker finds it: {exc}") from exc
 
-    study = load_study(ref)
-    return study, study.grasp_configurations()
 
-
-def _subject(seed: int, subject: int, factors: Mapping[str, float]) -> Any:
-    from preshape.datasets.operator.params import draw_subject, subject_rng
-
+def _subject(seed: int, subject: int, factors: Mapping[str, float]) -> SubjectParams:
     params = draw_subject(subject_rng(seed, subject))
     if not factors:
         return params
@@ -109,7 +126,7 @@ def _subject(seed: int, subject: int, factors: Mapping[str, float]) -> Any:
 
 
 def _start_poses(
-    study: Any,
+    study: Study,
     conf: GraspConfigurations,
     seed: int,
     indices: Sequence[int],
@@ -122,39 +139,41 @@ def _start_poses(
 
     Returns:
         ``(q0 (B, 7), start_error_rad (B,))``.
-    """
-    from preshape.datasets.operator.params import trial_streams
-    from preshape.datasets.startposes import sample_start_poses
-    from preshape.replay.wmra import WMRA
 
+    Raises:
+        SweepError: a trial has no valid start pose (names the study file and the trial).
+    """
     if not indices:
         return np.zeros((0, 7)), np.zeros(0)
     first, second = np.asarray(targets, np.int64), np.asarray(seconds, np.int64)
-    return sample_start_poses(
-        WMRA(table="2014"),
-        conf.desired_rotations[first],
-        conf.desired_positions_m[first],
-        list(ranges_deg),
-        [trial_streams(seed, i).start for i in indices],
-        min_manipulability=study.min_manipulability,
-        min_joint_margin_deg=study.min_joint_margin_deg,
-        trial_ids=[str(i) for i in indices],
-        also_R=conf.desired_rotations[second],
-        also_p_m=conf.desired_positions_m[second],
-    )
+    try:
+        return sample_start_poses(
+            WMRA(table="2014"),
+            conf.desired_rotations[first],
+            conf.desired_positions_m[first],
+            list(ranges_deg),
+            [trial_streams(seed, i).start for i in indices],
+            min_manipulability=study.min_manipulability,
+            min_joint_margin_deg=study.min_joint_margin_deg,
+            trial_ids=[str(i) for i in indices],
+            also_R=conf.desired_rotations[second],
+            also_p_m=conf.desired_positions_m[second],
+        )
+    except DatasetError as exc:
+        raise SweepError(f"{study.path}: sampling start poses: {exc}") from exc
 
 
 def _run(
-    engine: Any,
-    study: Any,
+    engine: Engine,
+    study: Study,
     conf: GraspConfigurations,
     *,
     seed: int,
     rows: Mapping[str, tuple[int, int, int, bool, int]],
-    subjects: Sequence[Any],
+    subjects: Sequence[SubjectParams],
     q0: Mapping[str, np.ndarray],
     max_duration_s: float,
-) -> list[Any]:
+) -> list[TrialResult]:
     """Run closed-loop trials in one lockstep batch with the study's simulated operators.
 
     Args:
@@ -163,9 +182,6 @@ def _run(
         subjects: the subjects' parameters, by subject index.
         q0: trial id → start pose.
     """
-    from preshape.datasets.synth import OperatorFactory, operator_settings
-    from preshape.replay.types import ClosedLoopTrial
-
     settings = dataclasses.replace(operator_settings(study), max_duration_s=max_duration_s)
     factory = OperatorFactory(
         seed=seed,
@@ -190,18 +206,16 @@ def _run(
     return engine.run_closed_loop(trials, factory(trials))
 
 
-def train_study_hmm(study: Any, *, log: Callable[[str], None] | None = None) -> GaussianHMM:
+def train_study_hmm(study: Study, *, log: Callable[[str], None] | None = None) -> GaussianHMM:
     """The study's HMM as ``preshape synth`` fits it (eqs. 7–8, A per the study file).
 
     Its training trials run unassisted without recognition (``Engine(hmm=None)``) with the
     study's seed, subjects and start poses, and ``datasets.synth.fit_study_hmm`` fits the model;
     the engine being batch-independent, this is the model the study's synthetic logs carry.
-    """
-    from preshape.datasets.operator.params import draw_subject, subject_rng
-    from preshape.datasets.synth import fit_study_hmm
-    from preshape.replay.engine import Engine
-    from preshape.replay.types import EngineConfig
 
+    Raises:
+        SweepError: a training trial has no start pose, or none ran (names the study file).
+    """
     conf = study.grasp_configurations()
     specs = [s for s in study.trials() if s.phase == "train"]
     if log:
@@ -217,16 +231,6 @@ def train_study_hmm(study: Any, *, log: Callable[[str], None] | None = None) -> 
         [study.range_deg(s.start_kind) for s in specs],
     )
     subjects = [draw_subject(subject_rng(study.seed, k)) for k in range(study.n_subjects)]
-    rows = {
-        s.trial_id: (
-            s.trial_index,
-            conf.index(s.target),
-            -1 if s.change_to is None else conf.index(s.change_to),
-            s.assist_available,
-            s.subject_index,
-        )
-        for s in specs
-    }
     engine = Engine(
         None, conf, EngineConfig(rate_hz=study.control_hz, max_duration_s=study.max_duration_s)
     )
@@ -235,12 +239,36 @@ def train_study_hmm(study: Any, *, log: Callable[[str], None] | None = None) -> 
         study,
         conf,
         seed=study.seed,
-        rows=rows,
+        rows=operator_rows(specs, conf),
         subjects=subjects,
         q0={s.trial_id: q0[k] for k, s in enumerate(specs)},
         max_duration_s=study.max_duration_s,
     )
-    return fit_study_hmm(study, conf, {r.trial_id: r for r in results}, specs)
+    try:
+        return fit_study_hmm(study, conf, {r.trial_id: r for r in results}, specs)
+    except DatasetError as exc:
+        raise SweepError(f"study {study.name!r}: fitting its HMM: {exc}") from exc
+
+
+def _cached_study_hmm(
+    study: Study, out: str | Path | None, log: Callable[[str], None] | None
+) -> GaussianHMM:
+    """The study's fitted HMM, from ``<out>/study_hmm.json`` when that was fitted on the same
+    study by the same code, else fitted now (and kept there when ``out`` is given)."""
+    cache = contained(out, "study_hmm.json") if out is not None else None
+    study_key = _study_key(study)
+    if cache is not None and cache.is_file():
+        try:
+            cached = GaussianHMM.from_json(cache.read_bytes(), source=str(cache))
+        except ModelError:
+            cached = None  # a damaged cache is refitted, not trusted
+        if cached is not None and cached.training_.get("sweep_study_key") == study_key:
+            return cached
+    fitted = train_study_hmm(study, log=log)
+    hmm = fitted.replace(training={**fitted.training_, "sweep_study_key": study_key})
+    if cache is not None:
+        atomic_write_text(cache, hmm.to_json())
+    return hmm
 
 
 def prepare_closed_loop(
@@ -255,42 +283,26 @@ def prepare_closed_loop(
     The study's HMM is fitted once and kept as ``<out>/study_hmm.json`` (refitted when the
     study changes); start poses are sampled here once for all trials, since every point uses
     the same ones.
-    """
-    from preshape.datasets.study import load_study
-    from preshape.io import atomic_write_text, contained
 
+    Raises:
+        SweepError: the study or the model cannot be loaded, the model's states are not the
+            study's configurations, or the study's trials cannot be prepared (names the sweep
+            file or the study file).
+    """
     if spec.study is None:
         raise SweepError(f"{spec.path}: a closed-loop sweep needs [sweep] study")
-    study = load_study(spec.study)
-    conf = study.grasp_configurations()
+    try:
+        study = load_study(spec.study)
+        conf = study.grasp_configurations()
+    except DatasetError as exc:
+        raise SweepError(f"{spec.path}: [sweep] study {spec.study!r}: {exc}") from exc
     if spec.model is not None:
-        hmm = GaussianHMM.load(spec.model)
+        try:
+            hmm = GaussianHMM.load(spec.model)
+        except ModelError as exc:
+            raise SweepError(f"{spec.path}: [sweep] model {spec.model!r}: {exc}") from exc
     else:
-        cache = contained(out, "study_hmm.json") if out is not None else None
-        study_key = _study_key(study)
-        hmm = None
-        if cache is not None and cache.is_file():
-            try:
-                cached = GaussianHMM.from_json(cache.read_bytes(), source=str(cache))
-            except ModelError:
-                cached = None  # a damaged cache is refitted, not trusted
-            if cached is not None and cached.training_.get("sweep_study_key") == study_key:
-                hmm = cached
-        if hmm is None:
-            fitted = train_study_hmm(study, log=log)
-            hmm = GaussianHMM(
-                fitted.startprob_,
-                fitted.transmat_,
-                fitted.means_,
-                fitted.covars_,
-                names=fitted.names,
-                ridge=fitted.ridge_,
-                n_train=fitted.n_train_,
-                transmat_source=fitted.transmat_source_,
-                training={**fitted.training_, "sweep_study_key": study_key},
-            )
-            if cache is not None:
-                atomic_write_text(cache, hmm.to_json())
+        hmm = _cached_study_hmm(study, out, log)
     if hmm.names != conf.names:
         raise SweepError(
             f"{spec.path}: the model's states {list(hmm.names)} are not the study's "
@@ -336,20 +348,14 @@ def prepare_closed_loop(
     return base, context, n, order
 
 
-def _study_key(study: Any) -> str:
+def _study_key(study: Study) -> str:
     """What the fitted HMM depends on: the study and the code that simulates its trials."""
-    import hashlib
-
-    from preshape.sweeps.points import canonical_json
-
     doc = {"study": study.to_dict(), "code": code_fingerprint("closed-loop")}
     return hashlib.sha256(canonical_json(doc).encode("utf-8")).hexdigest()
 
 
 def run_closed_loop_task(context: Mapping[str, Any], task: Task) -> pa.Table:
     """Run one task's trials assisted and unassisted in one lockstep batch; one row each."""
-    from preshape.replay.engine import Engine
-
     study, conf = _study(context["study"])
     seed = int(context["seed"])
     tps = int(context["trials_per_subject"])

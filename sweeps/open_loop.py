@@ -19,7 +19,11 @@ import pyarrow.parquet as pq
 
 from preshape.io import file_sha256
 from preshape.model.configurations import GraspConfigurations
+from preshape.model.errors import ModelError
 from preshape.model.hmm import GaussianHMM
+from preshape.replay.engine import Engine
+from preshape.replay.errors import ReplayError
+from preshape.replay.tables_io import TableTrial, load_trials
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.metrics import (
     false_switches,
@@ -61,7 +65,10 @@ def prepare_open_loop(spec: SweepSpec) -> tuple[dict[str, Any], dict[str, Any], 
         hmm_text = model_path.read_text(encoding="utf-8")
     except OSError as exc:
         raise SweepError(f"{spec.path}: [sweep] model {model_path}: cannot read ({exc})") from exc
-    hmm = GaussianHMM.from_json(hmm_text, source=str(model_path))
+    try:
+        hmm = GaussianHMM.from_json(hmm_text, source=str(model_path))
+    except ModelError as exc:
+        raise SweepError(f"{spec.path}: [sweep] model {model_path}: {exc}") from exc
     trials = _read(tables / "trials.parquet", ["trial_id", "phase", "n_frames"])
     chosen = trials[trials["phase"].isin(spec.phases)].sort_values("trial_id")
     ids = chosen["trial_id"].tolist()
@@ -87,16 +94,13 @@ def prepare_open_loop(spec: SweepSpec) -> tuple[dict[str, Any], dict[str, Any], 
     return base, context, len(ids), order
 
 
-def _load(tables: Path, ids: list[str]) -> tuple[dict[str, Any], dict[str, str]]:
+def _load(tables: Path, ids: list[str]) -> tuple[dict[str, TableTrial], dict[str, str]]:
     """The task's trials through ``replay.tables_io.load_trials`` (as ``preshape replay`` reads
     them, master-only logs included); a trial that cannot be read fails alone."""
-    from preshape.replay.errors import ReplayError
-    from preshape.replay.tables_io import load_trials
-
     try:
         return {t.trial.trial_id: t for t in load_trials(tables, ids)}, {}
     except ReplayError:
-        loaded: dict[str, Any] = {}
+        loaded: dict[str, TableTrial] = {}
         errors: dict[str, str] = {}
         for tid in ids:
             try:
@@ -117,8 +121,6 @@ def _conf_key(conf: GraspConfigurations) -> tuple[Any, ...]:
 
 def run_open_loop_task(context: Mapping[str, Any], task: Task) -> pa.Table:
     """Replay one task's recorded trials counterfactually with the point's setting."""
-    from preshape.replay.engine import Engine
-
     tables = Path(context["tables"])
     ids = [context["trial_ids"][t] for t in task.trials]
     hmm = hmm_for_point(parse_hmm(context["hmm_json"]), task.point.params)

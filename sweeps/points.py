@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from preshape.sweeps.errors import SweepError
 from preshape.sweeps.spec import PARAMETERS, RandomRange, SweepSpec
 
 __all__ = ["Point", "canonical_json", "expand_points", "point_hash"]
@@ -92,7 +93,12 @@ def _normalise(setting: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, fl
 
 def _grid(spec: SweepSpec) -> list[dict[str, Any]]:
     keys = list(spec.values)
-    lists = [spec.values[k] for k in keys]
+    lists: list[tuple[Any, ...]] = []
+    for k in keys:
+        values = spec.values[k]
+        if isinstance(values, RandomRange):  # parse_sweep gives a grid lists only
+            raise SweepError(f"{spec.path}: [grid] {k}: a grid takes a list of values")
+        lists.append(values)
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*lists)]
 
 

@@ -33,15 +33,26 @@ import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import matplotlib
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from preshape.analysis.errors import AnalysisError
+matplotlib.use("Agg")  # files only, never a window: before pyplot is imported
+
+import matplotlib.pyplot as plt
+from matplotlib import ticker
+from numpy.typing import ArrayLike
+
 from preshape.io import atomic_path, atomic_write_text, contained
+from preshape.sweeps.errors import SweepError
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 __all__ = ["bootstrap_saving", "point_estimates", "read_sweep", "write_sweep_report"]
 
@@ -61,15 +72,18 @@ PAPER_FALLBACK: dict[str, Any] = {
 
 
 def _mark_paper(
-    ax: Any,
-    x: Any,
-    y: Any,
+    ax: Axes,
+    x: ArrayLike,
+    y: ArrayLike,
     *,
     ms: float = 16,
     mew: float | None = None,
     label: str = "paper's setting (this run's value at it)",
 ) -> None:
-    """The paper's setting (s_up = 3, s_down = 0.2, W = 100, A_ii = 0.9): one open star."""
+    """The paper's setting (s_up = 3, s_down = 0.2, W = 100, A_ii = 0.9): one open star.
+
+    The star marks where the paper's *parameters* sit; its value is this sweep's result there,
+    not a number the paper reported (the label says so)."""
     style: dict[str, Any] = {"marker": "*", "ms": ms, "mfc": "none", "mec": "k", "ls": "none"}
     if mew is not None:
         style["mew"] = mew
@@ -84,16 +98,16 @@ def read_sweep(sweep_dir: str | Path) -> tuple[dict[str, Any], pd.DataFrame, pd.
         parameters and ``population.<field>`` overrides) and the result rows of those points.
 
     Raises:
-        AnalysisError: the manifest or a results file is missing or unreadable.
+        SweepError: the manifest or a results file is missing or unreadable.
     """
     d = Path(sweep_dir)
     try:
         sweep = json.loads((d / "sweep.json").read_text(encoding="utf-8"))
         points = json.loads((d / "points.json").read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
-        raise AnalysisError(f"{d}: not a sweep output directory ({exc.filename} missing)") from exc
+        raise SweepError(f"{d}: not a sweep output directory ({exc.filename} missing)") from exc
     except (OSError, json.JSONDecodeError) as exc:
-        raise AnalysisError(f"{d}: unreadable sweep manifest ({exc})") from exc
+        raise SweepError(f"{d}: unreadable sweep manifest ({exc})") from exc
     prow = []
     for p in points:
         row = {"point_hash": p["hash"], "point_index": p["index"], **p["params"]}
@@ -106,9 +120,9 @@ def read_sweep(sweep_dir: str | Path) -> tuple[dict[str, Any], pd.DataFrame, pd.
         try:
             tables.append(pq.read_table(f))
         except (OSError, pa.ArrowException) as exc:
-            raise AnalysisError(f"{f}: unreadable results file ({exc})") from exc
+            raise SweepError(f"{f}: unreadable results file ({exc})") from exc
     if not tables:
-        raise AnalysisError(f"{d / 'results'}: no results yet (run `preshape sweep` first)")
+        raise SweepError(f"{d / 'results'}: no results yet (run `preshape sweep` first)")
     res = pa.concat_tables(tables).to_pandas()
     res = res[res["point_hash"].isin(set(pts["point_hash"]))]
     res = res.sort_values(["point_hash", "trial"], kind="stable").reset_index(drop=True)
@@ -223,14 +237,12 @@ def _frac_index(values: list[float], x: float) -> float:
     return float(np.interp(x, values, np.arange(len(values)))) if len(values) > 1 else 0.0
 
 
-def _savefig(fig: Any, path: Path) -> None:
+def _savefig(fig: Figure, path: Path) -> None:
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png", dpi=120, metadata={"Software": None})
 
 
 def _heatmap(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> str:
-    import matplotlib.pyplot as plt
-
     paper = _paper(sweep)
     closed = sweep.get("kind") == "closed-loop"
     metric = "saving" if closed else "median_frames_to_detection"
@@ -273,8 +285,6 @@ def _heatmap(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> str:
 
 def _scatter_map(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path, metric: str) -> str:
     """The heat map of a random sweep: one dot per point at its (s_down, s_up), coloured."""
-    import matplotlib.pyplot as plt
-
     paper = _paper(sweep)
     closed = metric == "saving"
     values = est[metric].to_numpy(float) * (100.0 if closed else 1.0)
@@ -293,8 +303,6 @@ def _scatter_map(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path, metric
         linewidths=0.3,
     )
     _mark_paper(ax, paper["s_down"], paper["s_up"])
-    from matplotlib import ticker
-
     for axis, name in ((ax.xaxis, "s_down"), (ax.yaxis, "s_up")):
         (ax.set_xscale if name == "s_down" else ax.set_yscale)("log")
         lo, hi = float(np.nanmin(est[name])), float(np.nanmax(est[name]))
@@ -316,8 +324,6 @@ def _scatter_map(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path, metric
 
 
 def _latency(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> str:
-    import matplotlib.pyplot as plt
-
     paper = _paper(sweep)
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     if sweep.get("sampling") == "random":
@@ -357,8 +363,6 @@ def _latency(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> str:
 
 
 def _tradeoff(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> None:
-    import matplotlib.pyplot as plt
-
     closed = sweep.get("kind") == "closed-loop"
     ycol = "saving" if closed else "median_frames_to_detection"
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
@@ -526,15 +530,12 @@ def write_sweep_report(sweep_dir: str | Path, out_dir: str | Path) -> Path:
     """Write the figures, ``tables/points.csv`` and ``report.md`` of a sweep; return report.md.
 
     Raises:
-        AnalysisError: the sweep directory has no readable results.
+        SweepError: the sweep directory has no readable results.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     sweep, pts, res = read_sweep(sweep_dir)
     est = point_estimates(sweep, pts, res)
     if est.empty:
-        raise AnalysisError(f"{sweep_dir}: no result rows for the sweep's points")
+        raise SweepError(f"{sweep_dir}: no result rows for the sweep's points")
     out = Path(out_dir)
     hows = {
         "heatmap": _heatmap(est, sweep, contained(out, "figures", "saving_heatmap.png")),

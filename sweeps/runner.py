@@ -13,7 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from preshape.sweeps.closed_loop import prepare_closed_loop, run_closed_loop_task
 from preshape.sweeps.execute import ExecSummary, TaskFn, execute
+from preshape.sweeps.open_loop import prepare_open_loop, run_open_loop_task
 from preshape.sweeps.points import Point, expand_points
 from preshape.sweeps.results import done_keys, drop_failed, write_manifest
 from preshape.sweeps.spec import PAPER_SETTING, SweepSpec
@@ -68,17 +70,13 @@ def prepare(
         log: where to say what takes a while.
 
     Raises:
-        SweepError: the source cannot be prepared (names what is missing).
-        DatasetError, ModelError, ReplayError: from loading the study or the model.
+        SweepError: the source (study, tables, model) cannot be prepared; names the file and
+            what is missing or invalid.
     """
     if spec.kind == "closed-loop":
-        from preshape.sweeps.closed_loop import prepare_closed_loop, run_closed_loop_task
-
         base, context, n, order = prepare_closed_loop(spec, out=out, log=log)
         fn: TaskFn = run_closed_loop_task
     else:
-        from preshape.sweeps.open_loop import prepare_open_loop, run_open_loop_task
-
         base, context, n, order = prepare_open_loop(spec)
         fn = run_open_loop_task
     return SweepPlan(spec, base, expand_points(spec, base), n, context, fn, tuple(order))

@@ -11,7 +11,8 @@ import pandas as pd
 import pytest
 
 from preshape.cli import main
-from preshape.sweeps import load_results, parse_sweep, sweep_status
+from preshape.datasets.errors import DatasetError
+from preshape.sweeps import SweepError, load_results, parse_sweep, sweep_status
 from preshape.sweeps.cli import population_fields
 from preshape.sweeps.runner import SweepPlan, prepare, run_sweep
 
@@ -85,6 +86,17 @@ def test_interrupted_sweep_resumes_to_the_same_results(
     rest = run_sweep(small, tmp_path, executor="sequential", progress=False)
     assert rest.tasks == 2  # the missing task and the deleted one, nothing else
     pd.testing.assert_frame_equal(load_results(tmp_path), sequential)
+
+
+def test_a_study_that_cannot_be_loaded_is_a_sweep_error_naming_the_sweep_file():
+    spec = parse_sweep(
+        SWEEP.replace('study = "smoke"', 'study = "no_such_study"'),
+        path="tiny.toml",
+        population_fields=population_fields(),
+    )
+    with pytest.raises(SweepError, match=r"tiny.toml: \[sweep\] study 'no_such_study': ") as info:
+        prepare(spec)
+    assert isinstance(info.value.__cause__, DatasetError)  # what the study's code said, kept
 
 
 def test_cli_status_and_errors(plan: SweepPlan, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
