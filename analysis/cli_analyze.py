@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from preshape.analysis.errors import AnalysisError
+from preshape.io import OutputPathError, output_dir
 
 __all__ = ["add_arguments", "run"]
 
@@ -34,10 +35,16 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        stats = analyze(
-            args.tables, args.replay, args.out, model_path=args.model, progress=not args.no_progress
-        )
-    except AnalysisError as exc:
+        # a folder preshape did not make is refused; two runs into one folder take turns
+        with output_dir(args.out, legacy=("stats.json",)):
+            stats = analyze(
+                args.tables,
+                args.replay,
+                args.out,
+                model_path=args.model,
+                progress=not args.no_progress,
+            )
+    except (AnalysisError, OutputPathError) as exc:
         print(f"preshape analyze: {exc}", file=sys.stderr)
         return 1
     overall = stats["completion"]["primary"]["savings"]["overall"]["mean"]

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from preshape.analysis.errors import AnalysisError
+from preshape.io import OutputPathError, output_dir
 
 __all__ = ["add_arguments", "run"]
 
@@ -39,20 +40,22 @@ def run(args: argparse.Namespace) -> int:
     try:
         if not (args.tables / "trials.parquet").is_file():
             raise AnalysisError(f"{args.tables / 'trials.parquet'}: not found")
-        drawn = [] if args.no_figures else draw_figures(args.out, args.replay)
-        trials = (
-            []
-            if args.no_figures
-            else draw_trial_figures(args.out, args.replay, args.tables, args.trials)
-        )
-        if args.figures_only:
-            print(
-                f"report: {len(drawn)} figures and {len(trials)} trial figures -> "
-                f"{args.out / 'figures'}"
+        # the folder analyze wrote (stats.json); one run at a time
+        with output_dir(args.out, legacy=("stats.json",)):
+            drawn = [] if args.no_figures else draw_figures(args.out, args.replay)
+            trials = (
+                []
+                if args.no_figures
+                else draw_trial_figures(args.out, args.replay, args.tables, args.trials)
             )
-            return 0
-        md, page = write_report(args.out, args.tables)
-    except AnalysisError as exc:
+            if args.figures_only:
+                print(
+                    f"report: {len(drawn)} figures and {len(trials)} trial figures -> "
+                    f"{args.out / 'figures'}"
+                )
+                return 0
+            md, page = write_report(args.out, args.tables)
+    except (AnalysisError, OutputPathError) as exc:
         print(f"preshape report: {exc}", file=sys.stderr)
         return 1
     figures = f"{len(drawn)} figures drawn" if drawn else "figures as drawn before"

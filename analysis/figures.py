@@ -41,7 +41,7 @@ from preshape.analysis.style import (
     task_label,
 )
 from preshape.analysis.within import cousineau_morey_se
-from preshape.io import atomic_path, atomic_write_json, contained
+from preshape.io import atomic_path, atomic_write_json, contained, safe_component
 from preshape.tables import obs_columns
 
 __all__ = [
@@ -188,7 +188,7 @@ def _fig_task(
     ax.legend(uniq.values(), uniq.keys(), frameon=False, loc="lower center",
               bbox_to_anchor=(0.5, 1.08), ncol=3)  # fmt: skip
     fig.tight_layout()
-    stem = out / f"fig{number}_{task}"
+    stem = contained(out, f"fig{number}_{safe_component(task)}")  # task names come from logs
     files = save_figure(fig, stem, mark)
     caption = (
         f"Completion time of task {task_label(task)}, unassisted vs intention-based "

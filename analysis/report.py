@@ -44,7 +44,7 @@ from preshape.analysis.paper_reported import (
 )
 from preshape.analysis.sensitivity_summary import sensitivity_blocks
 from preshape.analysis.style import task_label
-from preshape.io import atomic_write_text, contained
+from preshape.io import OutputPathError, atomic_write_text, contained, safe_name
 
 __all__ = [
     "build_blocks",
@@ -662,6 +662,11 @@ def _figures(figures: Sequence[FigureInfo]) -> list[Block]:
         if png is None:
             continue
         pdf = next((n for n in f.files if n.endswith(".pdf")), None)
+        try:  # names from the manifest (built from task names): one path component each
+            for name in (png, pdf) if pdf else (png,):
+                safe_name(name, f"figure file of {f.title!r}")
+        except OutputPathError as exc:
+            raise AnalysisError(f"figures.json: {exc}") from None
         links = [Link("PNG", f"figures/{png}")]
         if pdf:
             links.append(Link("PDF", f"figures/{pdf}"))

@@ -47,7 +47,14 @@ from preshape.datasets.operator.params import (
 from preshape.datasets.startposes import sample_design_start_poses
 from preshape.datasets.study import Study, TrialSpec
 from preshape.datasets.trial_log import TOPICS, TrialTimes, record_trial
-from preshape.io import atomic_dir, atomic_write_json, atomic_write_text, contained
+from preshape.io import (
+    OutputPathError,
+    atomic_dir,
+    atomic_write_json,
+    atomic_write_text,
+    check_output_dir,
+    contained,
+)
 from preshape.model import GaussianHMM, GraspConfigurations
 from preshape.replay.executors import EngineFactory, run_trials
 from preshape.replay.omni import MASTER_TO_WMRA
@@ -74,6 +81,8 @@ SESSION_BASE_NS = 1_410_688_800 * 1_000_000_000
 #: sessions of consecutive subjects are a day apart; trials within one 10 s apart
 SESSION_STEP_NS = 86_400 * 1_000_000_000
 TRIAL_GAP_NS = 10 * 1_000_000_000
+#: what a synth output made before output markers existed holds (it may be replaced)
+_SYNTH_LEGACY = ("study.json", "hmm.json")
 
 Progress = Callable[[int], None]
 
@@ -675,6 +684,10 @@ def synthesize(
     if out.exists() and not out.is_dir():
         raise DatasetError(f"{out}: exists and is not a folder; expected an output directory")
     try:
+        check_output_dir(out, _SYNTH_LEGACY)  # a folder preshape did not make is never replaced
+    except OutputPathError as exc:
+        raise DatasetError(str(exc)) from None
+    try:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DatasetError(f"{out}: cannot create its parent folder ({exc})") from None
@@ -689,13 +702,16 @@ def synthesize(
             engine_overrides=engine_overrides,
             progress=bar.update,
         )
-    with (
-        atomic_dir(out) as tmp,
-        tqdm(total=n, desc="record", unit="trial", disable=not progress_bar) as bar,
-    ):
-        counts = record(run, tmp, fmt=fmt, layout=layout, progress=bar.update)
-        atomic_write_text(tmp / "hmm.json", run.hmm.to_json() + "\n")
-        atomic_write_json(tmp / "study.json", _study_json(run, fmt, layout))
+    try:
+        with (
+            atomic_dir(out, _SYNTH_LEGACY) as tmp,
+            tqdm(total=n, desc="record", unit="trial", disable=not progress_bar) as bar,
+        ):
+            counts = record(run, tmp, fmt=fmt, layout=layout, progress=bar.update)
+            atomic_write_text(tmp / "hmm.json", run.hmm.to_json() + "\n")
+            atomic_write_json(tmp / "study.json", _study_json(run, fmt, layout))
+    except OutputPathError as exc:  # refused or busy (checked again under the lock)
+        raise DatasetError(str(exc)) from None
     results = run.results.values()
     summary = SynthSummary(
         trials=n,

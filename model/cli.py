@@ -226,7 +226,10 @@ def train(
     if recorded is None and (tables / "recorded_hmm.json").is_file():
         recorded = tables / "recorded_hmm.json"
     if recorded is not None:
-        rec = GaussianHMM.load(recorded)
+        try:
+            rec = GaussianHMM.load(recorded)
+        except RecursionError:  # JSON nested deeper than any model file
+            raise ModelError(f"{recorded}: not a model file (JSON nested too deeply)") from None
         report["recorded"] = {"path": relative_to(recorded, out.parent), **compare_models(hmm, rec)}
     atomic_write_json(out.with_name(out.stem + ".train.json"), report)
     return report

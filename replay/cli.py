@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -25,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from preshape.io import OutputPathError, check_output_dir, contained, safe_component
 from preshape.replay.errors import ReplayError
 from preshape.replay.executors import EXECUTORS, EngineFactory, iter_trials
 from preshape.replay.resample import MASTER_ESTIMATORS
@@ -47,6 +49,10 @@ _CONFIG_OVERRIDES = {
     "scaling_mode": "scaling_mode",
     "wmra_table": "wmra_table",
 }
+#: largest --s-up / --s-down accepted (the paper's s_up is 3)
+_MAX_SCALE = 100.0
+#: largest --window accepted (frames; the paper's is 100)
+_MAX_WINDOW = 1_000_000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -135,6 +141,8 @@ def _load_model(path: Path, transmat_diag: float | None) -> GaussianHMM:
         return hmm.replace(transmat=A, transmat_source="given")
     except ModelError as exc:
         raise ReplayError(f"{path}: {exc}") from None
+    except RecursionError:  # JSON nested deeper than any model file
+        raise ReplayError(f"{path}: not a model file (JSON nested too deeply)") from None
 
 
 def _scene_configurations(scene: str | None) -> GraspConfigurations | None:
@@ -160,11 +168,33 @@ def _check_names(hmm: GaussianHMM, conf: GraspConfigurations, where: str) -> Non
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
-    return {
+    """The EngineConfig fields the command line overrides, each checked where it enters.
+
+    Raises:
+        ReplayError: a value outside its range (the message gives the range).
+    """
+    out = {
         field: getattr(args, arg)
         for arg, field in _CONFIG_OVERRIDES.items()
         if getattr(args, arg) is not None
     }
+    for name in ("s_up", "s_down"):
+        value = out.get(name)
+        if value is not None and not (math.isfinite(value) and 0.0 < value <= _MAX_SCALE):
+            flag = "--" + name.replace("_", "-")
+            raise ReplayError(f"{flag}: expected a factor in (0, {_MAX_SCALE:g}], got {value}")
+    s_up = out.get("s_up", EngineConfig.s_up)
+    s_down = out.get("s_down", EngineConfig.s_down)
+    if s_down > s_up:
+        # eq. 12 scales up along the intended direction and down across it
+        raise ReplayError(f"--s-down {s_down} is above --s-up {s_up}: eq. 12 needs s_down <= s_up")
+    window = out.get("window")
+    if window is not None and not 1 <= window <= _MAX_WINDOW:
+        raise ReplayError(f"--window: expected an integer in [1, {_MAX_WINDOW}], got {window}")
+    threshold = out.get("filter_threshold")
+    if threshold is not None and not (math.isfinite(threshold) and 0.0 < threshold <= 1.0):
+        raise ReplayError(f"--threshold: expected a probability in (0, 1], got {threshold}")
+    return out
 
 
 def _groups(
@@ -386,6 +416,7 @@ def _replay(args: argparse.Namespace) -> int:
 
     if bool(args.trial_id) == bool(args.all):
         raise ReplayError("give either a TRIAL_ID or --all")
+    check_output_dir(args.out)  # before the replay: a folder preshape did not make is refused
     if args.out_mcap is not None and not args.trial_id:
         raise ReplayError("--out-mcap is for one trial (TRIAL_ID)")
     if args.out_mcap is not None:  # relative: inside --out (issue 13)
@@ -460,14 +491,15 @@ def _replay(args: argparse.Namespace) -> int:
 
         def extra(tmp: Path, _rows: list[TrialResult]) -> None:
             if res.status == "ok":
-                from preshape.replay.whatif import figure_options
                 from preshape.replay.wmra import W0
 
+                figure = contained(tmp, f"{safe_component(res.trial_id)}.png")
+                from preshape.replay.whatif import figure_options
+
                 opts = figure_options(tt, args)
-                png = tmp / f"{res.trial_id}.png"
-                trial_figure(res, tt.configurations, tt.info, png, w0=W0, **opts)
+                trial_figure(res, tt.configurations, tt.info, figure, w0=W0, **opts)
                 if tt.info.get("recorded_rate_hz") is not None or estimation["trials"]:
-                    master_png = tmp / f"{res.trial_id}_master.png"
+                    master_png = figure.with_name(f"{figure.stem}_master.png")
                     _master_figure(master_png, loaded[0], tt, config.rate_hz, estimation)
 
         write_run(args.out, [res], n_configurations=tt.configurations.n, meta=meta, extra=extra)
@@ -503,6 +535,6 @@ def run(args: argparse.Namespace) -> int:
     """Run ``preshape replay``; errors are reported on one line (exit code 2)."""
     try:
         return _replay(args)
-    except ReplayError as exc:
+    except (ReplayError, OutputPathError) as exc:
         print(f"preshape replay: {exc}", file=sys.stderr)
         return 2
