@@ -117,16 +117,16 @@ class _Recorder:
         self.block = _BLOCK if expected_frames is None else max(1, int(expected_frames))
         self.blocks: list[tuple[Array, NDArray[np.int64], NDArray[np.bool_]]] = []
         self.n_frames = 0
-        #: one (B, T, ·) block filled by the compiled open loop: each trial's frames are one
-        #: contiguous run, so a trial's record is read back without a strided gather
+        #: one (B, ·, T) block filled by the compiled open loop: each field of each trial is
+        #: one contiguous run of its frames, so a trial's columns are read back as views,
+        #: without a transposing copy of the whole record
         self.trial_major = trial_major
         if trial_major:
             if expected_frames is None:
                 raise ReplayError("recorder: a trial-major record needs its number of frames")
-            shape = (batch, self.block)
-            self.f = np.empty((*shape, layout.width))
-            self.i = np.empty((*shape, 2), dtype=np.int64)
-            self.b = np.empty((*shape, 3), dtype=bool)
+            self.f = np.empty((batch, layout.width, self.block))
+            self.i = np.empty((batch, 2, self.block), dtype=np.int64)
+            self.b = np.empty((batch, 3, self.block), dtype=bool)
             self.blocks.append((self.f, self.i, self.b))
             return
         self._new_block()
@@ -161,11 +161,13 @@ class _Recorder:
             f[:filled, :, L["gripper_q"]] = quat.reshape(filled, self.batch, 4)
 
     def trial(self, b: int, n_frames: int) -> tuple[Array, NDArray[np.int64], NDArray[np.bool_]]:
-        """Trial b's first n_frames frames, column-major: (k, T) arrays with contiguous rows."""
+        """Trial b's first n_frames frames, column-major: (k, T) arrays with contiguous rows.
+
+        A trial-major record gives views of its block (the results share it); a lockstep
+        record gives copies gathered from its (T, B, ·) blocks.
+        """
         if self.trial_major:
-            return tuple(  # type: ignore[return-value]
-                np.ascontiguousarray(a[b, :n_frames].T) for a in (self.f, self.i, self.b)
-            )
+            return self.f[b, :, :n_frames], self.i[b, :, :n_frames], self.b[b, :, :n_frames]
         pieces: list[tuple[Array, NDArray[np.int64], NDArray[np.bool_]]] = []
         left = n_frames
         for f, i, bo in self.blocks:

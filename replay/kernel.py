@@ -173,6 +173,20 @@ class Scratch(NamedTuple):
     Jw: Array  # (6, 7) J W⁻¹
 
 
+class Stage(NamedTuple):
+    """Record rows of the last ``_STAGE`` frames of one trial, frame-major (each frame's row is
+    contiguous, as the frame writes it), copied field by field into the record's (B, ·, T)
+    columns when full: writing the columns frame by frame touches a page per field."""
+
+    f: Array  # (_STAGE, width)
+    i: IntArray  # (_STAGE, 2)
+    b: BoolArray  # (_STAGE, 3)
+
+
+#: frames per stage (its float rows, 64 × ~53 × 8 B, stay in the first-level cache)
+_STAGE = 64
+
+
 _N = 7
 _JIT = {"fastmath": False, "error_model": "numpy", "nogil": True}
 #: the per-frame code runs without numba's reference counting (``_nrt=False``): it allocates
@@ -647,7 +661,8 @@ def frame_batch(
     (:class:`KernelConstants`) and the state ``st`` (:class:`TrialArrays`). State arrays are
     updated in place; rows that are not active are neither read nor written.
 
-    It is the open loop's driver run for one frame: every stream is a (B, 1, ·) view.
+    It is the open loop's driver run for one frame: every stream is a (B, 1, ·) view and the
+    record rows are (B, ·, 1) views.
     """
     B = active.shape[0]
     lengths = np.empty(B, dtype=np.int64)
@@ -656,8 +671,9 @@ def frame_batch(
     _run(
         lengths, omega_i.reshape(B, 1, 3), v_mm.reshape(B, 1, 3), master_p.reshape(B, 1, 3),
         np.empty((1, 1, 3, 3)), master_q.reshape(B, 1, 4), clutch.reshape(B, 1),
-        toggle.reshape(B, 1), available, rec_f.reshape(B, 1, rec_f.shape[1]),
-        rec_i.reshape(B, 1, 2), rec_b.reshape(B, 1, 3), con, st, _scratch(con.C.shape[0]),
+        toggle.reshape(B, 1), available, rec_f.reshape(B, rec_f.shape[1], 1),
+        rec_i.reshape(B, 2, 1), rec_b.reshape(B, 3, 1), con, st, _scratch(con.C.shape[0]),
+        _stage(rec_f.shape[1]),
     )  # fmt: skip
 
 
@@ -680,9 +696,10 @@ def open_loop_batch(
     """Every frame of every trial of a fixed master stream (open loop), trial after trial.
 
     Everything is trial-major: the streams (B, T_max, ·) and the record rec_f
-    (B, T_max, width), rec_i (B, T_max, 2), rec_b (B, T_max, 3), so one trial's frames read
-    and write contiguous memory and its state stays in cache (a lockstep order would touch
-    every trial's state and a new page of each stream per frame). Trial b runs frames
+    (B, width, T_max), rec_i (B, 2, T_max), rec_b (B, 3, T_max), so one trial's frames read
+    and write their own memory and its state stays in cache (a lockstep order would touch
+    every trial's state and a new page of each stream per frame); a field of a trial is one
+    contiguous run of its frames, the column the trial's result holds. Trial b runs frames
     0..lengths[b]−1 from the state its rows hold (q, pose and Jacobian of q_0, decoder); the
     stylus quaternion columns are derived from R_all (B, T_max, 3, 3) with Shepperd's method,
     as the gripper's are.
@@ -690,6 +707,7 @@ def open_loop_batch(
     _run(
         lengths, omega_all, v_all, p_all, R_all, np.empty((1, 0, 4)), clutch_all,
         toggle_all, available, rec_f, rec_i, rec_b, con, st, _scratch(con.C.shape[0]),
+        _stage(rec_f.shape[1]),
     )  # fmt: skip
 
 
@@ -710,11 +728,14 @@ def _run(
     con,
     st,
     sc,
+    stage,
 ):  # pragma: no cover - compiled
     """The one driver of the frame: trial b runs frames 0..lengths[b]−1 of its streams.
 
     After each frame the pose and Jacobian of q_{t+1} (what the next frame and the operator
-    see). The stylus quaternion is read from mq_all (B, T, 4), or derived from R_all when
+    see). The record is (B, ·, T): frame t of trial b fills column t, through the
+    :class:`Stage`. The stylus quaternion is read from mq_all (B, T, 4), or derived from R_all
+    when
     mq_all holds no frames (a run-time test: a flag argument would be typed as a literal and
     compile the driver once per value).
     """
@@ -722,22 +743,50 @@ def _run(
     q, Rg, pg, J = st.q, st.Rg, st.pg, st.J
     table = con.arm.table
     for b in range(q.shape[0]):
-        for t in range(lengths[b]):
-            if derive_mq:
-                R = R_all[b, t]
-                _quat(
-                    R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1],
-                    R[2, 2], sc.mq, 0,
+        for t0 in range(0, lengths[b], _STAGE):
+            t1 = min(t0 + _STAGE, lengths[b])
+            for t in range(t0, t1):
+                if derive_mq:
+                    R = R_all[b, t]
+                    _quat(
+                        R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0],
+                        R[2, 1], R[2, 2], sc.mq, 0,
+                    )  # fmt: skip
+                    mq = sc.mq
+                else:
+                    mq = mq_all[b, t]
+                k = t - t0
+                _frame(
+                    b, omega_all[b, t], v_all[b, t], p_all[b, t], mq, clutch_all[b, t],
+                    toggle_all[b, t], available[b], stage.f[k], stage.i[k], stage.b[k], con,
+                    st, sc,
                 )  # fmt: skip
-                mq = sc.mq
-            else:
-                mq = mq_all[b, t]
-            _frame(
-                b, omega_all[b, t], v_all[b, t], p_all[b, t], mq, clutch_all[b, t],
-                toggle_all[b, t], available[b], rec_f[b, t], rec_i[b, t], rec_b[b, t], con, st,
-                sc,
-            )  # fmt: skip
-            _chain(q[b], table, Rg[b], pg[b], J[b], sc)
+                _chain(q[b], table, Rg[b], pg[b], J[b], sc)
+            _unstage(stage, rec_f[b], rec_i[b], rec_b[b], t0, t1)
+
+
+@_jit(_INLINE)
+def _unstage(stage, f, i, bo, t0, t1):  # pragma: no cover - compiled
+    """Copy frames t0..t1−1 of the stage into one trial's record columns f, i, bo (·, T)."""
+    for c in range(f.shape[0]):
+        for t in range(t0, t1):
+            f[c, t] = stage.f[t - t0, c]
+    for c in range(2):
+        for t in range(t0, t1):
+            i[c, t] = stage.i[t - t0, c]
+    for c in range(3):
+        for t in range(t0, t1):
+            bo[c, t] = stage.b[t - t0, c]
+
+
+@_jit(_JIT)
+def _stage(width):  # pragma: no cover - compiled
+    """A :class:`Stage` for records ``width`` floats wide."""
+    return Stage(
+        np.empty((_STAGE, width)),
+        np.empty((_STAGE, 2), dtype=np.int64),
+        np.empty((_STAGE, 3), dtype=np.bool_),
+    )
 
 
 @_jit(_INLINE)
@@ -904,6 +953,16 @@ class KernelState:
         a = self.arrays
         chain_batch(a.q, kernel.con.arm.table, np.ones(B, dtype=np.bool_), a.Rg, a.pg, a.J)
 
+    def _check_record(self, rec_f: Array, rec_i: IntArray, rec_b: BoolArray) -> None:
+        """The record's trial axis and field widths: the kernel writes without bounds checks,
+        so a wrong shape would corrupt memory instead of failing."""
+        width = int(self.k.con.offsets[-1]) + 4  # the last field, the gripper quaternion
+        for name, a, size in (("rec_f", rec_f, width), ("rec_i", rec_i, 2), ("rec_b", rec_b, 3)):
+            if a.ndim < 2 or a.shape[0] != self.B or a.shape[1] < size:
+                raise ReplayError(
+                    f"kernel {name}: expected ({self.B}, >= {size}, ...), got {a.shape}"
+                )
+
     @property
     def pose(self) -> tuple[Array, Array]:
         """The gripper pose of the current q: (B, 3, 3) and (B, 3) mm (live arrays)."""
@@ -933,7 +992,12 @@ class KernelState:
         rec_i: IntArray,
         rec_b: BoolArray,
     ) -> None:
-        """One frame of every active row (closed loop); see :func:`frame_batch`."""
+        """One frame of every active row (closed loop); see :func:`frame_batch`.
+
+        Raises:
+            ReplayError: record rows of the wrong shape (the kernel checks no bounds).
+        """
+        self._check_record(rec_f, rec_i, rec_b)
         c = np.ascontiguousarray
         mq = np.full((self.B, 4), np.nan) if master_q is None else c(master_q, dtype=np.float64)
         frame_batch(
@@ -958,8 +1022,29 @@ class KernelState:
     ) -> None:
         """Every frame of every trial of a fixed stream; see :func:`open_loop_batch`.
 
-        The streams are trial-major (B, T_max, ·), as is the record (B, T_max, ·).
+        The streams are trial-major (B, T_max, ·), the record (B, ·, T_max).
+
+        Raises:
+            ReplayError: streams or record of the wrong shape (the kernel checks no bounds).
         """
+        B = self.B
+        T = int(np.max(lengths, initial=0))
+        for name, a, tail in (
+            ("omega_all", omega_all, (3,)),
+            ("v_all", v_all, (3,)),
+            ("p_all", p_all, (3,)),
+            ("R_all", R_all, (3, 3)),
+            ("clutch_all", clutch_all, ()),
+            ("toggle_all", toggle_all, ()),
+        ):
+            if a.ndim != 2 + len(tail) or a.shape[0] != B or a.shape[1] < T or a.shape[2:] != tail:
+                raise ReplayError(f"kernel {name}: expected ({B}, >= {T}, {tail}), got {a.shape}")
+        if np.shape(lengths) != (B,):
+            raise ReplayError(f"kernel lengths: expected ({B},), got {np.shape(lengths)}")
+        self._check_record(rec_f, rec_i, rec_b)
+        for name, a in (("rec_f", rec_f), ("rec_i", rec_i), ("rec_b", rec_b)):
+            if a.ndim != 3 or a.shape[2] < T:
+                raise ReplayError(f"kernel {name}: expected (B, ·, >= {T}), got {a.shape}")
         c = np.ascontiguousarray
         open_loop_batch(
             c(lengths, dtype=np.int64), c(omega_all, dtype=np.float64),

@@ -24,7 +24,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from preshape.model.online import windowed_intention
-from preshape.replay import Engine, EngineConfig
+from preshape.replay import Engine, EngineConfig, ReplayError
 from preshape.replay.kernel import _windowed_intention, chain_batch
 from preshape.replay.types import DECODERS, RULES, SCALING_MODES, WMRA_RATE_CLAMPS, WMRA_TABLES
 from preshape.replay.wmra import QDOT_MAX, WMRA
@@ -286,3 +286,30 @@ def test_a_read_only_install_compiles_in_memory():
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_the_kernel_refuses_a_record_it_would_overrun(conf):
+    """The compiled loops check no bounds: the Python side refuses wrong shapes first."""
+    eng = Engine(kit.hmm(conf), conf)
+    assert eng._kernel is not None
+    state = eng._kernel.new_state(WMRA().ready_pose[None], np.ones(1, dtype=bool))
+    T = 10
+    streams = (
+        np.full(1, T),
+        np.zeros((1, T, 3)),
+        np.zeros((1, T, 3)),
+        np.zeros((1, T, 3)),
+        np.tile(np.eye(3), (1, T, 1, 1)),
+        np.zeros((1, T), dtype=bool),
+        np.ones((1, T), dtype=bool),
+    )
+    width = eng._layout.width
+    i, b = np.empty((1, 2, T), dtype=np.int64), np.empty((1, 3, T), dtype=bool)
+    with pytest.raises(ReplayError, match="rec_f"):
+        state.run_open_loop(*streams, np.empty((1, T, width)), i, b)  # frame-major: too short
+    with pytest.raises(ReplayError, match="R_all"):
+        state.run_open_loop(
+            *streams[:4], np.zeros((1, T, 9)), *streams[5:], np.empty((1, width, T)), i, b
+        )
+    state.run_open_loop(*streams, np.empty((1, width, T)), i, b)
+    assert (i[0, 0] >= 0).all()
