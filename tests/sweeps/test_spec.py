@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -147,9 +148,18 @@ def test_every_parameter_default_is_valid():
         assert not p.choices or p.default in p.choices
 
 
-@pytest.mark.parametrize(
-    "path", sorted((REPO / "sweeps" / "specs").glob("*.toml")), ids=lambda p: p.name
-)
+def _example_sweep_files() -> list[Path]:
+    """The sweep files of sweeps/specs/ (beside them, the sensitivity analysis's prior files,
+    which have a [sensitivity] table instead of [sweep] and are tested with it)."""
+    files = sorted((REPO / "sweeps" / "specs").glob("*.toml"))
+    return [p for p in files if "sensitivity" not in tomllib.loads(p.read_text("utf-8"))]
+
+
+def test_the_example_sweep_files_are_there():
+    assert {p.name for p in _example_sweep_files()} >= {"paper_neighbourhood.toml", "smoke.toml"}
+
+
+@pytest.mark.parametrize("path", _example_sweep_files(), ids=lambda p: p.name)
 def test_example_sweep_files_validate(path: Path):
     from preshape.sweeps.cli import population_fields
 
