@@ -141,7 +141,7 @@ $(REPLAY)/.complete: $(MODEL) $(TABLES)/.complete $(call code,replay model) | $(
 replay: $(REPLAY)/.complete ## replay every trial against the kinematic WMRA
 
 $(REPORT)/stats.json: $(REPLAY)/.complete $(TABLES)/.complete $(MODEL) $(call code,analysis) | $(STAMP)
-	$(PRESHAPE) analyze --tables $(TABLES) --replay $(REPLAY) --out $(REPORT) --model $(MODEL) --no-progress
+	$(PRESHAPE) analyze --tables $(TABLES) --replay $(REPLAY) --out $(REPORT) --model $(MODEL) --quiet
 
 stats: $(REPORT)/stats.json ## compute the estimands and statistics
 

@@ -1,7 +1,8 @@
 """``preshape ingest PATH... --out DIR``: logs into tidy trial tables.
 
-Prints one line per log (status, trials, what went wrong), under it the topics whose counts
-read differ from the counts declared or that carry quality flags, and a one-line summary. The
+Prints a one-line summary, above it one line per log that was not read completely (status,
+trials, what went wrong) with the topics whose counts read differ from the counts declared or
+that carry quality flags; ``--verbose`` lists every log. The
 full report is ``<out>/ingest_report.parquet``. The exit code is 0 only when every log was
 ingested completely (1 otherwise, 2 for a bad topic map).
 """
@@ -30,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--study", default=None, help="study name for logs whose metadata names none"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--verbose", action="store_true", help="one line per log, also the ok ones")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,9 +59,14 @@ def run(args: argparse.Namespace) -> int:
     counts: dict[str, int] = {}
     for f in summary.files:
         counts[f.status] = counts.get(f.status, 0) + 1
+        if f.status == "ok" and not f.topic_lines and not args.verbose:
+            continue  # issue 13: the summary line counts them
         line = f"  {f.status:<8} {f.file}  trials={f.n_trials}"
-        if f.error:
-            line += f"  {f.error}"
+        if f.error:  # the error names the file already when it starts with it
+            head, sep, rest = f.error.partition(": ")
+            named = sep and (head == f.file or head.endswith(f"/{f.file}"))
+            error = rest if named else f.error
+            line += f"  {error}"
         print(line)
         for topic_line in f.topic_lines:
             print(f"           {topic_line}")

@@ -245,6 +245,7 @@ def run(args: argparse.Namespace) -> int:
             transmat=args.transmat,
             ridge=args.ridge,
             recorded=args.recorded,
+            progress=not getattr(args, "quiet", False),  # the shared --quiet (preshape.cli)
         )
     except ModelError as exc:
         print(f"preshape train: {exc}", file=sys.stderr)

@@ -140,7 +140,8 @@ def _load_model(path: Path, transmat_diag: float | None) -> GaussianHMM:
         # eq. 6 generalised: a on the diagonal, (1 - a)/(N - 1) elsewhere; emissions kept
         return hmm.replace(transmat=A, transmat_source="given")
     except ModelError as exc:
-        raise ReplayError(f"{path}: {exc}") from None
+        text = str(exc)  # the model's errors name the file already: do not repeat it
+        raise ReplayError(text if text.startswith(str(path)) else f"{path}: {text}") from None
     except RecursionError:  # JSON nested deeper than any model file
         raise ReplayError(f"{path}: not a model file (JSON nested too deeply)") from None
 
@@ -508,7 +509,13 @@ def _replay(args: argparse.Namespace) -> int:
         _print_summary(res, tt, args.out, args.out_mcap, config.rate_hz)
         return 0 if res.status == "ok" else 1
 
-    bar = tqdm(total=len(trials), desc="replay", unit="trial", file=sys.stderr)
+    bar = tqdm(
+        total=len(trials),
+        desc="replay",
+        unit="trial",
+        file=sys.stderr,
+        disable=bool(getattr(args, "quiet", False)),
+    )
 
     def results() -> Iterator[TrialResult]:
         for (conf, _, members), config in zip(groups, configs, strict=True):
