@@ -356,45 +356,28 @@ class Engine:
     ) -> _BatchState:
         """The open loop through the compiled kernel, with every stream laid out trial-major.
 
-        The master mapping is the same row-wise arithmetic as the numpy path's (and the
-        closed loop's), on (B, T) instead of (T, B) rows, in spans of whole trials; the kernel
-        then runs every frame of every trial in one call and also derives the gripper and
-        stylus quaternions.
+        The kernel runs every frame of every trial in one call: it derives the master twist
+        from the stylus poses (the arithmetic of ``master_twist_mm``, the numpy path's and the
+        closed loop's mapping, bit for bit) and the gripper and stylus quaternions. Frames
+        past a trial's end are never read, so the streams are not padded.
         """
         B = len(trials)
         T_max = int(lengths.max())
-        # padded with each trial's last sample: a trial past its end sees no master increment
         R_tm = np.empty((B, T_max, 3, 3))
         p_tm = np.empty((B, T_max, 3))
-        clutch_tm = np.ones((B, T_max), dtype=bool)
-        toggle_tm = np.zeros((B, T_max), dtype=bool)
+        clutch_tm = np.empty((B, T_max), dtype=bool)
+        toggle_tm = np.empty((B, T_max), dtype=bool)
         for b, tr in enumerate(trials):
             T = tr.n_frames
             R_tm[b, :T] = tr.master_R
-            R_tm[b, T:] = tr.master_R[-1]
             p_tm[b, :T] = tr.master_p_m
-            p_tm[b, T:] = tr.master_p_m[-1]
             clutch_tm[b, :T] = tr.clutch
             toggle_tm[b, :T] = tr.assist_enabled
-        moving = (np.arange(T_max)[None, :] < lengths[:, None]) & ~clutch_tm
-        omega_tm = np.empty((B, T_max, 3))
-        v_tm = np.empty((B, T_max, 3))
-        span = max(1, _TWIST_SPAN // T_max)
-        for a in range(0, B, span):
-            e = min(B, a + span)
-            # frame 0 has no increment (its "previous" pose is itself)
-            R_prev = np.concatenate([R_tm[a:e, :1], R_tm[a:e, :-1]], axis=1)
-            p_prev = np.concatenate([p_tm[a:e, :1], p_tm[a:e, :-1]], axis=1)
-            omega_tm[a:e], v_tm[a:e] = master_twist_mm(
-                R_prev, R_tm[a:e], p_prev, p_tm[a:e], moving[a:e], self.config.dt, self._M
-            )
         state = _BatchState(self, q0, available, T_max, trial_major=True)
         rec = state.recorder
         rec.n_frames = T_max
         assert state.kernel is not None
-        state.kernel.run_open_loop(
-            lengths, omega_tm, v_tm, p_tm, R_tm, clutch_tm, toggle_tm, rec.f, rec.i, rec.b
-        )
+        state.kernel.run_open_loop(lengths, p_tm, R_tm, clutch_tm, toggle_tm, rec.f, rec.i, rec.b)
         return state
 
     def run_closed_loop(

@@ -44,6 +44,7 @@ from numpy.typing import NDArray
 from preshape.model.hmm import HMMKernelArrays
 from preshape.model.online import windowed_intention
 from preshape.replay.errors import ReplayError
+from preshape.replay.omni import MASTER_TO_WMRA
 from preshape.replay.wmra import ArmConstants
 
 if TYPE_CHECKING:
@@ -84,6 +85,7 @@ class KernelConstants(NamedTuple):
         offsets: (len(RECORD_FIELDS),) start column of each record field, in that order.
         arm: the arm (``WMRA.kernel_constants()``).
         dt: control period (s).
+        master_to_wmra: (3, 3) the master's axis map (``replay.omni.MASTER_TO_WMRA``).
         C: (N, 3) alignment vectors C_j of eq. 1.
         R_des: (N, 3, 3) the configurations' desired gripper frames.
         s_up: factor along ω_d (eq. 12).
@@ -99,6 +101,7 @@ class KernelConstants(NamedTuple):
     offsets: IntArray
     arm: ArmConstants
     dt: float
+    master_to_wmra: Array
     C: Array
     R_des: Array
     s_up: float
@@ -171,6 +174,8 @@ class Scratch(NamedTuple):
     grad_abs: Array  # (7,) |∂H/∂q|
     mq: Array  # (4,) stylus quaternion
     Jw: Array  # (6, 7) J W⁻¹
+    omega_i: Array  # (3,) the master's ω in the WMRA frame (rad/s)
+    v_mm: Array  # (3,) the master's v in the WMRA frame (mm/s)
 
 
 class Stage(NamedTuple):
@@ -617,6 +622,8 @@ def _scratch(n):  # pragma: no cover - compiled
         np.empty(_N),
         np.empty(4),
         np.empty((6, _N)),
+        np.empty(3),
+        np.empty(3),
     )
 
 
@@ -670,7 +677,7 @@ def frame_batch(
         lengths[b] = 1 if active[b] else 0
     _run(
         lengths, omega_i.reshape(B, 1, 3), v_mm.reshape(B, 1, 3), master_p.reshape(B, 1, 3),
-        np.empty((1, 1, 3, 3)), master_q.reshape(B, 1, 4), clutch.reshape(B, 1),
+        np.empty((1, 0, 3, 3)), master_q.reshape(B, 1, 4), clutch.reshape(B, 1),
         toggle.reshape(B, 1), available, rec_f.reshape(B, rec_f.shape[1], 1),
         rec_i.reshape(B, 2, 1), rec_b.reshape(B, 3, 1), con, st, _scratch(con.C.shape[0]),
         _stage(rec_f.shape[1]),
@@ -680,8 +687,6 @@ def frame_batch(
 @_jit(_JIT)
 def open_loop_batch(
     lengths,
-    omega_all,
-    v_all,
     p_all,
     R_all,
     clutch_all,
@@ -700,12 +705,14 @@ def open_loop_batch(
     and write their own memory and its state stays in cache (a lockstep order would touch
     every trial's state and a new page of each stream per frame); a field of a trial is one
     contiguous run of its frames, the column the trial's result holds. Trial b runs frames
-    0..lengths[b]−1 from the state its rows hold (q, pose and Jacobian of q_0, decoder); the
-    stylus quaternion columns are derived from R_all (B, T_max, 3, 3) with Shepperd's method,
-    as the gripper's are.
+    0..lengths[b]−1 from the state its rows hold (q, pose and Jacobian of q_0, decoder). The
+    master twist of each frame is derived from the stylus poses R_all (B, T_max, 3, 3) and
+    p_all (B, T_max, 3) (m) by :func:`_master_twist`, and the stylus quaternion columns with
+    Shepperd's method, as the gripper's are.
     """
     _run(
-        lengths, omega_all, v_all, p_all, R_all, np.empty((1, 0, 4)), clutch_all,
+        lengths, np.empty((1, 0, 3)), np.empty((1, 0, 3)), p_all, R_all, np.empty((1, 0, 4)),
+        clutch_all,
         toggle_all, available, rec_f, rec_i, rec_b, con, st, _scratch(con.C.shape[0]),
         _stage(rec_f.shape[1]),
     )  # fmt: skip
@@ -734,35 +741,79 @@ def _run(
 
     After each frame the pose and Jacobian of q_{t+1} (what the next frame and the operator
     see). The record is (B, ·, T): frame t of trial b fills column t, through the
-    :class:`Stage`. The stylus quaternion is read from mq_all (B, T, 4), or derived from R_all
-    when
-    mq_all holds no frames (a run-time test: a flag argument would be typed as a literal and
-    compile the driver once per value).
+    :class:`Stage`. With stylus orientations R_all (B, T, 3, 3) (the open loop) the master
+    twist and the stylus quaternion are derived from the stylus poses; without (R_all holds no
+    frames: the closed loop) they are read from omega_all, v_all (B, T, 3) and mq_all (B, T, 4).
+    (A run-time test: a flag argument would be typed as a literal and compile the driver once
+    per value.)
     """
-    derive_mq = mq_all.shape[1] == 0
+    derive = R_all.shape[1] > 0
     q, Rg, pg, J = st.q, st.Rg, st.pg, st.J
     table = con.arm.table
     for b in range(q.shape[0]):
         for t0 in range(0, lengths[b], _STAGE):
             t1 = min(t0 + _STAGE, lengths[b])
             for t in range(t0, t1):
-                if derive_mq:
+                if derive:
                     R = R_all[b, t]
+                    # frame 0 has no increment: its "previous" pose is itself
+                    tp = t - 1 if t > 0 else 0
+                    _master_twist(
+                        R_all[b, tp], R, p_all[b, tp], p_all[b, t], not clutch_all[b, t],
+                        con.dt, con.master_to_wmra, sc.omega_i, sc.v_mm,
+                    )  # fmt: skip
+                    omega_i, v_mm = sc.omega_i, sc.v_mm
                     _quat(
                         R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0],
                         R[2, 1], R[2, 2], sc.mq, 0,
                     )  # fmt: skip
                     mq = sc.mq
                 else:
-                    mq = mq_all[b, t]
+                    omega_i, v_mm, mq = omega_all[b, t], v_all[b, t], mq_all[b, t]
                 k = t - t0
                 _frame(
-                    b, omega_all[b, t], v_all[b, t], p_all[b, t], mq, clutch_all[b, t],
+                    b, omega_i, v_mm, p_all[b, t], mq, clutch_all[b, t],
                     toggle_all[b, t], available[b], stage.f[k], stage.i[k], stage.b[k], con,
                     st, sc,
                 )  # fmt: skip
                 _chain(q[b], table, Rg[b], pg[b], J[b], sc)
             _unstage(stage, rec_f[b], rec_i[b], rec_b[b], t0, t1)
+
+
+@_jit(_INLINE)
+def _master_twist(R_prev, R, p_prev, p, moving, dt, M, omega_i, v_mm):  # pragma: no cover
+    """The master mapping of one frame, ``replay.frame_math.master_twist_mm`` for one row.
+
+    ω_master = eq. 10 between the two stylus orientations / dt, v = Δp / dt (m/s), both
+    mapped by M into the WMRA frame, zero unless ``moving``, v then in mm/s: the operations of
+    the numpy function in its order, so both give the same bits (tested).
+    """
+    w0 = 0.0
+    w1 = 0.0
+    w2 = 0.0
+    for c in range(3):
+        c1 = (c + 1) % 3
+        c2 = (c + 2) % 3
+        x0 = R_prev[c1, 0] * R[c2, 0] - R_prev[c2, 0] * R[c1, 0]
+        x1 = R_prev[c1, 1] * R[c2, 1] - R_prev[c2, 1] * R[c1, 1]
+        x2 = R_prev[c1, 2] * R[c2, 2] - R_prev[c2, 2] * R[c1, 2]
+        w = 0.5 * (x0 + x1 + x2) / dt  # eq. 10
+        if c == 0:
+            w0 = w
+        elif c == 1:
+            w1 = w
+        else:
+            w2 = w
+    u0 = (p[0] - p_prev[0]) / dt
+    u1 = (p[1] - p_prev[1]) / dt
+    u2 = (p[2] - p_prev[2]) / dt
+    for r in range(3):
+        if moving:
+            omega_i[r] = M[r, 0] * w0 + M[r, 1] * w1 + M[r, 2] * w2
+            v_mm[r] = (M[r, 0] * u0 + M[r, 1] * u1 + M[r, 2] * u2) * 1000.0
+        else:
+            omega_i[r] = 0.0
+            v_mm[r] = 0.0 * 1000.0
 
 
 @_jit(_INLINE)
@@ -900,6 +951,7 @@ class FrameKernel:
             offsets=offs,
             arm=wmra.kernel_constants(),
             dt=float(config.dt),
+            master_to_wmra=np.ascontiguousarray(MASTER_TO_WMRA, dtype=np.float64),
             C=C,
             R_des=np.ascontiguousarray(desired_rotations, dtype=np.float64),
             s_up=float(config.s_up),
@@ -1010,8 +1062,6 @@ class KernelState:
     def run_open_loop(
         self,
         lengths: IntArray,
-        omega_all: Array,
-        v_all: Array,
         p_all: Array,
         R_all: Array,
         clutch_all: BoolArray,
@@ -1020,7 +1070,7 @@ class KernelState:
         rec_i: IntArray,
         rec_b: BoolArray,
     ) -> None:
-        """Every frame of every trial of a fixed stream; see :func:`open_loop_batch`.
+        """Every frame of every trial of a fixed stylus stream; see :func:`open_loop_batch`.
 
         The streams are trial-major (B, T_max, ·), the record (B, ·, T_max).
 
@@ -1030,8 +1080,6 @@ class KernelState:
         B = self.B
         T = int(np.max(lengths, initial=0))
         for name, a, tail in (
-            ("omega_all", omega_all, (3,)),
-            ("v_all", v_all, (3,)),
             ("p_all", p_all, (3,)),
             ("R_all", R_all, (3, 3)),
             ("clutch_all", clutch_all, ()),
@@ -1047,8 +1095,7 @@ class KernelState:
                 raise ReplayError(f"kernel {name}: expected (B, ·, >= {T}), got {a.shape}")
         c = np.ascontiguousarray
         open_loop_batch(
-            c(lengths, dtype=np.int64), c(omega_all, dtype=np.float64),
-            c(v_all, dtype=np.float64), c(p_all, dtype=np.float64), c(R_all, dtype=np.float64),
+            c(lengths, dtype=np.int64), c(p_all, dtype=np.float64), c(R_all, dtype=np.float64),
             c(clutch_all, dtype=np.bool_), c(toggle_all, dtype=np.bool_), self.available,
             rec_f, rec_i, rec_b, self.k.con, self.arrays,
         )  # fmt: skip

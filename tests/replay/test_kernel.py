@@ -23,9 +23,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from preshape.model import quat_to_matrix
 from preshape.model.online import windowed_intention
 from preshape.replay import Engine, EngineConfig, ReplayError
-from preshape.replay.kernel import _windowed_intention, chain_batch
+from preshape.replay.frame_math import master_twist_mm
+from preshape.replay.kernel import _master_twist, _windowed_intention, chain_batch
+from preshape.replay.omni import MASTER_TO_WMRA
 from preshape.replay.types import DECODERS, RULES, SCALING_MODES, WMRA_RATE_CLAMPS, WMRA_TABLES
 from preshape.replay.wmra import QDOT_MAX, WMRA
 from tests.replay import kit
@@ -230,6 +233,31 @@ def test_the_compiled_window_rule_is_the_decoders_rule(data, n, window, mean_rul
     assert -1 <= expected < n
 
 
+@settings(max_examples=200, deadline=None)
+@given(
+    quats=st.lists(st.floats(-1.0, 1.0), min_size=8, max_size=8).filter(
+        lambda x: min(sum(v * v for v in x[:4]), sum(v * v for v in x[4:])) > 0.01
+    ),
+    positions=st.lists(st.floats(-0.3, 0.3), min_size=6, max_size=6),
+    moving=st.booleans(),
+    rate_hz=st.sampled_from([100.0, 450.0, 1000.0]),
+)
+def test_the_kernels_master_mapping_is_master_twist_mm_bit_for_bit(
+    quats, positions, moving, rate_hz
+):
+    """The open loop's twist, derived in the kernel, has the bits of the numpy mapping the
+    reference path and the closed loop use (so a replay of a closed-loop log is bit-exact)."""
+    R = quat_to_matrix(np.array(quats).reshape(2, 4))
+    p = np.array(positions).reshape(2, 3)
+    dt = 1.0 / rate_hz
+    M = np.ascontiguousarray(MASTER_TO_WMRA, dtype=np.float64)
+    omega, v = master_twist_mm(R[:1], R[1:], p[:1], p[1:], np.array([moving]), dt, M)
+    w_k, v_k = np.empty(3), np.empty(3)
+    _master_twist(R[0], R[1], p[0], p[1], moving, dt, M, w_k, v_k)
+    assert w_k.tobytes() == omega[0].tobytes()
+    assert v_k.tobytes() == v[0].tobytes()
+
+
 @pytest.mark.parametrize("table", WMRA_TABLES)
 def test_chain_matches_the_numpy_kinematics(table):
     arm = WMRA(table)
@@ -297,8 +325,6 @@ def test_the_kernel_refuses_a_record_it_would_overrun(conf):
     streams = (
         np.full(1, T),
         np.zeros((1, T, 3)),
-        np.zeros((1, T, 3)),
-        np.zeros((1, T, 3)),
         np.tile(np.eye(3), (1, T, 1, 1)),
         np.zeros((1, T), dtype=bool),
         np.ones((1, T), dtype=bool),
@@ -309,7 +335,7 @@ def test_the_kernel_refuses_a_record_it_would_overrun(conf):
         state.run_open_loop(*streams, np.empty((1, T, width)), i, b)  # frame-major: too short
     with pytest.raises(ReplayError, match="R_all"):
         state.run_open_loop(
-            *streams[:4], np.zeros((1, T, 9)), *streams[5:], np.empty((1, width, T)), i, b
+            *streams[:2], np.zeros((1, T, 9)), *streams[3:], np.empty((1, width, T)), i, b
         )
     state.run_open_loop(*streams, np.empty((1, width, T)), i, b)
     assert (i[0, 0] >= 0).all()
