@@ -279,6 +279,18 @@ def _start_errors(trials: pd.DataFrame) -> list[dict[str, object]]:
     return out
 
 
+def _per_start_kind(
+    test: pd.DataFrame, detection: pd.DataFrame
+) -> dict[str, dict[str, dict[str, object]]]:
+    """Detection summaries per start kind (near, far) and configuration: a near start decides
+    the intention before the operator moves (the protocol's, §IV-A2), a far one need not."""
+    if detection.empty:
+        return {}
+    kind = test.set_index("trial_id")["start_kind"].astype(str)
+    table = detection.assign(subject=detection["trial_id"].map(kind).fillna("unknown"))
+    return det.detection_summary(table)
+
+
 def _run_config(run: Mapping[str, object]) -> dict[str, Any]:
     """The replay's effective engine configuration from ``run.json`` (empty when absent)."""
     config = run.get("config")
@@ -493,6 +505,7 @@ def analyze(
             "per_configuration": det.detection_summary(detection.assign(subject="all"))["all"]
             if len(detection)
             else {},
+            "per_start_kind": _per_start_kind(test, detection),
             "comparison": _detection_comparison(detection, names),
             "false_switches_per_trial": float(detection["false_switches"].mean())
             if len(detection)

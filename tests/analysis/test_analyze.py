@@ -228,6 +228,12 @@ def test_paired_estimates_sit_beside_the_unpaired_ones(tmp_path: Path) -> None:
     )
     # the fixture's replay records the same raw state as intention
     np.testing.assert_array_equal(dt["frames_to_state_detection"], dt["frames_to_detection"])
+    by_kind = stats["detection"]["per_start_kind"]
+    assert set(by_kind) == {"random"}  # the fixture's test trials start "random"
+    assert (
+        by_kind["random"]["knob"]["first"]
+        == stats["detection"]["per_configuration"]["knob"]["first"]
+    )
     knob = stats["detection"]["per_configuration"]["knob"]
     assert knob["first_from_onset"]["median_frames"] == pytest.approx(
         knob["first"]["median_frames"] - 5
