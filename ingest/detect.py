@@ -14,6 +14,7 @@ from __future__ import annotations
 import glob
 import os
 import re
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -59,12 +60,36 @@ class Problem:
     message: str
 
 
+def _not_regular(path: Path) -> str | None:
+    """What ``path`` is when it is not a regular file (FIFO, socket, device), else None.
+
+    Only regular files are opened: reading a FIFO blocks until a writer comes, forever.
+    """
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return None
+    if stat.S_ISREG(mode) or stat.S_ISDIR(mode):
+        return None
+    for test, name in (
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+    ):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
 def sniff(path: Path) -> str | None:
     """The container kind of a file by its first bytes: mcap, ros1, sqlite or None.
 
     Raises:
-        IngestError: the file cannot be read.
+        IngestError: the file cannot be read, or is not a regular file (never opened).
     """
+    if (what := _not_regular(path)) is not None:
+        raise IngestError(f"{path}: {what}, not a log file (skipped, never opened)")
     try:
         with open(path, "rb") as fh:
             head = fh.read(_SNIFF)
@@ -158,6 +183,9 @@ def _walk(folder: Path) -> tuple[list[LogSource], list[Problem]]:
             continue
         for name in sorted(files):
             path = here / name
+            if (what := _not_regular(path)) is not None:
+                problems.append(Problem(path, f"{path}: {what}, not a log file (skipped)"))
+                continue
             kind = _sniff_quiet(path)
             if kind in {"mcap", "ros1"}:
                 found.append(LogSource(path, kind, files=(path,)))
@@ -194,6 +222,8 @@ def discover(paths: list[str | os.PathLike[str]]) -> tuple[list[LogSource], list
                     sources.append(detect_file(path))
                 except IngestError as exc:
                     problems.append(Problem(path, str(exc)))
+            elif (what := _not_regular(path)) is not None:
+                problems.append(Problem(path, f"{path}: {what}, not a log file (skipped)"))
             else:
                 problems.append(Problem(path, f"{path}: no such file or folder"))
     unique: dict[Path, LogSource] = {}

@@ -1,11 +1,11 @@
 """Quality flags of one stream within a trial (nothing is dropped silently: it is flagged).
 
 Flags (each reported as ``flag:<topic>`` on the trial and as ``flag`` on the topic's report
-row): ``time_backwards`` (log time decreases in file order), ``duplicate_times`` (equal log
-times; the first is kept), ``stamp_backwards`` (``header.stamp`` decreases), ``gap`` (a step
-longer than ``gap_factor`` × the median step), ``nan``, ``non_unit_quaternion``,
-``joint_limits`` (a joint outside the map's limits), ``mm_units`` (positions declared in m whose
-magnitude exceeds ``max_position_m``: they look like mm).
+row): ``duplicate_times`` (equal log times; the first is kept), ``stamp_backwards``
+(``header.stamp`` decreases), ``gap`` (a step longer than ``gap_factor`` × the median step),
+``nan``, ``non_unit_quaternion``, ``joint_limits`` (a joint outside the map's limits),
+``mm_units`` (positions declared in m whose magnitude exceeds ``max_position_m``: they look
+like mm).
 """
 
 from __future__ import annotations
@@ -27,6 +27,9 @@ def order_and_flag(
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], list[str]]:
     """Sort a stream by log time, drop repeated times, and flag what that repaired.
 
+    Storage order is not flagged: MCAP allows messages in any order (and a stream fed by
+    several channels interleaves them), so the trial must not depend on it (issue 12).
+
     Returns:
         ``(t, values, flags)``: strictly increasing times and their values (first of equal
         times kept, stable order), and the timing flags.
@@ -36,7 +39,6 @@ def order_and_flag(
         return t, values, flags
     steps = np.diff(t)
     if (steps < 0).any():
-        flags.append("time_backwards")
         order = np.argsort(t, kind="stable")
         t, values = t[order], values[order]
         steps = np.diff(t)

@@ -102,6 +102,8 @@ class QualitySettings:
     gap_factor: float = 5.0
     max_position_m: float = 3.0
     quaternion_tolerance: float = 1e-3
+    #: a longer step of the clock inside a trial is a clock jump, not a pause: left out
+    max_gap_s: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -140,8 +142,10 @@ def _columns(where: str, name: str, body: dict[str, object]) -> dict[str, FieldP
         raw["value"] = body["value"]
     if "values" in body:
         count = body.get("count", _JOINT_COUNTS.get(name))
-        if not isinstance(count, int) or count < 1:
-            raise _fail(where, f"streams.{name}.count must be a positive integer")
+        most = _JOINT_COUNTS.get(name, 1)
+        if not isinstance(count, int) or isinstance(count, bool) or not 1 <= count <= most:
+            # checked before the columns are made: a count of 1e11 must not be looped over
+            raise _fail(where, f"streams.{name}.count must be an integer in [1, {most}]")
         for i in range(count):
             raw[f"j{i}"] = f"{body['values']}[{i}]"
     if kind == "joints":
@@ -169,8 +173,10 @@ def _columns(where: str, name: str, body: dict[str, object]) -> dict[str, FieldP
 
 def _limits(where: str, name: str, body: dict[str, object], key: str) -> tuple[float, ...]:
     values = body.get(key, [])
-    if not isinstance(values, list) or not all(isinstance(v, int | float) for v in values):
-        raise _fail(where, f"streams.{name}.{key} must be a list of numbers")
+    if not isinstance(values, list) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in values
+    ):
+        raise _fail(where, f"streams.{name}.{key} must be a list of finite numbers (degrees)")
     if values and len(values) != _JOINT_COUNTS.get(name, -1):
         raise _fail(where, f"streams.{name}.{key}: expected {_JOINT_COUNTS.get(name)} values")
     return tuple(math.radians(float(v)) for v in values)
@@ -189,8 +195,12 @@ def _quality(where: str, table: object) -> QualitySettings:
     if unknown := sorted(set(table) - allowed):
         raise _fail(where, f"[quality]: unknown key(s) {unknown}; allowed {sorted(allowed)}")
     for key, value in table.items():
-        if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-            raise _fail(where, f"[quality].{key} must be a positive number, got {value!r}")
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not (value > 0 and math.isfinite(value))
+        ):
+            raise _fail(where, f"[quality].{key} must be a positive finite number, got {value!r}")
     return QualitySettings(**{k: float(v) for k, v in table.items()})
 
 
@@ -233,6 +243,19 @@ def _parse(text: str, where: str) -> TopicMap:
                 f"streams.{name}.names: a list of {_JOINT_COUNTS.get(name, 'n')} joint names, "
                 "for a joint stream given with values = ...",
             )
+        lower = _limits(where, name, body, "lower_deg")
+        upper = _limits(where, name, body, "upper_deg")
+        if bool(lower) != bool(upper) or any(lo > hi for lo, hi in zip(lower, upper, strict=True)):
+            raise _fail(
+                where, f"streams.{name}: lower_deg and upper_deg go together, lower <= upper"
+            )
+        taken = next(
+            (n for n, sp in streams.items() if _norm_topic(sp.topic) == _norm_topic(body["topic"])),
+            None,
+        )
+        if taken is not None:
+            # by_topic() keys streams by topic: one of the two would be left all null
+            raise _fail(where, f"streams.{name} and streams.{taken} both read {body['topic']!r}")
         streams[name] = StreamSpec(
             name=name,
             topic=body["topic"],
@@ -240,8 +263,8 @@ def _parse(text: str, where: str) -> TopicMap:
             columns=_columns(where, name, body),
             scale=_UNITS[units],
             units=units,
-            lower_rad=_limits(where, name, body, "lower_deg"),
-            upper_rad=_limits(where, name, body, "upper_deg"),
+            lower_rad=lower,
+            upper_rad=upper,
             joint_names=tuple(joint_names),
             names_field=str(body.get("names_field", "name")),
         )
@@ -250,6 +273,9 @@ def _parse(text: str, where: str) -> TopicMap:
     if not isinstance(groups, list):
         raise _fail(where, f"required_any must be a list of lists of stream names, got {groups!r}")
     required_any = tuple(_names(where, f"required_any[{i}]", g) for i, g in enumerate(groups))
+    if not clock or not all(required_any):
+        # no clock, no frames: every trial would be empty and still look ingested
+        raise _fail(where, "clock and each required_any group must name at least one stream")
     for group in (clock, *required_any):
         if bad := [s for s in group if s not in streams]:
             raise _fail(where, f"clock/required_any name stream(s) {bad} the map does not define")

@@ -110,6 +110,8 @@ class TypeRegistry:
         #: per encoding, every add() that changed the store so far: the key of its state
         self._history: dict[str, tuple[_AddKey, ...]] = {"cdr": (), "ros1": ()}
         self._fallback_ros2 = fallback_ros2
+        #: per encoding, the definition of every type name as the log's own definitions gave it
+        self._embedded: dict[str, dict[str, object]] = {"cdr": {}, "ros1": {}}
 
     def store(self, encoding: str) -> Typestore:
         """The typestore for ``cdr`` or ``ros1`` content."""
@@ -122,6 +124,21 @@ class TypeRegistry:
         if definition or msgtype in self.stores[encoding].fielddefs:
             return True
         return encoding == "cdr" and self._fallback_ros2 and msgtype in _fallback_types()
+
+    def _check_consistent(self, encoding: str, msgtype: str, new: Typesdict) -> None:
+        """Two embedded definitions of one type name must agree (else which would decode?).
+
+        Raises:
+            IngestError: naming the type whose definitions differ.
+        """
+        seen = self._embedded[encoding]
+        for name, fielddef in new.items():
+            before = seen.setdefault(name, fielddef)
+            if before != fielddef:
+                raise IngestError(
+                    f"two different embedded definitions of {name} (the second with {msgtype}): "
+                    "the log's messages of that type cannot all be decoded by one of them"
+                )
 
     def add(
         self, msgtype: str, encoding: str, definition: str | None, definition_encoding: str
@@ -145,6 +162,12 @@ class TypeRegistry:
         key: _AddKey = (msgtype, definition or "", definition_encoding, fallback)
         if not definition and (msgtype in store.fielddefs or not fallback):
             return msgtype in store.fielddefs
+        if definition and definition_encoding:
+            try:  # before the pool: a pooled store says nothing about this log's other types
+                parsed = _parse_definition(definition, definition_encoding, msgtype)
+            except Exception:  # reported by the registration below, with its context
+                parsed = {}
+            self._check_consistent(encoding, msgtype, parsed)
         history = (*self._history[encoding], key)
         pooled = _POOL.get((encoding, history))
         if pooled is not None:

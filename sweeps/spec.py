@@ -24,13 +24,14 @@ file, the table and the key, so a typo never silently sweeps the default. Exampl
 from __future__ import annotations
 
 import math
-import re
+import os
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from preshape.io import OutputPathError, safe_name
 from preshape.sweeps.errors import SweepError
 
 __all__ = [
@@ -43,7 +44,11 @@ __all__ = [
     "parse_sweep",
 ]
 
-_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+#: size limits checked when a sweep file is read (environment variables of the same name
+#: with the PRESHAPE_SWEEP_ prefix override them)
+MAX_POINTS = 100_000
+MAX_SUBJECTS = 10_000
+MAX_TRIALS = 10_000_000
 
 
 @dataclass(frozen=True)
@@ -260,8 +265,10 @@ def parse_sweep(
         )
 
     name = _get(sweep, "name", str, default_name, path)
-    if not _NAME.match(name):
-        raise SweepError(f"{path}: [sweep] name {name!r} may use only [A-Za-z0-9_.-]")
+    try:  # the name becomes <out>/<name> and reports/sweeps/<name>: one safe path component
+        safe_name(name, "[sweep] name")
+    except OutputPathError as exc:
+        raise SweepError(f"{path}: {exc}") from None
     study = _get(sweep, "study", str, None, path)
     tables = _get(sweep, "tables", str, None, path)
     if (study is None) == (tables is None):
@@ -313,6 +320,7 @@ def parse_sweep(
             raise SweepError(f"{path}: [random] samples must be an integer >= 1")
         samples = samples_raw
     values = _parse_values(table, sampling, path, population_fields or frozenset())
+    _check_size(path, sampling, samples, values, subjects, trials_per_subject)
     population = sorted(k for k in values if k.startswith("population."))
     if kind == "open-loop" and population:
         raise SweepError(
@@ -336,6 +344,57 @@ def parse_sweep(
         phases=tuple(phases_raw),
         values=values,
     )
+
+
+def _env_limit(name: str, default: int) -> int:
+    raw = os.environ.get(name, "")
+    try:
+        value = int(raw) if raw else default
+    except ValueError:
+        raise SweepError(f"{name}={raw!r}: expected a whole number") from None
+    return value
+
+
+def _check_size(
+    path: str,
+    sampling: str,
+    samples: int,
+    values: Mapping[str, tuple[Any, ...] | RandomRange],
+    subjects: int,
+    trials_per_subject: int,
+) -> None:
+    """Refuse a sweep larger than any machine runs, before a point or subject is made.
+
+    Raises:
+        SweepError: the size, the limit and the variable that raises it.
+    """
+    if sampling == "grid":
+        points = math.prod(len(v) for v in values.values() if isinstance(v, tuple))
+        what = "the grid has " + " x ".join(
+            str(len(v)) for v in values.values() if isinstance(v, tuple)
+        )
+    else:
+        points, what = samples, "[random] samples is"
+    most = _env_limit("PRESHAPE_SWEEP_MAX_POINTS", MAX_POINTS)
+    if points > most:
+        raise SweepError(
+            f"{path}: {what} = {points} points, more than {most} "
+            "(set PRESHAPE_SWEEP_MAX_POINTS to allow more)"
+        )
+    most = _env_limit("PRESHAPE_SWEEP_MAX_SUBJECTS", MAX_SUBJECTS)
+    if subjects > most or trials_per_subject > most:
+        raise SweepError(
+            f"{path}: [sweep] subjects = {subjects}, trials_per_subject = {trials_per_subject}: "
+            f"more than {most} (set PRESHAPE_SWEEP_MAX_SUBJECTS to allow more)"
+        )
+    trials = points * subjects * trials_per_subject
+    most = _env_limit("PRESHAPE_SWEEP_MAX_TRIALS", MAX_TRIALS)
+    if trials > most:
+        raise SweepError(
+            f"{path}: {points} points x {subjects} subjects x {trials_per_subject} trials = "
+            f"{trials} trials per phase, more than {most} "
+            "(set PRESHAPE_SWEEP_MAX_TRIALS to allow more)"
+        )
 
 
 def _get(table: Mapping[str, Any], key: str, kind: type, default: Any, path: str) -> Any:

@@ -12,6 +12,7 @@ suffix, so a SQLite storage file found by its magic bytes under another name is 
 from __future__ import annotations
 
 import os
+import sqlite3
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -153,7 +154,15 @@ class Ros2Reader(_RosbagsReader):
         if not self._storage:
             with library_errors(self.path, "not a readable ROS 2 bag folder"):
                 reader = Reader2(self.path)
-                reader.open()
+                try:
+                    reader.open()
+                except KeyError as exc:
+                    # rosbags knows only ros2msg/ros2idl definition rows; newer rosbag2
+                    # writes encoding 'unknown' when it had none: read the storage directly
+                    # and decode with the built-in types, as for a bag without definitions
+                    if self._open_direct(exc):
+                        return
+                    raise
                 self._stack.callback(reader.close)
             readers.append(reader)
         else:
@@ -170,6 +179,56 @@ class Ros2Reader(_RosbagsReader):
                     self._stack.callback(reader.close)
                 readers.append(reader)
         self._register(readers)
+
+    _direct: list[Path] | None = None
+
+    def _open_direct(self, cause: KeyError) -> bool:
+        """Read the SQLite storage of a bag whose definition rows rosbags refuses; False when
+        the bag is not SQLite (the cause is then reported)."""
+        files, declared, _ = ros2_metadata(self.path)
+        if not files or not all(f.suffix == ".db3" and f.is_file() for f in files):
+            return False
+        topics: dict[str, int] = {}
+        for file in files:
+            with library_errors(file, "not a readable ROS 2 storage file"):
+                con = sqlite3.connect(f"file:{file}?mode=ro", uri=True)
+                try:
+                    rows = con.execute("SELECT name, type, serialization_format FROM topics")
+                    for name, msgtype, fmt in rows.fetchall():
+                        if name not in topics:
+                            cid = topics[name] = len(topics) + 1
+                            encoding = "cdr" if str(fmt) == "cdr" else str(fmt)
+                            self.channels[cid] = Channel(
+                                cid, str(name), normalize_type(str(msgtype)), encoding
+                            )
+                finally:
+                    con.close()
+        self._direct = list(files)
+        self._declared = declared
+        self.flags.append("definitions_unknown")
+        self.metadata["rosbags"] = {"direct_read": f"definition rows refused ({cause})"}
+        return True
+
+    def messages(self) -> Iterator[tuple[int, int, bytes]]:
+        """Messages of every storage in order (read directly when rosbags could not)."""
+        if self._direct is None:
+            yield from super().messages()
+            return
+        cid_of = {c.topic: c.id for c in self.channels.values()}
+        for file in self._direct:
+            with library_errors(file, "cannot read messages"):
+                con = sqlite3.connect(f"file:{file}?mode=ro", uri=True)
+                try:
+                    ids = {int(i): str(n) for i, n in con.execute("SELECT id, name FROM topics")}
+                    rows = con.execute(
+                        "SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id"
+                    )
+                    for topic_id, t, data in rows:
+                        if not isinstance(t, int):
+                            raise ValueError(f"timestamp {t!r} is not an integer")
+                        yield cid_of[ids[int(topic_id)]], t, bytes(data)
+                finally:
+                    con.close()
 
 
 def ros2_metadata(folder: Path) -> tuple[list[Path], dict[str, int], str]:
