@@ -424,8 +424,8 @@ def _replay(args: argparse.Namespace) -> int:
         args.out_mcap = _mcap_path(args.out, args.out_mcap)
     if args.mode == "closed-loop" and not args.trial_id:
         raise ReplayError("--mode closed-loop is for one trial (TRIAL_ID)")
+    overrides = _overrides(args)  # checked before anything is loaded
     hmm = _load_model(args.model, args.transmat_diag)
-    overrides = _overrides(args)
     counterfactual = bool(overrides) or args.transmat_diag is not None
     if args.mode == "fidelity" and counterfactual:
         raise ReplayError(
