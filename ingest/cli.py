@@ -4,7 +4,9 @@ Prints a one-line summary, above it one line per log that was not read completel
 trials, what went wrong) with the topics whose counts read differ from the counts declared or
 that carry quality flags; ``--verbose`` lists every log. The
 full report is ``<out>/ingest_report.parquet``. The exit code is 0 only when every log was
-ingested completely (1 otherwise, 2 for a bad topic map).
+ingested completely (1 otherwise, 2 for a bad topic map). ``--workers N`` reads N logs at
+once in worker processes, ``--scheduler ADDR`` on an existing Dask cluster; the tables are the
+same whatever the executor and the worker count.
 """
 
 from __future__ import annotations
@@ -32,6 +34,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--verbose", action="store_true", help="one line per log, also the ok ones")
+    parser.add_argument(
+        "--executor",
+        choices=("sequential", "processes", "dask"),
+        default=None,
+        help="how logs are read (default: processes with --workers > 1, dask with --scheduler)",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, help="logs read at once (worker processes)"
+    )
+    parser.add_argument(
+        "--scheduler",
+        default=None,
+        help="Dask scheduler address (tcp://HOST:PORT); its workers must see the logs and --out",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,6 +68,9 @@ def run(args: argparse.Namespace) -> int:
             strict=args.strict,
             study=args.study,
             progress=not args.quiet,
+            executor=args.executor,
+            workers=args.workers,
+            scheduler=args.scheduler,
         )
     except IngestError as exc:
         print(f"preshape ingest: {exc}", file=sys.stderr)

@@ -26,6 +26,7 @@ import numpy as np
 from rosbags.interfaces import Nodetype
 
 from preshape.ingest.errors import IngestError
+from preshape.ingest.readers.raws import as_raws
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
@@ -296,7 +297,8 @@ def decode_fields(
     """Decode ``paths`` of every message in ``raws``.
 
     Args:
-        raws: serialised messages of one type (one topic), in order.
+        raws: serialised messages of one type (one topic), in order: ``bytes`` each, or
+            :class:`~ingest.readers.raws.Raws` (views into the buffers they were read from).
         store: typestore holding ``msgtype``.
         msgtype: normalised type name.
         encoding: ``cdr`` or ``ros1``.
@@ -311,24 +313,24 @@ def decode_fields(
         ``(values, n_library)``: values (len(raws), len(paths)) as float64 in the order of
         ``raws``, and how many messages needed the library.
     """
-    n = len(raws)
+    messages = as_raws(raws)
+    n = len(messages)
     out = np.empty((n, len(paths)), dtype=np.float64)
     if n == 0:
         return out, 0
-    lengths = np.fromiter(map(len, raws), dtype=np.int64, count=n)
+    lengths = messages.lengths
     slow: list[int] = []
-    for length in np.unique(lengths):
+    for length in np.unique(lengths).tolist():
         pending = np.flatnonzero(lengths == length)
-        rows = np.frombuffer(b"".join([raws[i] for i in pending.tolist()]), dtype=np.uint8).reshape(
-            len(pending), int(length)
-        )
+        rows = messages.rows(pending, length)
         templates = 0
         while len(pending):
             if templates == _MAX_TEMPLATES:
                 slow.extend(pending.tolist())
                 break
             templates += 1
-            layout = _walk(raws[pending[0]], store, msgtype, encoding)
+            first = messages[int(pending[0])]
+            layout = _walk(first, store, msgtype, encoding)
             if layout is None:
                 slow.append(int(pending[0]))
                 pending, rows = pending[1:], rows[1:]
@@ -336,7 +338,7 @@ def decode_fields(
             cols = _const_columns(layout)
             same = (rows[:, cols] == rows[0, cols]).all(axis=1) if len(cols) else None
             take = rows if same is None else rows[same]
-            group_paths = paths if resolve is None else resolve(deserialize(raws[pending[0]]))
+            group_paths = paths if resolve is None else resolve(deserialize(first))
             columns = [_read_slot(take, layout, p) for p in group_paths]
             if any(c is None for c in columns):
                 slow.extend(pending.tolist())
@@ -348,6 +350,6 @@ def decode_fields(
                 break
             pending, rows = pending[~same], rows[~same]
     for i in slow:
-        msg = deserialize(raws[i])
+        msg = deserialize(messages[i])
         out[i] = _values(msg, paths if resolve is None else resolve(msg))
     return out, len(slow)

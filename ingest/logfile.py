@@ -26,6 +26,7 @@ from preshape.ingest.frames import AlignedStream
 from preshape.ingest.quality import order_and_flag, value_flags
 from preshape.ingest.readers.base import library_errors
 from preshape.ingest.readers.mcap_reader import McapReader
+from preshape.ingest.readers.raws import Raws
 from preshape.ingest.readers.rosbag_readers import Ros1Reader, Ros2Reader, ros2_metadata
 from preshape.ingest.typestores import TypeRegistry, normalize_type
 from preshape.model import GraspConfigurations
@@ -125,7 +126,7 @@ class _Stream:
         self.paths = [spec.columns[c] for c in self.names]
         self.channels: list[Channel] = []
         self.times: list[np.ndarray] = []
-        self.raws: list[bytes] = []
+        self.raws = Raws()
         self.chunk_t: list[np.ndarray] = []
         self.chunk_v: list[np.ndarray] = []
         self.has_stamp = False
@@ -136,7 +137,7 @@ class _Stream:
     def topic(self) -> str:
         return self.channels[0].topic if self.channels else self.spec.topic
 
-    def extend(self, t: np.ndarray, raws: list[bytes]) -> None:
+    def extend(self, t: np.ndarray, raws: Raws) -> None:
         self.times.append(t)
         self.raws.extend(raws)
         if len(self.raws) >= CHUNK:
@@ -163,7 +164,7 @@ class _Stream:
             )
         self.chunk_t.append(np.concatenate(self.times))
         self.chunk_v.append(values)
-        self.times, self.raws = [], []
+        self.times, self.raws = [], Raws()
 
     def _by_name(self, msg: object) -> list[FieldPath]:
         """The joint fields of one message, picked by name (``names`` in the topic map)."""
@@ -528,9 +529,7 @@ class _LogIngest:
         )
 
     # ---- the loop -----------------------------------------------------------------------
-    def _route(
-        self, cids: np.ndarray, times: np.ndarray, datas: list[bytes], lo: int, hi: int
-    ) -> None:
+    def _route(self, cids: np.ndarray, times: np.ndarray, datas: Raws, lo: int, hi: int) -> None:
         """Give messages ``lo:hi`` (no handler messages among them) to their streams, finishing
         a trial whose end the messages pass."""
         while lo < hi:
@@ -545,7 +544,7 @@ class _LogIngest:
                 route = self.routes.get(cid)
                 if isinstance(route, _Stream):
                     idx = np.flatnonzero(seg_c == cid) + lo
-                    route.extend(times[idx], [datas[i] for i in idx.tolist()])
+                    route.extend(times[idx], datas.take(idx))
             if cut < hi:
                 self.last_t = max(self.last_t or 0, int(times[lo:cut].max()) if cut > lo else 0)
                 self._finish()

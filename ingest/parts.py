@@ -1,11 +1,19 @@
-"""Per-log table parts, written while the log is read (frames one row group per trial).
+"""Per-log table parts, written while the log is read (frames one record batch per slice).
 
 A log's part is a folder holding its ``trials``, ``events``, ``configurations`` and ``report``
-tables and its frames in segments ``frames-000.parquet``, ... (a new segment starts only if the
-number of grasp configurations changes between trials); each trial's frames are row groups of
-at most :data:`ingest.frames.ROWS_PER_GROUP` rows. The folder is built under a temporary
-name and renamed when the log is done, so a failed or killed ingest leaves no part; the final
-tables are concatenated from parts in a fixed order (:mod:`ingest.run`).
+tables and its frames in segments ``frames-000.arrow``, ... (a new segment starts only if the
+number of grasp configurations changes between trials); each trial's frames are record batches
+of at most :data:`ingest.frames.ROWS_PER_GROUP` rows, each of which becomes one row group of
+``frames.parquet``. The folder is built under a temporary name and renamed when the log is
+done, so a failed or killed ingest leaves no part; the final tables are concatenated from parts
+in a fixed order (:mod:`ingest.run`), reading them with :func:`read_part_table` and
+:class:`PartFrames`.
+
+Why Arrow IPC files and not Parquet: a part is written once and read once, by this package, and
+a study of many small logs has many parts. Parquet's per-file cost (footer, statistics,
+encodings, about a millisecond to write and another to open and read) was a third of the
+ingest of 320 one-trial logs; an IPC file is the in-memory layout written out (frames with LZ4
+buffers, as the Parquet parts were).
 """
 
 from __future__ import annotations
@@ -13,12 +21,12 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from preshape.ingest.frames import estimate_rate_hz, iter_frames
 from preshape.tables import CONFIGURATIONS, EVENTS, TRIALS, design_fields
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator, Sequence
     from pathlib import Path
 
     import numpy as np
@@ -26,7 +34,28 @@ if TYPE_CHECKING:
     from preshape.ingest.frames import AlignedStream
     from preshape.ingest.logfile import TrialMeta, _LogIngest
 
-__all__ = ["PartWriter"]
+__all__ = ["PartFrames", "PartWriter", "is_complete_part", "read_part_table"]
+
+#: the file a part writes last: a part folder without it is not a part
+_REPORT = "report.arrow"
+_FRAMES_OPTIONS = pa.ipc.IpcWriteOptions(compression="lz4")
+
+
+def _write_table(path: Path, table: pa.Table) -> None:
+    """One small table as an (uncompressed) Arrow IPC file."""
+    with pa.ipc.new_file(path, table.schema) as writer:
+        writer.write_table(table)
+
+
+def read_part_table(folder: Path, name: str) -> pa.Table:
+    """The part's table ``name`` (``trials``, ``events``, ``configurations`` or ``report``)."""
+    with pa.ipc.open_file(pa.OSFile(str(folder / f"{name}.arrow"))) as reader:
+        return reader.read_all()
+
+
+def is_complete_part(folder: Path) -> bool:
+    """Whether ``folder`` holds a finished part (of this part format)."""
+    return (folder / _REPORT).is_file()
 
 
 class PartWriter:
@@ -39,7 +68,7 @@ class PartWriter:
         self.configurations: list[dict[str, object]] = []
         self.n_frames = 0
         self.problems: list[str] = []
-        self._writer: pq.ParquetWriter | None = None
+        self._writer: pa.ipc.RecordBatchFileWriter | None = None
         self._n_conf: int | None = None
         self._segment = 0
 
@@ -48,16 +77,16 @@ class PartWriter:
         """Trials written so far."""
         return len(self.trials)
 
-    def _frames_writer(self, n_configurations: int, schema: pa.Schema) -> pq.ParquetWriter:
+    def _frames_writer(
+        self, n_configurations: int, schema: pa.Schema
+    ) -> pa.ipc.RecordBatchFileWriter:
         if self._writer is not None and self._n_conf == n_configurations:
             return self._writer
         if self._writer is not None:
             self._writer.close()
             self._segment += 1
-        path = self.folder / f"frames-{self._segment:03d}.parquet"
-        self._writer = pq.ParquetWriter(
-            path, schema, compression="lz4", use_dictionary=["trial_id"]
-        )
+        path = self.folder / f"frames-{self._segment:03d}.arrow"
+        self._writer = pa.ipc.new_file(path, schema, options=_FRAMES_OPTIONS)
         self._n_conf = n_configurations
         return self._writer
 
@@ -83,7 +112,9 @@ class PartWriter:
         n_conf = scene.n if scene is not None else 0
         rate_hz = estimate_rate_hz(clock_t)
         for table in iter_frames(trial.trial_id, clock_t, streams, scene, n_conf):
-            self._frames_writer(n_conf, table.schema).write_table(table)
+            # one record batch per slice: the slice's row group in frames.parquet
+            batch = table.combine_chunks().to_batches()[0]
+            self._frames_writer(n_conf, table.schema).write_batch(batch)
         self.n_frames += len(clock_t)
         target, change_to = trial.target, trial.change_to
         task = None if target is None else (f"{target}_to_{change_to}" if change_to else target)
@@ -156,13 +187,57 @@ class PartWriter:
             ("events", self.events, EVENTS),
             ("configurations", self.configurations, CONFIGURATIONS),
         ):
-            pq.write_table(
-                pa.Table.from_pylist(rows, schema=schema), self.folder / f"{name}.parquet"
-            )
-        pq.write_table(report, self.folder / "report.parquet")
+            _write_table(self.folder / f"{name}.arrow", pa.Table.from_pylist(rows, schema=schema))
+        _write_table(self.folder / _REPORT, report)
 
     def abort(self) -> None:
         """Close open files after a failure (the caller removes the folder)."""
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+
+    def reset(self) -> None:
+        """Forget every trial written, as if new (the log is read again in time order)."""
+        self.abort()
+        for segment in self.folder.glob("frames-*"):
+            segment.unlink()
+        self.__init__(self.folder)  # type: ignore[misc]
+
+
+class PartFrames:
+    """The frames of several parts, found by (part, trial) and read one part at a time.
+
+    Scanning reads only the trial id of each record batch; a part's file is opened again when
+    its batches are wanted, and only the last one opened is kept open (the assembly reads the
+    parts mostly in order), so a study of thousands of logs never holds thousands of files.
+
+    Args:
+        parts: the part folders, indexed by position.
+    """
+
+    def __init__(self, parts: Sequence[Path]) -> None:
+        self._where: dict[tuple[int, str], list[tuple[Path, int]]] = {}
+        self.n_configurations = 0
+        for part, folder in enumerate(parts):
+            for path in sorted(folder.glob("frames-*.arrow")):
+                with pa.ipc.open_file(pa.OSFile(str(path))) as reader:
+                    names = reader.schema.names
+                    n_conf = sum(1 for n in names if n.startswith("obs_"))
+                    self.n_configurations = max(self.n_configurations, n_conf)
+                    column = names.index("trial_id")
+                    for i in range(reader.num_record_batches):
+                        trial_id = reader.get_batch(i).column(column)[0].as_py()
+                        self._where.setdefault((part, trial_id), []).append((path, i))
+        self._open: tuple[Path, pa.ipc.RecordBatchFileReader] | None = None
+
+    def batches(self, part: int, trial_id: str) -> Iterator[pa.RecordBatch]:
+        """The record batches of one trial of one part, in the order they were written."""
+        for path, i in self._where.get((part, trial_id), []):
+            if self._open is None or self._open[0] != path:
+                self.close()
+                self._open = (path, pa.ipc.open_file(pa.memory_map(str(path))))
+            yield self._open[1].get_batch(i)
+
+    def close(self) -> None:
+        """Release the file kept open."""
+        self._open = None

@@ -6,7 +6,9 @@ renamed when complete. A log whose part exists is not read again (``skipped``). 
 ``trials``, ``frames``, ``events``, ``configurations`` and ``ingest_report`` are then assembled
 from the parts in the order of the logs' relative paths (deterministic row order; frames keep
 one row group per trial), each written to a temporary file and renamed, ``trials.parquet``
-last (it is the stage's make target). One bad log never stops the others unless ``strict``.
+last (it is the stage's make target). One bad log never stops the others unless ``strict``. Logs
+are read in parallel with ``executor`` ``processes`` or ``dask`` (:mod:`ingest.parallel`); the
+tables do not depend on it.
 """
 
 from __future__ import annotations
@@ -29,8 +31,9 @@ from tqdm import tqdm
 from preshape.ingest.detect import LogSource, Problem, discover
 from preshape.ingest.errors import IngestError
 from preshape.ingest.logfile import LogResult, ingest_log
-from preshape.ingest.parts import PartWriter
-from preshape.io import OutputPathError, atomic_path, atomic_write_json, file_sha256, output_dir
+from preshape.ingest.parallel import choose_executor, ingest_jobs
+from preshape.ingest.parts import PartFrames, PartWriter, is_complete_part, read_part_table
+from preshape.io import atomic_path, atomic_write_json, file_sha256
 from preshape.tables import CONFIGURATIONS, EVENTS, INGEST_REPORT, TRIALS, frames_schema
 
 if TYPE_CHECKING:
@@ -38,13 +41,11 @@ if TYPE_CHECKING:
 
     from preshape.ingest.topicmap import TopicMap
 
-__all__ = ["INGEST_VERSION", "IngestSummary", "ingest_paths"]
+__all__ = ["INGEST_VERSION", "Executor", "IngestSummary", "ingest_paths"]
 
 #: bump when the tables a log gives change, so cached parts are not reused
 INGEST_VERSION = "ingest-2"  # 2: the trials design columns (pair_id, start errors, onset)
 _STATE = ".ingest"
-#: a table folder made before output markers existed holds this (it may be written again)
-_LEGACY = (f"{_STATE}/manifest.json",)
 
 
 def _file_mode() -> int:
@@ -196,10 +197,6 @@ def _ingest_one(
         except IngestError as exc:
             writer.abort()
             return FileOutcome(rel, source.format, "failed", str(exc))
-        except Exception as exc:  # any reader bug is this file's failure, not the run's
-            writer.abort()
-            message = f"{source.path}: cannot be read ({type(exc).__name__}: {exc})"
-            return FileOutcome(rel, source.format, "failed", message)
         status, error = _reconcile(result)
         rows = _report_rows(rel, source.format, sha, result, error, status)
         writer.close(pa.Table.from_pylist(rows, schema=INGEST_REPORT))
@@ -253,18 +250,10 @@ def _in_order(tables: list[pa.Table], order: list[tuple[int, str]]) -> list[pa.T
 def _assemble(
     out: Path, parts: list[Path], report_rows: list[pa.Table], drops: dict[Path, set[str]]
 ) -> tuple[int, int]:
-    trials = [_without(pq.read_table(p / "trials.parquet"), drops.get(p, set())) for p in parts]
+    trials = [_without(read_part_table(p, "trials"), drops.get(p, set())) for p in parts]
     order = _trial_order(trials)
-    groups: dict[tuple[int, str], list[tuple[pq.ParquetFile, int]]] = {}
-    n_conf = 0
-    for part, folder in enumerate(parts):
-        for f in sorted(folder.glob("frames-*.parquet")):
-            pf = pq.ParquetFile(f)
-            n_conf = max(n_conf, sum(1 for n in pf.schema_arrow.names if n.startswith("obs_")))
-            for i in range(pf.num_row_groups):
-                trial_id = pf.read_row_group(i, columns=["trial_id"]).column(0)[0].as_py()
-                groups.setdefault((part, trial_id), []).append((pf, i))
-    schema = frames_schema(n_conf)
+    frames = PartFrames(parts)
+    schema = frames_schema(frames.n_configurations)
     with contextlib.ExitStack() as stack:
 
         def stage(name: str) -> Path:
@@ -279,15 +268,15 @@ def _assemble(
         with pq.ParquetWriter(
             frames_tmp, schema, compression="zstd", use_dictionary=["trial_id"]
         ) as writer:
-            for key in order:
-                for pf, i in groups.get(key, []):
-                    group = _conform_frames(pf.read_row_group(i), schema)
+            for part, trial_id in order:
+                for batch in frames.batches(part, trial_id):
+                    group = _conform_frames(pa.Table.from_batches([batch]), schema)
                     n_frames += len(group)
                     writer.write_table(group)
             if not n_frames:
                 writer.write_table(schema.empty_table())
         for name, schema_small in (("events", EVENTS), ("configurations", CONFIGURATIONS)):
-            tables = [pq.read_table(p / f"{name}.parquet") for p in parts]
+            tables = [read_part_table(p, name) for p in parts]
             _write_small(stage(f"{name}.parquet"), _in_order(tables, order), schema_small)
         _write_small(stage("ingest_report.parquet"), report_rows, INGEST_REPORT)
         _write_small(trials_tmp, _in_order(trials, order), TRIALS)
@@ -321,7 +310,7 @@ def _drop_duplicates(
     drops: dict[Path, set[str]],
 ) -> pa.Table:
     """Trial ids must be unique: a later log's trial with a known id is left out, and said."""
-    table = pq.read_table(part / "trials.parquet", columns=["trial_id", "n_frames"])
+    table = read_part_table(part, "trials").select(["trial_id", "n_frames"])
     ids = table.column("trial_id").to_pylist()
     frames = table.column("n_frames").to_pylist()
     dup = sorted({i for i in ids if i in seen})
@@ -346,6 +335,58 @@ def _drop_duplicates(
     return pa.Table.from_pylist(rows, schema=INGEST_REPORT)
 
 
+def _part_key(source: LogSource, rel: str, topic_map: TopicMap, study: str) -> tuple[str, str]:
+    """The log's content hash and the name of its part (hash, topic map, study, version, path)."""
+    sha = _content_hash(source)
+    key = hashlib.sha256(
+        f"{sha}|{topic_map.digest}|{study}|{INGEST_VERSION}|{rel}".encode()
+    ).hexdigest()[:32]
+    return sha, key
+
+
+def _is_cached(cached: dict[str, str] | None, key: str, part: Path) -> bool:
+    """Whether the manifest's entry for a log names this part, and the part is complete."""
+    return cached is not None and cached.get("key") == key and is_complete_part(part)
+
+
+@dataclass(frozen=True)
+class Executor:
+    """How the logs are read: ``sequential`` (in turn, here), ``processes`` or ``dask``
+    (:mod:`ingest.parallel`), with the worker count and the Dask scheduler's address."""
+
+    name: str = "sequential"
+    workers: int | None = None
+    scheduler: str | None = None
+
+
+def _read_ahead(
+    entries: list[tuple[str, object]],
+    keys: dict[str, tuple[str, str]],
+    manifest: dict[str, dict[str, str]],
+    state: Path,
+    topic_map: TopicMap,
+    study: str,
+    run: Executor,
+    bar: tqdm,
+) -> dict[str, FileOutcome]:
+    """With a parallel executor, read every log whose part is not cached, all at once, before
+    the loop that takes the parts in order; sequentially, nothing (each log is then read in
+    its turn, so ``strict`` stops at the first one that fails)."""
+    if run.name == "sequential":
+        return {}
+    jobs = []
+    for rel, entry in entries:
+        if isinstance(entry, LogSource):
+            sha, key = keys[rel]
+            part = state / "parts" / key
+            if not _is_cached(manifest.get(rel), key, part):
+                jobs.append((entry, rel, sha, part, topic_map, study))
+    sizes = [sum(f.stat().st_size for f in job[0].files) for job in jobs]
+    return ingest_jobs(
+        jobs, run.name, run.workers, run.scheduler, on_done=lambda i: bar.update(sizes[i])
+    )
+
+
 def _load_manifest(path: Path) -> dict[str, dict[str, str]]:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -362,6 +403,9 @@ def ingest_paths(
     strict: bool = False,
     study: str | None = None,
     progress: bool = True,
+    executor: str | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> IngestSummary:
     """Ingest every log found under ``paths`` into the tables in ``out``.
 
@@ -373,31 +417,22 @@ def ingest_paths(
         study: study name for logs whose events or sidecar name none (default: the name of
             ``out``, which the Makefile names after the study).
         progress: show a tqdm bar.
+        executor: ``sequential``, ``processes`` or ``dask`` (default: ``processes`` when
+            ``workers`` > 1, ``dask`` with ``scheduler``); the tables are the same whichever.
+        workers: worker processes of ``processes`` or of a new Dask ``LocalCluster``.
+        scheduler: address of an existing Dask scheduler (its workers must see ``paths`` and
+            ``out`` at the same paths).
 
     Raises:
-        IngestError: with ``strict``, the first failure (nothing is written); or ``out``
-            cannot be created as a folder.
+        IngestError: with ``strict``, the first failure (nothing is written); ``out``
+            cannot be created as a folder; bad executor options, or no Dask cluster.
     """
+    run = Executor(choose_executor(executor, workers, scheduler), workers, scheduler)
     out_dir = Path(out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise IngestError(f"{out_dir}: cannot create the table folder (it is a file)")
     try:
-        # a folder preshape did not make is refused; two ingests into one folder take turns
-        with output_dir(out_dir, _LEGACY) as locked:
-            return _ingest_locked(paths, locked, topic_map, strict, study, progress)
-    except OutputPathError as exc:
-        raise IngestError(str(exc)) from None
-
-
-def _ingest_locked(
-    paths: Sequence[str | os.PathLike[str]],
-    out_dir: Path,
-    topic_map: TopicMap,
-    strict: bool,
-    study: str | None,
-    progress: bool,
-) -> IngestSummary:
-    """:func:`ingest_paths` once the table folder is checked, made and locked."""
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise IngestError(f"{out_dir}: cannot create the table folder ({exc})") from None
     # data/tables/<study>: the table folder is named after the study (Makefile convention)
     study = study or out_dir.resolve().name
     sources, problems = discover(list(paths))
@@ -419,8 +454,12 @@ def _ingest_locked(
     total = sum(
         sum(f.stat().st_size for f in e.files) for _, e in entries if isinstance(e, LogSource)
     )
+    keys = {
+        rel: _part_key(e, rel, topic_map, study) for rel, e in entries if isinstance(e, LogSource)
+    }
     bar = tqdm(total=total, unit="B", unit_scale=True, desc="ingest", disable=not progress)
     try:
+        ahead = _read_ahead(entries, keys, manifest, state, topic_map, study, run, bar)
         for rel, entry in entries:
             if isinstance(entry, Problem):
                 outcome = FileOutcome(rel, "", "failed", entry.message)
@@ -433,15 +472,12 @@ def _ingest_locked(
             else:
                 assert isinstance(entry, LogSource)
                 size = sum(f.stat().st_size for f in entry.files)
-                sha = _content_hash(entry)
-                key = hashlib.sha256(
-                    f"{sha}|{topic_map.digest}|{study}|{INGEST_VERSION}|{rel}".encode()
-                ).hexdigest()[:32]
+                sha, key = keys[rel]
                 part = state / "parts" / key
                 cached = manifest.get(rel)
-                if cached and cached.get("key") == key and (part / "report.parquet").is_file():
-                    report = pq.read_table(part / "report.parquet")
-                    frames = pq.read_table(part / "trials.parquet", columns=["n_frames"])
+                if cached and _is_cached(cached, key, part):
+                    report = read_part_table(part, "report")
+                    frames = read_part_table(part, "trials").select(["n_frames"])
                     outcome = FileOutcome(
                         rel,
                         entry.format,
@@ -456,9 +492,9 @@ def _ingest_locked(
                         report.schema.get_field_index("status"), "status", status_col
                     )
                 else:
-                    outcome = _ingest_one(entry, rel, sha, part, topic_map, study)
+                    outcome = ahead.get(rel) or _ingest_one(entry, rel, sha, part, topic_map, study)
                     report = (
-                        pq.read_table(part / "report.parquet")
+                        read_part_table(part, "report")
                         if outcome.status != "failed"
                         else pa.Table.from_pylist(
                             _report_rows(rel, entry.format, sha, None, outcome.error, "failed"),
@@ -479,7 +515,8 @@ def _ingest_locked(
                         "status": own_status,
                         "error": own_error or "",
                     }
-                bar.update(size)
+                if rel not in ahead:  # the logs read ahead moved the bar as they finished
+                    bar.update(size)
             summary.files.append(outcome)
             if strict and not outcome.ingested:
                 raise IngestError(f"--strict: {outcome.file}: {outcome.status}: {outcome.error}")

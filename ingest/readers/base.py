@@ -1,8 +1,8 @@
 """What every reader gives the ingest: channels, raw messages in file order, declared counts.
 
 Readers are context managers and stream: ``batches()`` yields ``(channel_ids, log_times_ns,
-datas)`` (two int64 arrays and a list of raw messages, in file order) without decoding, so the
-caller routes and decodes whole batches. Channels may
+raws)`` (two int64 arrays and the raw messages as :class:`~ingest.readers.raws.Raws`, in file
+order) without decoding, so the caller routes and decodes whole batches. Channels may
 appear while streaming (MCAP channel records precede their first message); ``channels`` always
 holds every channel seen so far. ``declared`` is what the container says it holds (MCAP summary
 statistics, ``metadata.yaml``, the ROS 1 bag index), or None when it says nothing; ``damage``
@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from preshape.ingest.errors import IngestError
+from preshape.ingest.readers.raws import Raws
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -29,7 +30,7 @@ __all__ = ["BATCH", "Batch", "Channel", "LogReader", "library_errors"]
 #: messages per batch for readers that get them one at a time
 BATCH = 4096
 #: channel ids (int64), log times in ns (int64), raw messages
-Batch = tuple[np.ndarray, np.ndarray, list[bytes]]
+Batch = tuple[np.ndarray, np.ndarray, Raws]
 
 
 @dataclass(frozen=True)
@@ -95,10 +96,10 @@ class LogReader:
             times.append(t)
             datas.append(data)
             if len(cids) >= BATCH:
-                yield np.array(cids, dtype=np.int64), np.array(times, dtype=np.int64), datas
+                yield _batch(cids, times, datas)
                 cids, times, datas = [], [], []
         if cids:
-            yield np.array(cids, dtype=np.int64), np.array(times, dtype=np.int64), datas
+            yield _batch(cids, times, datas)
 
     def close(self) -> None:
         """Release the container."""
@@ -122,6 +123,14 @@ class LogReader:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def _batch(cids: list[int], times: list[int], datas: list[bytes]) -> Batch:
+    return (
+        np.array(cids, dtype=np.int64),
+        np.array(times, dtype=np.int64),
+        Raws.from_list(datas),
+    )
 
 
 @contextlib.contextmanager

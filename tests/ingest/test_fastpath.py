@@ -11,6 +11,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from preshape.ingest import IngestError
 from preshape.ingest.fastpath import decode_fields, parse_path, resolve_path
+from preshape.ingest.readers.raws import Raws
 from preshape.ingest.typestores import TypeRegistry
 
 ROS2 = get_typestore(Stores.ROS2_HUMBLE)
@@ -120,6 +121,65 @@ def test_fast_path_equals_the_library_deserialiser(msgtype: str, ros1: bool, dat
     np.testing.assert_array_equal(values, expected)
     if not ros1 and not any(big_endian):
         assert n_library == 0
+
+
+def _scattered(raws: list[bytes], cuts: list[int], pad: bytes) -> Raws:
+    """``raws`` as views into several buffers (one per run between ``cuts``), each message
+    between filler bytes, assembled by ``take`` and ``extend`` as the reader and the streams do."""
+    out = Raws()
+    bounds = sorted({0, len(raws), *(c % (len(raws) + 1) for c in cuts)})
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=False):
+        chunk, offsets = bytearray(), []
+        for raw in raws[lo:hi]:
+            chunk += pad
+            offsets.append(len(chunk))
+            chunk += raw
+        lengths = np.array([len(r) for r in raws[lo:hi]], dtype=np.int64)
+        whole = Raws.of(bytes(chunk + pad), np.array(offsets, dtype=np.int64), lengths)
+        # every other message, then the rest: a split batch, put back in order by take
+        order = np.r_[np.arange(0, hi - lo, 2), np.arange(1, hi - lo, 2)]
+        out.extend(whole.take(order).take(np.argsort(order, kind="stable")))
+    return out
+
+
+@pytest.mark.parametrize("msgtype", sorted(CASES))
+@settings(max_examples=20, deadline=None, derandomize=True)
+@given(data=st.data())
+def test_views_into_chunk_buffers_decode_as_bytes_do(msgtype: str, data) -> None:
+    """Messages as views into several buffers (``Raws``) give the values and the library calls
+    of the same messages as one ``bytes`` each."""
+    strategy, texts = CASES[msgtype]
+    paths = [parse_path(t) for t in texts]
+    messages = data.draw(st.lists(strategy(ROS2, False), min_size=1, max_size=30))
+    raws = [bytes(ROS2.serialize_cdr(m, msgtype)) for m in messages]
+    cuts = data.draw(st.lists(st.integers(0, 40), max_size=4))
+    pad = data.draw(st.binary(max_size=5))
+    views = _scattered(raws, cuts, pad)
+    assert list(views) == raws
+    asked: list[bytes] = []
+
+    def library(raw: bytes) -> object:
+        asked.append(raw)
+        return ROS2.deserialize_cdr(raw, msgtype)
+
+    expected, n_expected = decode_fields(raws, ROS2, msgtype, "cdr", paths, library)
+    from_bytes = list(asked)
+    asked.clear()
+    values, n_library = decode_fields(views, ROS2, msgtype, "cdr", paths, library)
+    np.testing.assert_array_equal(values, expected)
+    assert (n_library, asked) == (n_expected, from_bytes)
+
+
+def test_a_few_messages_do_not_keep_their_large_buffers() -> None:
+    """A stream that keeps one message from each of many chunks copies them out rather than
+    holding every chunk (the memory a sparse topic would otherwise pin)."""
+    kept = Raws()
+    for k in range(40):
+        chunk = bytes([k]) * (1 << 20)
+        kept.extend(Raws.of(chunk, np.array([k], dtype=np.int64), np.array([3], dtype=np.int64)))
+    assert list(kept) == [bytes([k]) * 3 for k in range(40)]
+    assert len(kept._buffers) < 10
+    assert sum(len(b) for b in kept._buffers) < 10 << 20
 
 
 def test_fast_path_takes_the_contract_types_without_the_library() -> None:
