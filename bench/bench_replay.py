@@ -19,7 +19,16 @@ machine disturbs much less than wall time; wall-time rates are printed too.
   and Viterbi step, the 100-frame window with a deque, the triad and eqs. 11–13. Its joint
   trajectory is checked against the engine's (same law), so the comparison is like for like.
 
-Goals (issue 3): batched ≥ 1,000,000 frame-steps/s per core, single ≥ 50× real time
+- ``frame_part_*``: where a compiled frame-step's time goes, each part of the kernel
+  (``replay.kernel``: kinematics and Jacobian, the damped weighted solve, the online decoder,
+  the master twist, the two quaternions, the copy of the record rows into the trial's
+  columns) timed alone in a compiled loop over 320 trials' states, beside the whole kernel on
+  the same frames with a warm record (``frame_kernel_warm``); ``frame_rest`` is the
+  difference (the frame's glue: eq. 1, eqs. 10–13, the record writes, the call of the frame).
+  ``frame_engine_overhead`` is what ``run_open_loop`` adds per frame-step (stream layout,
+  fresh record pages, the results).
+
+Goals (issues 3 and 14): batched ≥ 1,000,000 frame-steps/s per core, single ≥ 50× real time
 (450 Hz), batched ≥ 300× the baseline.
 """
 
@@ -34,6 +43,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import collections  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -220,6 +230,112 @@ def _timed(engine: Engine, trials: list[OpenLoopTrial], repeats: int) -> tuple[f
     return best_cpu, best_wall
 
 
+def frame_parts(engine: Engine, trials: list[OpenLoopTrial]) -> dict[str, float]:
+    """ns per frame-step of each part of the compiled frame (see the module docstring)."""
+    import numba
+
+    from preshape.replay import kernel as kern
+
+    fk = engine._kernel
+    assert fk is not None
+    con = fk.con
+    B = len(trials)
+    T = max(t.n_frames for t in trials)
+    q0 = np.stack([t.q0 for t in trials])
+    rng = np.random.default_rng(0)
+    state = fk.new_state(q0 + rng.normal(0.0, 0.1, q0.shape), np.ones(B, dtype=bool))
+    st = state.arrays
+    sc = kern._scratch(con.C.shape[0])
+    width = engine._layout.width
+    stage = kern._stage(width)
+    opts = {"fastmath": False, "error_model": "numpy", "_nrt": False}
+
+    @numba.njit(**opts)
+    def chain(st, table, sc, reps):  # pragma: no cover - compiled
+        for _ in range(reps):
+            for b in range(st.q.shape[0]):
+                kern._chain(st.q[b], table, st.Rg[b], st.pg[b], st.J[b], sc)
+
+    @numba.njit(**opts)
+    def solve(st, arm, dt, sc, xd, reps):  # pragma: no cover - compiled
+        s = 0.0
+        for _ in range(reps):
+            for b in range(st.q.shape[0]):
+                s += kern._step(st.q[b], xd, st.gprev[b], st.J[b], arm, dt, sc)[1]
+        return s
+
+    @numba.njit(**opts)
+    def decode(obs, con, st, sc, reps):  # pragma: no cover - compiled
+        s = 0
+        for _ in range(reps):
+            for b in range(st.q.shape[0]):
+                s += kern._decode(obs[b], b, con, st, sc)[1]
+        return s
+
+    @numba.njit(**opts)
+    def twist(R, p, con, sc, reps):  # pragma: no cover - compiled
+        for _ in range(reps):
+            for b in range(R.shape[0]):
+                kern._master_twist(R[b], R[b - 1], p[b], p[b - 1], True, con.dt,
+                                con.master_to_wmra, sc.omega_i, sc.v_mm)  # fmt: skip
+
+    @numba.njit(**opts)
+    def quats(R, out, reps):  # pragma: no cover - compiled
+        for _ in range(reps):
+            for b in range(R.shape[0]):
+                for _k in range(2):
+                    kern._quat(R[b, 0, 0], R[b, 0, 1], R[b, 0, 2], R[b, 1, 0], R[b, 1, 1],
+                            R[b, 1, 2], R[b, 2, 0], R[b, 2, 1], R[b, 2, 2], out, 0)  # fmt: skip
+
+    @numba.njit(**opts)
+    def unstage(stage, rec_f, rec_i, rec_b):  # pragma: no cover - compiled
+        for b in range(rec_f.shape[0]):
+            for t0 in range(0, rec_f.shape[2], 64):
+                kern._unstage(stage, rec_f[b], rec_i[b], rec_b[b], t0, min(t0 + 64, rec_f.shape[2]))
+
+    reps = 100
+    xd = np.array([10.0, -5.0, 3.0, 0.3, -0.2, 0.1])
+    obs = rng.normal(0.5, 0.2, (B, con.C.shape[0]))
+    R = st.Rg.copy()
+    p = st.pg / 1000.0
+    rec = (np.zeros((B, width, T)), np.zeros((B, 2, T), np.int64), np.zeros((B, 3, T), bool))
+
+    def best(fn: Callable[..., object], *args: object, frames: int = B * reps) -> float:
+        fn(*args)  # compile
+        times = []
+        for _ in range(3):
+            start = time.process_time()
+            fn(*args)
+            times.append(time.process_time() - start)
+        return min(times) / frames * 1e9
+
+    parts = {
+        "kinematics": best(chain, st, con.arm.table, sc, reps),
+        "damped_weighted_solve": best(solve, st, con.arm, con.dt, sc, xd, reps),
+        "decoder": best(decode, obs, con, st, sc, reps),
+        "master_twist": best(twist, R, p, con, sc, reps),
+        "quaternions": best(quats, R, np.empty(4), reps),
+        "record_columns": best(unstage, stage, *rec, frames=B * T),
+    }
+    # the whole kernel on the same frames, record pages already touched
+    lengths = np.array([t.n_frames for t in trials], dtype=np.int64)
+    R_tm = np.stack([t.master_R for t in trials])
+    p_tm = np.stack([t.master_p_m for t in trials])
+    clutch = np.stack([t.clutch for t in trials])
+    toggle = np.stack([t.assist_enabled for t in trials])
+    whole = []
+    for _ in range(3):
+        state = fk.new_state(q0, np.ones(B, dtype=bool))
+        start = time.process_time()
+        state.run_open_loop(lengths, p_tm, R_tm, clutch, toggle, *rec)
+        whole.append(time.process_time() - start)
+    parts["kernel_warm"] = min(whole) / lengths.sum() * 1e9
+    parts["rest"] = parts["kernel_warm"] - sum(
+        v for k, v in parts.items() if k not in ("kernel_warm",)
+    )
+    return parts
+
+
 def main() -> int:
     engine, conf, hmm = setup()
     single = [make_trial(0, SINGLE_FRAMES)]
@@ -230,10 +346,11 @@ def main() -> int:
     reference = Engine(hmm, conf, EngineConfig(rate_hz=RATE_HZ), compiled=False)
     reference.run_open_loop([make_trial(99, 50)])
 
-    t_single, w_single = _timed(engine, single, 2)
-    t_batch, w_batch = _timed(engine, batch, 2)
+    t_single, w_single = _timed(engine, single, 5)
+    t_batch, w_batch = _timed(engine, batch, 5)
     t_single_np, _ = _timed(reference, single, 1)
     t_batch_np, _ = _timed(reference, batch, 1)
+    parts = frame_parts(engine, batch)
     base_q, t_base = baseline(single[0], conf, hmm, BASELINE_FRAMES)
     # the baseline follows the same law: its arm must track the engine's
     ref = engine.run_open_loop([make_trial(0, BASELINE_FRAMES)])[0]
@@ -262,6 +379,10 @@ def main() -> int:
     print(f"bench: replay_batched_vs_baseline = {batch_rate / base_rate:.0f} x (goal >= 300)")
     print(f"bench: replay_single_vs_baseline = {single_rate / base_rate:.1f} x")
     print(f"bench: replay_baseline_max_q_gap = {gap:.2e} rad")
+    for name, ns in parts.items():
+        print(f"bench: replay_frame_part_{name} = {ns:.0f} ns/frame-step")
+    engine_ns = t_batch / (BATCH * BATCH_FRAMES) * 1e9 - parts["kernel_warm"]
+    print(f"bench: replay_frame_engine_overhead = {engine_ns:.0f} ns/frame-step")
     if gap > 1e-6:
         print("bench_replay: the baseline does not track the engine's law", file=sys.stderr)
         return 1
