@@ -1090,9 +1090,9 @@ class KernelState:
         if np.shape(lengths) != (B,):
             raise ReplayError(f"kernel lengths: expected ({B},), got {np.shape(lengths)}")
         self._check_record(rec_f, rec_i, rec_b)
-        for name, a in (("rec_f", rec_f), ("rec_i", rec_i), ("rec_b", rec_b)):
-            if a.ndim != 3 or a.shape[2] < T:
-                raise ReplayError(f"kernel {name}: expected (B, ·, >= {T}), got {a.shape}")
+        for name, shape in (("rec_f", rec_f.shape), ("rec_i", rec_i.shape), ("rec_b", rec_b.shape)):
+            if len(shape) != 3 or shape[2] < T:
+                raise ReplayError(f"kernel {name}: expected (B, ·, >= {T}), got {shape}")
         c = np.ascontiguousarray
         open_loop_batch(
             c(lengths, dtype=np.int64), c(p_all, dtype=np.float64), c(R_all, dtype=np.float64),
