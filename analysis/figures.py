@@ -431,6 +431,18 @@ def select_trials(stats: dict[str, Any], out_dir: Path, which: str) -> list[str]
     return sorted(chosen)
 
 
+def _study_tolerance(stats: dict[str, Any]) -> float | None:
+    """The orientation tolerance of a synthetic study, from its study file (None otherwise)."""
+    if not stats["study"]["synthetic"]:
+        return None
+    try:
+        from preshape.datasets import load_study
+
+        return float(load_study(str(stats["study"]["name"])).tolerance_deg)
+    except Exception:  # a study not among datasets/studies: no tolerance line
+        return None
+
+
 def draw_trial_figures(
     out_dir: str | Path,
     replay_dir: str | Path,
@@ -472,6 +484,7 @@ def draw_trial_figures(
     run = pd.read_parquet(replay_dir / "trials.parquet", columns=["trial_id", "replay_mode"])
     modes = dict(zip(run["trial_id"].astype(str), run["replay_mode"].astype(str), strict=True))
     mark = SIMULATED_MARK if stats["study"]["synthetic"] else None
+    tolerance = _study_tolerance(stats)
     drawn = []
     frames_path = replay_dir / "frames.parquet"
     if not frames_path.is_file():
@@ -487,7 +500,7 @@ def draw_trial_figures(
             tid, "ok", None, modes.get(tid, "fidelity"), None, duration, len(f), frames
         )
         with atomic_path(folder / trial_figure_name(tid), suffix=".png") as tmp:
-            trial_figure(res, confs[tid], info[tid], tmp, w0=W0, mark=mark)
+            trial_figure(res, confs[tid], info[tid], tmp, w0=W0, mark=mark, tolerance_deg=tolerance)
         drawn.append(tid)
     return drawn
 

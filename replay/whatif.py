@@ -256,7 +256,7 @@ def closed_loop_replay(
     state = "unknown" if done is None else ("completed" if done else "not completed")
     print(
         f"{tid}: closed-loop re-simulation of {tt.info.get('mode')} {tt.info.get('phase')} "
-        f"trial (task {tt.info.get('task')}) with {changes}"
+        f"trial (task {str(tt.info.get('task')).replace('_to_', ' → ')}) with {changes}"
     )
     if new.status != "ok":
         print(f"  failed: {new.error}")
