@@ -1,34 +1,42 @@
 """The engine's frame step, fused and compiled (numba): one plain loop over trials.
 
-The numpy frame loop (:class:`replay.wmra.WMRA`, :class:`model.online.OnlineDecoder`,
-:mod:`replay.frame_math`, :func:`model.scaling.scale_angular_velocity`) spends most of its time
-in the per-call overhead of a few hundred small numpy calls per frame. This module does the
-same frame, law for law, as scalar code compiled by numba:
+The numpy frame step (:mod:`replay.reference`: :class:`replay.wmra.WMRA`,
+:class:`model.online.OnlineDecoder`, :mod:`replay.frame_math`,
+:func:`model.scaling.scale_angular_velocity`) spends most of its time in the per-call overhead
+of a few hundred small numpy calls per frame. This module does the same frame, law for law, as
+scalar code compiled by numba:
 
+0. open loop only: the master twist from consecutive stylus poses (eq. 10, the axis map; the
+   operations of ``replay.frame_math.master_twist_mm`` in its order, so the closed loop, which
+   maps in numpy frame by frame, and the open-loop replay of its log stay bit-identical);
 1. the gripper pose and Jacobian of q_t (the modified-DH recursion of ``WMRA._kinematics``,
    sin and cos from one tan of the half angle, the same products in the same order);
 2. the observation of the gripper z-axis (eq. 1) and the Gaussian log-densities (eq. 5, the
    sums of ``GaussianEmission.log_density`` in its order);
 3. one online step, Viterbi or filter, and the windowed intention from a ring buffer of
-   counts, with the rules of ``OnlineDecoder._batch_step`` (majority or mean);
+   counts; the rule is :func:`model.online.windowed_intention` itself, compiled;
 4. ω_d by eq. 10 toward the intended configuration and ω_new by eqs. 11–13 when assisted;
 5. the USF resolved-rate step: weighted least norm with ``grad_prev``, Nakamura's damping
    below w0 on J W⁻¹ Jᵀ (Gaussian elimination without pivoting, as ``WMRA._forward``), the
-   |q̇| clamp and the joint stop at the limits, as ``WMRA.step`` documents;
+   |q̇| clamp (whole vector or per joint) and the joint stop at the limits, as ``WMRA.step``
+   documents;
 6. the frame's record row (the engine's column layout, passed in as offsets).
 
-The master mapping (eq. 10 between stylus poses, the axis map) stays in numpy
-(``replay.frame_math.master_twist_mm``): it is cheap and vectorised over whole streams, and
-keeping it there keeps the closed loop and the open-loop replay of its log bit-identical.
+The contract with the Python side is named records (``typing.NamedTuple``, which numba types
+field by field): :class:`KernelConstants` (holding ``WMRA.kernel_constants()`` and
+``GaussianHMM.kernel_arrays()``), :class:`TrialArrays` (the trials' state), :class:`Scratch`
+and :class:`Stage` (work arrays). One driver, ``_run``, runs the frame for both loops (the
+closed loop as one-frame views); the frame's pieces are inlined into the frame.
 
 Each trial is a separate iteration of a loop over b with its own scalars; nothing is summed
 across trials, so a trial's bits cannot depend on the batch it runs in. ``error_model="numpy"``
 gives IEEE results (inf, NaN) where numpy gives them (a joint exactly at a limit), instead of
 Python's ZeroDivisionError; ``fastmath`` is off, so no operation is reassociated or fused.
 
-The kernels agree with the numpy path to rounding (libm's tan, exp and log may differ from
-numpy's by an ulp); the tests hold them to ≤ 1e-12 rad in q over whole trials and to exactly
-the same online states and intentions.
+The kernels agree with the reference path to rounding (libm's tan, exp and log may differ
+from numpy's by an ulp); ``tests/replay/test_kernel.py`` holds them to ≤ 1e-12 rad in q over
+whole trials and to exactly the same online states and intentions, over every engine and arm
+option.
 """
 
 from __future__ import annotations
