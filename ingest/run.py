@@ -33,7 +33,7 @@ from preshape.ingest.errors import IngestError
 from preshape.ingest.logfile import LogResult, ingest_log
 from preshape.ingest.parallel import choose_executor, ingest_jobs
 from preshape.ingest.parts import PartFrames, PartWriter, is_complete_part, read_part_table
-from preshape.io import atomic_path, atomic_write_json, file_sha256
+from preshape.io import OutputPathError, atomic_path, atomic_write_json, file_sha256, output_dir
 from preshape.tables import CONFIGURATIONS, EVENTS, INGEST_REPORT, TRIALS, frames_schema
 
 if TYPE_CHECKING:
@@ -46,6 +46,8 @@ __all__ = ["INGEST_VERSION", "Executor", "IngestSummary", "ingest_paths"]
 #: bump when the tables a log gives change, so cached parts are not reused
 INGEST_VERSION = "ingest-2"  # 2: the trials design columns (pair_id, start errors, onset)
 _STATE = ".ingest"
+#: a table folder made before output markers existed holds this (it may be written again)
+_LEGACY = (f"{_STATE}/manifest.json",)
 
 
 def _file_mode() -> int:
@@ -197,6 +199,10 @@ def _ingest_one(
         except IngestError as exc:
             writer.abort()
             return FileOutcome(rel, source.format, "failed", str(exc))
+        except Exception as exc:  # any reader bug is this file's failure, not the run's
+            writer.abort()
+            message = f"{source.path}: cannot be read ({type(exc).__name__}: {exc})"
+            return FileOutcome(rel, source.format, "failed", message)
         status, error = _reconcile(result)
         rows = _report_rows(rel, source.format, sha, result, error, status)
         writer.close(pa.Table.from_pylist(rows, schema=INGEST_REPORT))
@@ -429,10 +435,26 @@ def ingest_paths(
     """
     run = Executor(choose_executor(executor, workers, scheduler), workers, scheduler)
     out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise IngestError(f"{out_dir}: cannot create the table folder (it is a file)")
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise IngestError(f"{out_dir}: cannot create the table folder ({exc})") from None
+        # a folder preshape did not make is refused; two ingests into one folder take turns
+        with output_dir(out_dir, _LEGACY) as locked:
+            return _ingest_locked(paths, locked, topic_map, strict, study, progress, run)
+    except OutputPathError as exc:
+        raise IngestError(str(exc)) from None
+
+
+def _ingest_locked(
+    paths: Sequence[str | os.PathLike[str]],
+    out_dir: Path,
+    topic_map: TopicMap,
+    strict: bool,
+    study: str | None,
+    progress: bool,
+    run: Executor,
+) -> IngestSummary:
+    """:func:`ingest_paths` once the table folder is checked, made and locked."""
     # data/tables/<study>: the table folder is named after the study (Makefile convention)
     study = study or out_dir.resolve().name
     sources, problems = discover(list(paths))

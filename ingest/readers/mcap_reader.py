@@ -25,6 +25,7 @@ counts read are always reconciled with the counts declared.
 from __future__ import annotations
 
 import io
+import os
 import struct
 import zlib
 from typing import TYPE_CHECKING
@@ -184,10 +185,21 @@ class McapReader(LogReader):
         self._add_channel(cid, sid, topic, encoding)
 
     def _decompress(self, chunk: Chunk) -> bytes:
+        _check_chunk_size(chunk)  # issue 12: before anything is allocated
         if chunk.compression == "zstd":
-            data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+            framed = zstandard.frame_content_size(chunk.data)
+            if framed > chunk.uncompressed_size:  # -1 when the frame does not say
+                raise _ChunkError(
+                    f"zstd frame holds {framed} bytes, the chunk declares {chunk.uncompressed_size}"
+                )
+            data = zstandard.ZstdDecompressor().decompress(
+                chunk.data, max_output_size=chunk.uncompressed_size
+            )
         elif chunk.compression == "lz4":
-            data = lz4.frame.decompress(chunk.data)
+            # at most one byte more than declared: enough to see a lie, never a bomb
+            data = lz4.frame.LZ4FrameDecompressor().decompress(
+                chunk.data, max_length=chunk.uncompressed_size + 1
+            )
         elif chunk.compression == "":
             data = chunk.data
         else:
@@ -223,9 +235,10 @@ class McapReader(LogReader):
                 )
                 break
             op, length = _HEAD.unpack(head)
-            if length > size:
+            if length > size - fh.tell():  # issue 12: never read (allocate) past the file
                 self.note_damage(
-                    f"record of {length} bytes is longer than the file (damaged)", "truncated"
+                    f"record of {length} bytes runs past the end of the file (truncated?)",
+                    "truncated",
                 )
                 break
             body = fh.read(length)
@@ -298,6 +311,42 @@ class McapReader(LogReader):
                 topic = ch.topic if ch else f"<channel {cid}>"
                 declared[topic] = declared.get(topic, 0) + count
             self._declared = declared
+
+
+#: uncompressed bytes a chunk may declare (``PRESHAPE_MAX_CHUNK_BYTES`` overrides)
+MAX_CHUNK_BYTES = 256 << 20
+#: and at most this many times its compressed bytes, beyond the first MiB
+#: (``PRESHAPE_MAX_CHUNK_RATIO``): sensor messages compress 2-50x, a bomb 10 000x
+MAX_CHUNK_RATIO = 1000
+
+
+def _limit(name: str, default: int) -> int:
+    raw = os.environ.get(name, "")
+    try:
+        value = int(raw) if raw else default
+    except ValueError:
+        raise IngestError(f"{name}={raw!r}: expected a whole number") from None
+    if value < 1:
+        raise IngestError(f"{name}={raw!r}: expected a whole number >= 1")
+    return value
+
+
+def _check_chunk_size(chunk: Chunk) -> None:
+    """Refuse a chunk whose declared size no real chunk has, before anything is allocated
+    (issue 12: a chunk declaring 500 MiB inside a 16 KB file took 18 s and 655 MB)."""
+    size = chunk.uncompressed_size
+    most = _limit("PRESHAPE_MAX_CHUNK_BYTES", MAX_CHUNK_BYTES)
+    if size > most:
+        raise _ChunkError(
+            f"declares {size} uncompressed bytes, more than {most} "
+            "(set PRESHAPE_MAX_CHUNK_BYTES to allow more)"
+        )
+    ratio = _limit("PRESHAPE_MAX_CHUNK_RATIO", MAX_CHUNK_RATIO)
+    if chunk.compression and size > (1 << 20) + ratio * len(chunk.data):
+        raise _ChunkError(
+            f"declares {size} uncompressed bytes from {len(chunk.data)} compressed, more than "
+            f"{ratio} times as many (set PRESHAPE_MAX_CHUNK_RATIO to allow more)"
+        )
 
 
 def _chunk_record(body: bytes) -> Chunk:
