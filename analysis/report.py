@@ -140,8 +140,9 @@ def _summary(stats: dict[str, Any]) -> list[Block]:
         Heading(2, "Summary", "summary"),
         Paragraph(
             f"Study {s['name']}: {who}. With assistance, completion took "
-            f"{fmt_pct(o['mean'])} less time overall (95 % CI {_ci_pct(o['ci_low'], o['ci_high'])}"
-            f" %; the paper reported {PAPER_REPORTED_OVERALL_SAVING_PCT:.0f} %). "
+            f"{_more_or_less(o['mean'])} overall (mean saving "
+            f"{fmt_pct(o['mean'])}, 95 % CI {_ci_pct(o['ci_low'], o['ci_high'])} %; the paper "
+            f"reported a saving of {PAPER_REPORTED_OVERALL_SAVING_PCT:.0f} %). "
             f"{n_done} of {n_compare} comparison trials completed within the time-out"
             + (
                 f"; the {n_compare - n_done} others are kept at their time-out duration"
@@ -177,6 +178,13 @@ def _summary(stats: dict[str, Any]) -> list[Block]:
         )
     )
     return lines
+
+
+def _more_or_less(saving: float | None) -> str:
+    """A saving as a reader says it: "20.1 % less time", "0.3 % more time"."""
+    if saving is None:
+        return "n/a less time"
+    return f"{fmt_pct(abs(saving))} {'less' if saving >= 0 else 'more'} time"
 
 
 def _medians(block: Mapping[str, Any], rate_hz: float) -> str:
@@ -853,11 +861,12 @@ def _per_trial(stats: dict[str, Any], out_dir: Path, tables_dir: Path | None) ->
         Heading(2, "Every trial", "trials"),
         Paragraph(
             "Test and comparison trials, one row each: click a column heading to sort, type in "
-            'the box to filter (every word must occur in the row, e.g. "S02 assisted"). Frames '
+            "the box to filter (every word must begin a word of the row: "
+            '"S02 assisted" leaves out unassisted trials). Frames '
             "to detection count online Viterbi runs to the first correct windowed intention "
             "(for a change trial, from the change). "
             f"{n_figs} of {len(rows)} trials have a figure (their id is a link); "
-            "`make figures TRIALS=all` draws every trial's."
+            "make figures TRIALS=all draws every trial's."
         ),
         Table(
             [

@@ -180,8 +180,10 @@ def test_summary_leads_and_provenance_ends(report: Path) -> None:
     summary = md.split("## Summary")[1].split("\n## ")[0]
     stats = json.loads((report / "stats.json").read_text())
     o = stats["completion"]["primary"]["savings"]["overall"]
-    assert f"{100 * o['mean']:.1f} % less time overall" in summary
-    assert "the paper reported 36 %" in summary
+    word = "less" if o["mean"] >= 0 else "more"
+    assert f"{abs(100 * o['mean']):.1f} % {word} time overall" in summary
+    assert f"mean saving {100 * o['mean']:.1f} %" in summary
+    assert "the paper reported a saving of 36 %" in summary
     n = stats["completion"]["primary"]["n_trials"]
     assert (
         f"{n - stats['completion']['primary']['n_incomplete']} of {n} comparison trials" in summary
