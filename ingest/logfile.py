@@ -13,6 +13,7 @@ file name). Stream data outside every trial is not tabled (it is counted in the 
 
 from __future__ import annotations
 
+import os
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -23,30 +24,32 @@ import numpy as np
 from preshape.ingest.errors import IngestError
 from preshape.ingest.fastpath import FieldPath, decode_fields, is_string_array, resolve_path
 from preshape.ingest.frames import AlignedStream
-from preshape.ingest.quality import order_and_flag, value_flags
+from preshape.ingest.quality import index_flags, order_and_flag, value_flags
 from preshape.ingest.readers.base import library_errors
 from preshape.ingest.readers.mcap_reader import McapReader
 from preshape.ingest.readers.raws import Raws
 from preshape.ingest.readers.rosbag_readers import Ros1Reader, Ros2Reader, ros2_metadata
 from preshape.ingest.typestores import TypeRegistry, normalize_type
+from preshape.io import safe_component
 from preshape.model import GraspConfigurations
 from preshape.model.errors import ModelError
 from preshape.model.rotations import quat_to_matrix
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Iterator
     from pathlib import Path
 
     from preshape.ingest.detect import LogSource
     from preshape.ingest.parts import PartWriter
-    from preshape.ingest.readers.base import Channel, LogReader
+    from preshape.ingest.readers.base import Batch, Channel, LogReader
     from preshape.ingest.topicmap import StreamSpec, TopicMap
 
 __all__ = ["CHUNK", "LogResult", "TrialMeta", "ingest_log", "open_reader"]
 
 CHUNK = 4096
+#: messages (bytes) a log stored out of log-time order may hold to be sorted in memory
+MAX_SORT_BYTES = 4 << 30
 _END = 2**63 - 1
-_ID_OK = re.compile(r"[^A-Za-z0-9_.-]")
 _STAMP = (FieldPath(("header", "stamp", "sec")), FieldPath(("header", "stamp", "nanosec")))
 _COLUMN_ORDER: tuple[str, ...] = ("px", "py", "pz", "qx", "qy", "qz", "qw", "value")
 _COLUMN_ORDER += (*(f"j{i}" for i in range(7)), "online_state", "intention", "assist_active")
@@ -75,8 +78,10 @@ def open_reader(source: LogSource) -> LogReader:
 
 
 def safe_id(text: str) -> str:
-    """A trial id with only ``[A-Za-z0-9_.-]`` (others become ``_``)."""
-    return _ID_OK.sub("_", text) or "trial"
+    """A trial id that is one safe path component (:func:`preshape.io.safe_component`): only
+    ``[A-Za-z0-9_.-]`` (others become ``_``), never ``.``/``..`` or a leading ``.``/``-``,
+    at most 128 characters; it names replay figures and ``make replay-trial`` targets."""
+    return safe_component(text, "trial")
 
 
 @dataclass
@@ -259,6 +264,7 @@ class _LogIngest:
         writer: PartWriter,
         rel_source: str,
         study: str | None,
+        in_time_order: bool = False,
     ) -> None:
         self.source = source
         self.path = source.path
@@ -279,6 +285,16 @@ class _LogIngest:
         self.flags: list[str] = []
         self.first_t: int | None = None
         self.last_t: int | None = None
+        #: read sorted by log time (after streaming found the storage out of order)
+        self.in_time_order = in_time_order
+        #: end of the last trial written, and whether a message at exactly that time was its
+        self.floor: int | None = None
+        self.floor_closed = False
+        #: log time of the last event or scene message
+        self.handler_t: int | None = None
+        #: events no trial was open for; what made the log's data incomplete
+        self.outside_events: list[str] = []
+        self.problems: list[str] = []
         self.reader: LogReader | None = None
 
     # ---- binding -------------------------------------------------------------------------
@@ -434,7 +450,9 @@ class _LogIngest:
             return
         trial = self.open_trial
         if trial is None or trial.t_end_ns is not None:
+            # e.g. a complete before (in log time) its start, or one with no start at all
             self.topic_flags.setdefault(topic, set()).add("event_outside_trial")
+            self.outside_events.append(f"{kind} at {t} ns")
             return
         trial.events.append((t, kind, target, detail))
         if kind == "intention_change":
@@ -474,7 +492,13 @@ class _LogIngest:
             t, v = stream.take(trial.t_start_ns, t_end)
             if len(t) == 0:
                 continue
+            n_read = len(t)
             t, v, timing = order_and_flag(t, v, q.gap_factor)
+            if len(t) < n_read:
+                self.problems.append(
+                    f"trial {trial.trial_id}, topic {stream.topic}: {n_read - len(t)} of {n_read} "
+                    "messages share a log time with an earlier one (dropped, first kept)"
+                )
             columns = {c: v[:, j] for j, c in enumerate(stream.names)}
             for c in ("px", "py", "pz"):
                 if c in columns and stream.spec.scale != 1.0:
@@ -485,6 +509,8 @@ class _LogIngest:
                 else None
             )
             stream_flags = timing + value_flags(stream.spec, columns, stamps, q)
+            if self.scene is not None:
+                stream_flags += index_flags(columns, self.scene.n)
             for f in stream_flags:
                 flags.append(f"{f}:{stream.topic}")
                 self.topic_flags.setdefault(stream.topic, set()).add(f)
@@ -498,14 +524,33 @@ class _LogIngest:
         if clock_name is None:
             flags.append("no_clock_samples")
             clock_t = np.zeros(0, dtype=np.int64)
+            self.problems.append(f"trial {trial.trial_id}: no clock stream samples (0 frames)")
         else:
             clock_t = streams[clock_name][1].t
+            steps = np.diff(clock_t)
+            if len(steps) and float(steps.max()) > q.max_gap_s * 1e9:
+                # a day or a century inside one trial: the clock, not the recording, jumped
+                self.problems.append(
+                    f"trial {trial.trial_id}: log time jumps by {float(steps.max()) / 1e9:.6g} s "
+                    f"inside the trial (topic map quality.max_gap_s = {q.max_gap_s:g}): left out"
+                )
+                self._done(trial, t_end)
+                return
         if self.reader is not None and self.reader.damage and "truncated" in trial.flags:
             flags.append("partial")
         if trial.whole_log and len(clock_t):
             # a log without events: the trial spans the clock stream, not stray early messages
             trial.t_start_ns, t_end = int(clock_t[0]), int(clock_t[-1])
         self.writer.write_trial(self, trial, t_end, clock_t, streams, flags)
+        self._done(trial, t_end)
+
+    def _done(self, trial: TrialMeta, t_end: int) -> None:
+        """The trial is written (or left out): later messages up to ``t_end`` are late."""
+        # messages up to t_end belong to this trial (at t_end itself only when an end event
+        # closed it: a trial cut by the next start leaves that instant to the next trial)
+        if self.floor is None or t_end >= self.floor:
+            self.floor = t_end
+            self.floor_closed = trial.t_end_ns is not None and "no_end_event" not in trial.flags
         self.open_trial = None
         self.closing = _END
 
@@ -539,27 +584,60 @@ class _LogIngest:
                 past = seg_t > self.closing
                 if past.any():
                     cut = lo + int(np.argmax(past))
+            if cut > lo and self._late(int(times[lo:cut].min())):
+                raise _UnorderedError  # a message of a trial already written
             seg_c = cids[lo:cut]
+            # per stream, not per channel: a stream fed by several channels (or connections)
+            # on one topic keeps the messages in their order, merged
+            fed: dict[int, tuple[_Stream, list[int]]] = {}
             for cid in np.unique(seg_c).tolist():
                 route = self.routes.get(cid)
                 if isinstance(route, _Stream):
-                    idx = np.flatnonzero(seg_c == cid) + lo
-                    route.extend(times[idx], datas.take(idx))
+                    fed.setdefault(id(route), (route, []))[1].append(cid)
+            for stream, stream_cids in fed.values():
+                mask = (
+                    seg_c == stream_cids[0]
+                    if len(stream_cids) == 1
+                    else np.isin(seg_c, stream_cids)
+                )
+                idx = np.flatnonzero(mask) + lo
+                stream.extend(times[idx], datas.take(idx))
             if cut < hi:
-                self.last_t = max(self.last_t or 0, int(times[lo:cut].max()) if cut > lo else 0)
+                if cut > lo:
+                    t_max = int(times[lo:cut].max())
+                    self.last_t = t_max if self.last_t is None else max(self.last_t, t_max)
                 self._finish()
             lo = cut
 
+    def _late(self, t: int) -> bool:
+        """Whether a message at ``t`` arrives after the trial it would belong to was written
+        (the storage is then not in an order streaming can segment: read it sorted)."""
+        if self.in_time_order or self.floor is None:
+            return False
+        return t < self.floor or (t == self.floor and self.floor_closed)
+
     def run(self) -> LogResult:
+        """Read the log and write its trials.
+
+        Raises:
+            _UnorderedError: (streaming only) the storage order would mis-segment; read it again
+                with ``in_time_order``.
+        """
         counts: dict[int, int] = {}
         with open_reader(self.source) as reader:
             self.reader = reader
             routes = self.routes
             first: int | None = None
-            last = 0
-            for cids, times, datas in reader.batches():
+            last: int | None = None
+            batches = _in_time_order(reader) if self.in_time_order else reader.batches()
+            for cids, times, datas in batches:
                 if len(cids) == 0:
                     continue
+                if int(times.min()) < 0:
+                    raise IngestError(
+                        f"{self.path}: log time {int(times.min())} ns is negative (before 1970): "
+                        "the recorder's clock cannot be right"
+                    )
                 present, per = np.unique(cids, return_counts=True)
                 handlers: dict[int, Callable[[int, bytes], None]] = {}
                 for cid, k in zip(present.tolist(), per.tolist(), strict=True):
@@ -577,14 +655,20 @@ class _LogIngest:
                     self._route(cids, times, datas, lo, stop)
                     if stop < len(cids):
                         t = int(times[stop])
+                        if self._late(t) or (self.handler_t is not None and t < self.handler_t):
+                            raise _UnorderedError  # events out of time order, or after their trial
+                        self.handler_t = t
                         if t > self.closing:
                             self._finish()
-                        self.last_t = max(self.last_t or 0, t)
+                        self.last_t = t if self.last_t is None else max(self.last_t, t)
                         handlers[int(cids[stop])](t, datas[stop])
                     lo = stop + 1
-                last = max(last, int(times.max()))
+                t_max = int(times.max())
+                last = t_max if last is None else max(last, t_max)
                 self.last_t = last
-            self.first_t, self.last_t = first, last if first is not None else None
+            self.first_t, self.last_t = first, last
+            if self.in_time_order:
+                self.flags.append("storage_not_in_time_order")
             if self.open_trial is not None:
                 if self.open_trial.t_end_ns is None:
                     self.open_trial.flags.append("truncated" if reader.damage else "no_end_event")
@@ -597,7 +681,18 @@ class _LogIngest:
                 if reader.damage:
                     self.open_trial.flags.append("truncated")
                     self.open_trial.completed = False
+                if self.outside_events:
+                    # events but no start: the trial's id, subject and phase are unknown
+                    self.open_trial.flags.append("no_start_event")
+                    self.open_trial.completed = False
                 self._finish()
+            if self.outside_events:
+                shown = ", ".join(self.outside_events[:3])
+                more = len(self.outside_events) - 3
+                self.problems.append(
+                    f"{len(self.outside_events)} trial event(s) outside any trial (no start "
+                    f"before them in log time): {shown}" + (f" and {more} more" if more > 0 else "")
+                )
             read: dict[str, int] = {}
             for cid, channel in reader.channels.items():
                 read[channel.topic] = read.get(channel.topic, 0) + counts.get(cid, 0)
@@ -612,7 +707,7 @@ class _LogIngest:
                 damage=reader.damage,
                 n_trials=self.writer.n_trials,
                 metadata=reader.metadata,
-                problems=list(self.writer.problems),
+                problems=list(self.writer.problems) + self.problems,
             )
 
 
@@ -629,4 +724,54 @@ def ingest_log(
         IngestError: the log cannot be read, lacks a required stream, has a bound topic of
             the wrong or an unknown type, or the map names a field the type lacks.
     """
-    return _LogIngest(source, topic_map, writer, rel_source, study).run()
+    try:
+        return _LogIngest(source, topic_map, writer, rel_source, study).run()
+    except _UnorderedError:
+        # MCAP allows any storage order: segment the messages sorted by log time instead
+        writer.reset()
+        return _LogIngest(source, topic_map, writer, rel_source, study, in_time_order=True).run()
+
+
+class _UnorderedError(Exception):
+    """Streaming segmentation met a message of a trial it already wrote."""
+
+
+def _max_sort_bytes() -> int:
+    raw = os.environ.get("PRESHAPE_MAX_SORT_BYTES", "")
+    try:
+        value = int(raw) if raw else MAX_SORT_BYTES
+    except ValueError:
+        raise IngestError(f"PRESHAPE_MAX_SORT_BYTES={raw!r}: expected a number of bytes") from None
+    return value
+
+
+def _in_time_order(reader: LogReader) -> Iterator[Batch]:
+    """Every message of ``reader``, held in memory and given back sorted by log time (stable:
+    equal times keep their storage order), in batches of :data:`CHUNK`.
+
+    Raises:
+        IngestError: the messages exceed :data:`MAX_SORT_BYTES` (``PRESHAPE_MAX_SORT_BYTES``).
+    """
+    limit = _max_sort_bytes()
+    cids: list[np.ndarray] = []
+    times: list[np.ndarray] = []
+    raws = Raws()
+    size = 0
+    for c, t, d in reader.batches():
+        size += int(d.lengths.sum()) if len(d) else 0
+        if size > limit:
+            raise IngestError(
+                f"{reader.path}: messages are not stored in log-time order and hold more than "
+                f"{limit} bytes, too many to sort in memory; set PRESHAPE_MAX_SORT_BYTES to "
+                "allow more"
+            )
+        cids.append(c)
+        times.append(t)
+        raws.extend(d)
+    if not cids:
+        return
+    all_c, all_t = np.concatenate(cids), np.concatenate(times)
+    order = np.argsort(all_t, kind="stable")
+    for lo in range(0, len(order), CHUNK):
+        idx = order[lo : lo + CHUNK]
+        yield all_c[idx], all_t[idx], raws.take(idx)

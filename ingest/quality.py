@@ -3,9 +3,11 @@
 Flags (each reported as ``flag:<topic>`` on the trial and as ``flag`` on the topic's report
 row): ``duplicate_times`` (equal log times; the first is kept), ``stamp_backwards``
 (``header.stamp`` decreases), ``gap`` (a step longer than ``gap_factor`` × the median step),
-``nan``, ``non_unit_quaternion``, ``joint_limits`` (a joint outside the map's limits),
-``mm_units`` (positions declared in m whose magnitude exceeds ``max_position_m``: they look
-like mm).
+``nan``, ``infinite`` (±inf), ``non_unit_quaternion``, ``joint_limits`` (a joint outside the
+map's limits), ``mm_units`` (positions declared in m whose magnitude exceeds
+``max_position_m``: they look like mm), ``impossible_position`` (beyond 1000 × that, e.g.
+1e308: no unit makes it a position), ``index_out_of_range`` (a logged state or intention that
+names no grasp configuration).
 """
 
 from __future__ import annotations
@@ -19,7 +21,10 @@ if TYPE_CHECKING:
 
     from preshape.ingest.topicmap import QualitySettings, StreamSpec
 
-__all__ = ["order_and_flag", "value_flags"]
+__all__ = ["index_flags", "order_and_flag", "value_flags"]
+
+#: positions beyond this many times ``max_position_m`` are no unit mix-up: impossible
+_IMPOSSIBLE_FACTOR = 1000.0
 
 
 def order_and_flag(
@@ -67,6 +72,8 @@ def value_flags(
         flags.append("stamp_backwards")
     if any(np.isnan(v).any() for v in columns.values()):
         flags.append("nan")
+    if any(np.isinf(v).any() for v in columns.values()):
+        flags.append("infinite")
     if all(c in columns for c in ("qx", "qy", "qz", "qw")):
         q = np.stack([columns[c] for c in ("qx", "qy", "qz", "qw")], axis=1)
         norm = np.linalg.norm(q, axis=1)
@@ -75,8 +82,12 @@ def value_flags(
             flags.append("non_unit_quaternion")
     if all(c in columns for c in ("px", "py", "pz")) and spec.units == "m":
         p = np.stack([columns[c] for c in ("px", "py", "pz")], axis=1)
-        with np.errstate(invalid="ignore"):
-            if (np.linalg.norm(p, axis=1) > quality.max_position_m).any():
+        with np.errstate(invalid="ignore", over="ignore"):
+            norm = np.linalg.norm(p, axis=1)
+            impossible = ~(norm <= _IMPOSSIBLE_FACTOR * quality.max_position_m) & ~np.isnan(norm)
+            if impossible.any():
+                flags.append("impossible_position")
+            elif (norm > quality.max_position_m).any():
                 flags.append("mm_units")
     if spec.lower_rad and spec.upper_rad:
         q = np.stack([columns[f"j{i}"] for i in range(len(spec.lower_rad))], axis=1)
@@ -85,3 +96,17 @@ def value_flags(
         if outside.any():
             flags.append("joint_limits")
     return flags
+
+
+def index_flags(columns: dict[str, NDArray[np.float64]], n_configurations: int) -> list[str]:
+    """``index_out_of_range`` when a logged state or intention is neither -1 (none) nor the
+    index of one of the trial's ``n_configurations`` grasp configurations."""
+    for name in ("online_state", "intention"):
+        v = columns.get(name)
+        if v is None or not len(v):
+            continue
+        with np.errstate(invalid="ignore"):
+            ok = (v >= -1) & (v < n_configurations) & (v == np.round(v))
+        if not ok.all():
+            return ["index_out_of_range"]
+    return []

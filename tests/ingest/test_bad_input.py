@@ -15,6 +15,7 @@ from mcap.writer import CompressionType, IndexType
 from preshape.ingest import IngestError
 from preshape.ingest.run import ingest_paths
 from preshape.ingest.topicmap import BUILTIN_DIR, load_topic_map
+from preshape.io import MARKER
 from tests.ingest.fixtures import (
     TrialSpec,
     read_mcap_messages,
@@ -306,7 +307,10 @@ def test_nan_and_non_unit_quaternions_are_flagged(tmp_path: Path) -> None:
     assert np.isnan(frames[frames.trial_id == "B01-test-000"].master_py.iloc[5])
 
 
-def test_timestamps_backwards_and_duplicated_are_flagged_and_repaired(tmp_path: Path) -> None:
+def test_timestamps_swapped_and_duplicated_are_repaired_and_the_drop_said(tmp_path: Path) -> None:
+    """Swapped log times are storage order (MCAP allows any): sorted, and only the header
+    stamps, now out of order, say so; a repeated log time drops a message: the log is
+    partial, not ok (issue 12)."""
     src = tmp_path / "src.mcap"
     trials = write_log(src, _two(50)[:1])
     t = trials[0].t_ns
@@ -324,10 +328,14 @@ def test_timestamps_backwards_and_duplicated_are_flagged_and_repaired(tmp_path: 
     logs = tmp_path / "logs"
     _rewrite(src, logs / "clock.mcap", change=change)
     _, by_file, tr, _ = _run(logs, tmp_path / "out")
-    assert by_file["clock.mcap"].status == "ok"
+    assert by_file["clock.mcap"].status == "partial"
+    assert (
+        "topic /wmra/joint_states: 1 of 50 messages share a log time" in by_file["clock.mcap"].error
+    )
     row = tr.set_index("trial_id").loc["B01-test-000"]
     flags = row.quality_flags.split(",")
-    assert "time_backwards:/omni/pose" in flags
+    assert not [f for f in flags if f.startswith("time_backwards")]
+    assert "stamp_backwards:/omni/pose" in flags
     assert "duplicate_times:/wmra/joint_states" in flags
     assert row.n_frames == 50
     f = pd.read_parquet(tmp_path / "out" / "frames.parquet")
@@ -432,7 +440,7 @@ def test_a_crash_mid_log_leaves_no_partial_output(tmp_path: Path, monkeypatch) -
         ingest_paths([logs], out, load_topic_map("default"), progress=False)
     assert calls == [1, 1]
     left = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
-    assert left == []
+    assert left == [MARKER]  # the folder is preshape's; no table, part or lock is left
 
 
 def test_mm_units_joint_limits_and_gaps_are_flagged(tmp_path: Path) -> None:
