@@ -118,6 +118,10 @@ SETTINGS_FIELDS = tuple(
     if f.name not in ("rate_hz", "tolerance_rad", "dwell_s", "max_duration_s", "master_to_wmra")
     and f.type in ("float", float)
 )
+#: runs per lockstep batch of a sample: all of them (one batch of 120 runs cost half the CPU of
+#: five of 24 in a measurement: the time-outs keep every batch they are in running); results do
+#: not depend on it
+CHUNK = 240
 #: subject parameters that are shares and must stay below these bounds after scaling
 _SUBJECT_CAPS = {"primary_gain": 0.99, "gain_adaptation": 1.0}
 
@@ -699,9 +703,8 @@ def run_sensitivity_task(context: Mapping[str, Any], task: Task) -> pa.Table:
     # a trial's numbers do not depend on its batch
     order = sorted(rows_in, key=lambda tid: (float(err[pairs.index(rows_in[tid][0])]), tid))
     results: dict[str, TrialResult] = {}
-    chunk = 24
-    for start in range(0, len(order), chunk):
-        ids = order[start : start + chunk]
+    for start in range(0, len(order), CHUNK):
+        ids = order[start : start + CHUNK]
         trials = [
             ClosedLoopTrial(
                 trial_id=tid,

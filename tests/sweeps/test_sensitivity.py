@@ -217,3 +217,18 @@ def test_the_study_report_finds_its_sensitivity_analysis_and_shows_each_interval
     assert "45.0 (25.0-68.0)" in md
     stats["study"]["name"] = "mug"
     assert "make sensitivity" in to_markdown(sensitivity_blocks(stats, reports / "mug"))
+
+
+def test_a_samples_rows_do_not_depend_on_its_lockstep_batches(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import preshape.sweeps.sensitivity as sensitivity
+    from preshape.sweeps.tasks import Task
+
+    plan = sensitivity.plan_sensitivity(load_sensitivity(SMOKE), out=tmp_path)
+    task = Task(plan.points[1], tuple(range(plan.pairs_per_sample)))
+    tables = []
+    for chunk in (3, 240):
+        monkeypatch.setattr(sensitivity, "CHUNK", chunk)
+        tables.append(sensitivity.run_sensitivity_task(plan.context, task))
+    assert tables[0].equals(tables[1])
