@@ -89,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     # lazy: the runner imports the engine, the operator model and the tables' readers, which
     # `preshape --help` must not pay for (see population_fields)
     from preshape.datasets.errors import DatasetError
+    from preshape.io import OutputPathError, output_dir
     from preshape.model.errors import ModelError
     from preshape.replay.errors import ReplayError
     from preshape.sweeps.runner import prepare, run_sweep
@@ -107,23 +108,25 @@ def run(args: argparse.Namespace) -> int:
         if args.workers is not None and args.workers < 1:
             print(f"{prog}: --workers must be >= 1", file=sys.stderr)
             return 2
-        plan = prepare(spec, out=out, log=lambda m: print(m, file=sys.stderr))
-        summary = run_sweep(
-            plan,
-            out,
-            executor=args.executor,
-            workers=args.workers,
-            scheduler=args.scheduler,
-            stop_after=args.stop_after,
-            retry_failed=args.retry_failed,
-            progress=not args.no_progress,
-        )
+        # issue 12: a folder preshape did not make is refused; two runs of one sweep take turns
+        with output_dir(out, legacy=("sweep.json",)):
+            plan = prepare(spec, out=out, log=lambda m: print(m, file=sys.stderr))
+            summary = run_sweep(
+                plan,
+                out,
+                executor=args.executor,
+                workers=args.workers,
+                scheduler=args.scheduler,
+                stop_after=args.stop_after,
+                retry_failed=args.retry_failed,
+                progress=not args.no_progress,
+            )
         status = sweep_status(out)
         print(summary.summary(spec.name))
         print(status.summary())
         if status.complete and not args.no_report:
             print(f"report: {_report(out, report_dir)}")
-    except (SweepError, DatasetError, ModelError, ReplayError) as exc:
+    except (SweepError, DatasetError, ModelError, ReplayError, OutputPathError) as exc:
         # SweepError names the sweep file; the stages' own errors are those a sweep does not
         # wrap (e.g. the engine refusing a configuration while the study's HMM is fitted)
         print(f"{prog}: {exc}", file=sys.stderr)

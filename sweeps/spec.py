@@ -370,11 +370,11 @@ def _check_size(
     """
     if sampling == "grid":
         points = math.prod(len(v) for v in values.values() if isinstance(v, tuple))
-        what = "the grid has " + " x ".join(
+        what = "the grid is " + " x ".join(
             str(len(v)) for v in values.values() if isinstance(v, tuple)
         )
     else:
-        points, what = samples, "[random] samples is"
+        points, what = samples, "[random] samples"
     most = _env_limit("PRESHAPE_SWEEP_MAX_POINTS", MAX_POINTS)
     if points > most:
         raise SweepError(

@@ -291,3 +291,16 @@ def test_analyze_and_report_refuse_an_out_holding_the_users_files(
     assert main(["report", *common]) == 1
     assert "not made by preshape" in capsys.readouterr().err
     _untouched(user)
+
+
+def test_sweep_refuses_an_out_holding_the_users_files_before_running(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    user = _user_folder(tmp_path / "mine")
+    spec = tmp_path / "tiny.toml"
+    spec.write_text('[sweep]\nstudy = "smoke"\nname = "tiny"\n[grid]\ns_up = [3.0]\n')
+    code = main(["sweep", str(spec), "--out", str(user), "--report-dir", str(tmp_path / "r")])
+    assert code == 2
+    assert "not made by preshape" in capsys.readouterr().err
+    _untouched(user)
+    assert not (tmp_path / "r").exists()

@@ -165,7 +165,7 @@ def test_a_topic_map_count_of_1e11_is_refused_at_once(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("key", "value", "message"),
     [
-        ("samples", "1_000_000_000_000", "samples is = 1000000000000 points"),
+        ("samples", "1_000_000_000_000", "[random] samples = 1000000000000 points"),
         ("subjects", "1_000_000_000", "subjects = 1000000000"),
     ],
 )
