@@ -294,6 +294,11 @@ def _print_summary(
             f"max gripper gap {div['max_gripper_divergence_rad']:.3g} rad, "
             f"intention agreement {div['intention_agreement']:.3f}"
         )
+    if info.get("assist_toggle") is not None:  # --assist-toggle (issue 13)
+        share = 100.0 * float(np.mean(res.frames["assist_active"]))
+        print(
+            f"  assistance toggle set to {info['assist_toggle']!r}: scaling applied {share:.0f} %"
+        )
     print(f"  wrote {out}" + (f" and {mcap}" if mcap is not None else ""))
 
 

@@ -175,6 +175,8 @@ def trial_figure(
                 f"{result.trial_id} — {result.replay_mode} replay, {info.get('mode')} "
                 f"{info.get('phase')} trial, task {task}"
             )
+        if info.get("assist_toggle") is not None:  # --assist-toggle: the input was changed
+            title += f" (assistance toggle set: {info['assist_toggle']})"
     ax.set_title(title)
 
     ax = axes[1]

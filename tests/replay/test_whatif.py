@@ -139,7 +139,7 @@ def test_assist_toggle_replays_a_trial_assisted(
     argv = ["replay", row["trial_id"], "--tables", str(synth["tables"]), "--model"]
     argv += [str(synth["model"]), "--out", str(tmp_path / "t"), "--assist-toggle", "0.5-"]
     assert main(argv) == 0
-    capsys.readouterr()
+    assert "assistance toggle set to '0.5-': scaling applied" in capsys.readouterr().out
     frames = pq.read_table(tmp_path / "t" / "frames.parquet").to_pandas()
     t, on = frames["t_s"].to_numpy(), frames["assist_enabled"].to_numpy(bool)
     np.testing.assert_array_equal(on, t >= 0.5)
