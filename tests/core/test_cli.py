@@ -111,3 +111,18 @@ def test_an_error_names_its_file_once(tmp_path: Path, capsys: pytest.CaptureFixt
     assert main([*argv, "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert err.count("nope.json") == 1, err
+
+
+def test_make_help_is_plain_text_when_piped() -> None:
+    import shutil
+    import subprocess
+
+    if shutil.which("make") is None:
+        pytest.skip("make not found")
+    repo = Path(__file__).resolve().parents[2]
+    done = subprocess.run(
+        ["make", "-s", "help"], cwd=repo, capture_output=True, text=True, timeout=60, check=True
+    )
+    assert "\x1b" not in done.stdout
+    assert "  test " in done.stdout
+    assert "  figures " in done.stdout
