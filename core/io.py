@@ -39,6 +39,7 @@ import pyarrow.parquet as pq
 __all__ = [
     "MARKER",
     "OutputPathError",
+    "adopt_legacy_output",
     "atomic_dir",
     "atomic_path",
     "atomic_write_bytes",
@@ -167,6 +168,14 @@ def check_output_dir(path: str | os.PathLike[str], legacy: Sequence[str] = ()) -
     return resolved
 
 
+def adopt_legacy_output(path: str | os.PathLike[str], legacy: Sequence[str]) -> None:
+    """Give a folder preshape made before markers existed (it holds all of ``legacy``) its
+    :data:`MARKER` now, so helpers that know no legacy layout (``atomic_dir``) accept it."""
+    final = Path(path)
+    if legacy and final.is_dir() and all((final / r).exists() for r in legacy):
+        _write_marker(final)
+
+
 def _write_marker(folder: Path) -> None:
     marker = folder / MARKER
     if not marker.is_file():
@@ -241,17 +250,25 @@ def output_lock(lock_file: str | os.PathLike[str], what: str) -> Iterator[None]:
 
 def _clean_stale(folder: Path, pattern: re.Pattern[str], recursive: bool) -> None:
     """Remove temporary files and folders that killed runs left in ``folder`` (names matching
-    ``pattern``); called only while holding the folder's lock, so none is in use."""
+    ``pattern``); called only while holding the folder's lock, so none is in use. Recursion
+    stops at subfolders holding their own :data:`MARKER`: they are outputs with locks of their
+    own (a replayed trial inside a report folder), whose temporaries may be live."""
+    stale: list[Path] = []
     with contextlib.suppress(OSError):
-        children = list(folder.rglob(".*.tmp") if recursive else folder.iterdir())
-        for child in children:
-            if not pattern.fullmatch(child.name):
-                continue
-            if child.is_dir() and not child.is_symlink():
-                shutil.rmtree(child, ignore_errors=True)
-            else:
-                with contextlib.suppress(OSError):
-                    child.unlink()
+        for root, dirs, files in os.walk(folder):
+            here = Path(root)
+            stale.extend(here / n for n in (*dirs, *files) if pattern.fullmatch(n))
+            if not recursive:
+                break
+            dirs[:] = [
+                d for d in dirs if not pattern.fullmatch(d) and not (here / d / MARKER).exists()
+            ]
+    for child in stale:
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                child.unlink()
 
 
 #: what :func:`atomic_path` and ``mkdtemp`` leave behind when killed: ``.<name>.<random>...tmp``

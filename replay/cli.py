@@ -26,7 +26,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from preshape.io import OutputPathError, check_output_dir, contained, safe_component
+from preshape.io import (
+    OutputPathError,
+    adopt_legacy_output,
+    check_output_dir,
+    contained,
+    safe_component,
+)
 from preshape.replay.errors import ReplayError
 from preshape.replay.executors import EXECUTORS, EngineFactory, iter_trials
 from preshape.replay.resample import MASTER_ESTIMATORS
@@ -49,6 +55,8 @@ _CONFIG_OVERRIDES = {
     "scaling_mode": "scaling_mode",
     "wmra_table": "wmra_table",
 }
+#: what a run folder written before output markers existed holds
+_RUN_LEGACY = ("run.json", "trials.parquet")
 #: largest --s-up / --s-down accepted (the paper's s_up is 3)
 _MAX_SCALE = 100.0
 #: largest --window accepted (frames; the paper's is 100)
@@ -422,7 +430,10 @@ def _replay(args: argparse.Namespace) -> int:
 
     if bool(args.trial_id) == bool(args.all):
         raise ReplayError("give either a TRIAL_ID or --all")
-    check_output_dir(args.out)  # before the replay: a folder preshape did not make is refused
+    # before the replay: a folder preshape did not make is refused (a run folder written
+    # before output markers existed is recognised by its run.json and trials.parquet)
+    check_output_dir(args.out, _RUN_LEGACY)
+    adopt_legacy_output(args.out, _RUN_LEGACY)
     if args.out_mcap is not None and not args.trial_id:
         raise ReplayError("--out-mcap is for one trial (TRIAL_ID)")
     if args.out_mcap is not None:  # relative: inside --out (issue 13)

@@ -304,3 +304,18 @@ def test_sweep_refuses_an_out_holding_the_users_files_before_running(
     assert "not made by preshape" in capsys.readouterr().err
     _untouched(user)
     assert not (tmp_path / "r").exists()
+
+
+def test_a_run_folder_from_before_markers_is_still_replaceable_by_replay(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    old = tmp_path / "run"
+    old.mkdir()
+    (old / "run.json").write_text("{}")
+    (old / "trials.parquet").write_bytes(b"")
+    argv = ["replay", "--all", "--tables", str(tmp_path / "t"), "--model", str(tmp_path / "m")]
+    assert main([*argv, "--out", str(old)]) == 2  # the model is missing: refused after the check
+    assert "not made by preshape" not in capsys.readouterr().err
+    assert (old / MARKER).is_file()  # adopted: atomic_dir will replace it
+    with atomic_dir(old) as tmp:
+        (tmp / "run.json").write_text("{}")
