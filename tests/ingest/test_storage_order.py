@@ -139,3 +139,38 @@ def test_two_channels_on_one_topic_are_merged_without_a_false_flag(
     tables = _tables(tmp_path / "log.mcap", tmp_path / "out")
     _same(tables, expected)
     assert not any("time_backwards" in f for f in tables["trials"].quality_flags)
+
+
+def test_two_ros1_connections_on_one_topic_are_merged_without_a_false_flag(
+    tmp_path: Path,
+) -> None:
+    """A ROS 1 bag whose /omni/pose comes from two publishers (two connections), in time
+    order: one stream, every frame, no flag (it raised time_backwards)."""
+    from rosbags.rosbag1 import Reader, Writer
+
+    src = tmp_path / "src.bag"
+    write_log(src, [TrialSpec("S01-test-000", n_frames=40)], fmt="bag")
+    dst = tmp_path / "two" / "log.bag"
+    dst.parent.mkdir()
+    with Reader(src) as reader, Writer(dst) as writer:
+        out = {}
+        for conn in reader.connections:
+            kw = {"msgdef": conn.msgdef.data, "md5sum": conn.digest}
+            out[conn.id] = [writer.add_connection(conn.topic, conn.msgtype, **kw)]
+            if conn.topic == "/omni/pose":
+                out[conn.id].append(
+                    writer.add_connection(conn.topic, conn.msgtype, callerid="/second", **kw)
+                )
+        k = 0
+        for conn, t, raw in reader.messages():
+            targets = out[conn.id]
+            if len(targets) == 2:
+                k += 1
+            writer.write(targets[k % 2] if len(targets) == 2 else targets[0], t, raw)
+    one = _tables(src, tmp_path / "out1")
+    two = _tables(dst, tmp_path / "out2")
+    for name in ("frames", "events", "configurations"):
+        pd.testing.assert_frame_equal(one[name], two[name], check_exact=True, obj=name)
+    assert list(two["trials"].n_frames) == [40]
+    assert two["trials"].quality_flags.iloc[0] == one["trials"].quality_flags.iloc[0]
+    assert "time_backwards" not in two["trials"].quality_flags.iloc[0]
