@@ -41,6 +41,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "draw the figures and write report.md / report.html",
     ),
     "sweep": ("preshape.sweeps.cli", "run a parameter sweep (locally or on Dask)"),
+    "sensitivity": (
+        "preshape.sweeps.sensitivity_cli",
+        "global sensitivity analysis of the synthetic study (Morris / Sobol, SALib)",
+    ),
     "bench": ("preshape.bench", "run the benchmarks in bench/"),
 }
 
