@@ -48,7 +48,7 @@ __all__ = ["CHUNK", "LogResult", "TrialMeta", "ingest_log", "open_reader"]
 
 CHUNK = 4096
 #: messages (bytes) a log stored out of log-time order may hold to be sorted in memory
-MAX_SORT_BYTES = 4 << 30
+MAX_SORT_BYTES = 1 << 30
 _END = 2**63 - 1
 _STAMP = (FieldPath(("header", "stamp", "sec")), FieldPath(("header", "stamp", "nanosec")))
 _COLUMN_ORDER: tuple[str, ...] = ("px", "py", "pz", "qx", "qy", "qz", "qw", "value")

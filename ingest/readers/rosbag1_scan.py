@@ -12,6 +12,7 @@ making sense; a chunk that does not decompress is skipped and reported.
 from __future__ import annotations
 
 import bz2
+import os
 import struct
 from typing import TYPE_CHECKING
 
@@ -27,11 +28,31 @@ __all__ = ["BagScan"]
 
 _OP_MSG, _OP_BAG_HEADER, _OP_CHUNK, _OP_CONNECTION = 0x02, 0x03, 0x05, 0x07
 _U32 = struct.Struct("<I")
-_DECOMPRESS: dict[str, Callable[[bytes], bytes]] = {
-    "none": lambda b: b,
-    "bz2": bz2.decompress,
-    "lz4": lz4.frame.decompress,
-}
+#: uncompressed bytes a chunk may declare (``PRESHAPE_MAX_CHUNK_BYTES``, as for MCAP)
+MAX_CHUNK_BYTES = 256 << 20
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    """A chunk's records, never more than the ``size`` its header declares (plus one byte, to
+    see a lie): a compressed chunk cannot grow past what was checked (issue 12)."""
+    raw = os.environ.get("PRESHAPE_MAX_CHUNK_BYTES", "")
+    most = int(raw) if raw.isdigit() else MAX_CHUNK_BYTES
+    if size > most:
+        raise _ScanError(
+            f"chunk declares {size} uncompressed bytes, more than {most} "
+            "(set PRESHAPE_MAX_CHUNK_BYTES to allow more)"
+        )
+    if compression == "none":
+        out = data
+    elif compression == "bz2":
+        out = bz2.BZ2Decompressor().decompress(data, max_length=size + 1)
+    elif compression == "lz4":
+        out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
+    else:
+        raise _ScanError(f"unknown chunk compression {compression!r}")
+    if len(out) != size:
+        raise _ScanError(f"chunk holds {len(out)} bytes, its header declares {size}")
+    return out
 
 
 class _ScanError(Exception):
@@ -124,7 +145,8 @@ class BagScan:
                 if op == bytes([_OP_CHUNK]):
                     compression = fields.get("compression", b"none").decode("ascii", "replace")
                     try:
-                        raw = _DECOMPRESS[compression](data)
+                        (size,) = _U32.unpack(fields["size"])
+                        raw = _decompress(compression, data, size)
                         inner = list(_records(_Cursor(raw).read, len(raw)))
                     except Exception as exc:  # bz2, lz4 or records that do not parse
                         self.damage.append((f"a chunk was skipped ({exc})", "corrupt_chunk"))

@@ -387,3 +387,22 @@ def test_values_that_cannot_be_are_flagged_by_name(tmp_path: Path) -> None:
     assert "impossible_position:/wmra/gripper_pose" in flags
     assert "mm_units:/wmra/gripper_pose" not in flags
     assert "index_out_of_range:/intention" in flags
+
+
+def test_a_ros1_chunk_never_decompresses_past_its_declared_size() -> None:
+    """The scan of an unindexed bag: a chunk header's size bounds the output (a 1 MB lz4 or
+    bz2 bomb declaring 1000 bytes yields 1001 and is refused), and a size beyond the limit is
+    refused before decompressing."""
+    import bz2
+
+    import lz4.frame
+
+    from preshape.ingest.readers.rosbag1_scan import _decompress, _ScanError
+
+    zeros = b"\0" * 1_000_000
+    for compression, packed in (("lz4", lz4.frame.compress(zeros)), ("bz2", bz2.compress(zeros))):
+        assert _decompress(compression, packed, len(zeros)) == zeros
+        with pytest.raises(_ScanError, match="chunk holds 1001 bytes, its header declares 1000"):
+            _decompress(compression, packed, 1000)
+        with pytest.raises(_ScanError, match="PRESHAPE_MAX_CHUNK_BYTES"):
+            _decompress(compression, packed, 600 << 20)
