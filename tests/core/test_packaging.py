@@ -46,6 +46,7 @@ def test_the_wheel_installs_preshape_as_its_only_top_level_package(wheel: Path) 
     assert "preshape/datasets/msgs/preshape_msgs/msg/Intention.msg" in names
     assert "preshape/ingest/topicmaps/default.toml" in names
     assert "preshape/sweeps/specs/smoke.toml" in names
+    assert "preshape/datasets/recording/foxglove_layout.json" in names
 
 
 def _standins(root: Path) -> Path:
