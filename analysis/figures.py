@@ -435,11 +435,11 @@ def _study_tolerance(stats: dict[str, Any]) -> float | None:
     """The orientation tolerance of a synthetic study, from its study file (None otherwise)."""
     if not stats["study"]["synthetic"]:
         return None
-    try:
-        from preshape.datasets import load_study
+    from preshape.datasets import DatasetError, load_study
 
+    try:
         return float(load_study(str(stats["study"]["name"])).tolerance_deg)
-    except Exception:  # a study not among datasets/studies: no tolerance line
+    except DatasetError:  # a study not among datasets/studies: no tolerance line
         return None
 
 

@@ -473,7 +473,7 @@ def _replay(args: argparse.Namespace) -> int:
             )
         mode = "counterfactual"
     if args.assist_toggle is not None:  # issue 13: a recording replayed with the toggle set
-        from preshape.replay.whatif import with_assist_toggle
+        from preshape.replay.cli_whatif import with_assist_toggle
 
         if args.mode == "fidelity":
             raise ReplayError("--assist-toggle changes the logged input; drop --mode fidelity")
@@ -499,7 +499,7 @@ def _replay(args: argparse.Namespace) -> int:
         tt = trials[0]
         config = configs[0]
         if args.mode == "closed-loop":  # issue 13: re-simulate the trial's operator
-            from preshape.replay.whatif import closed_loop_replay
+            from preshape.replay.cli_whatif import closed_loop_replay
 
             return closed_loop_replay(args, hmm, tt, config, overrides, meta)
         res = EngineFactory.from_parts(hmm, tt.configurations, config)().run_open_loop(
@@ -511,7 +511,7 @@ def _replay(args: argparse.Namespace) -> int:
                 from preshape.replay.wmra import W0
 
                 figure = contained(tmp, f"{safe_component(res.trial_id)}.png")
-                from preshape.replay.whatif import figure_options
+                from preshape.replay.cli_whatif import figure_options
 
                 opts = figure_options(tt, args)
                 trial_figure(res, tt.configurations, tt.info, figure, w0=W0, **opts)

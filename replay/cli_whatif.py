@@ -14,7 +14,8 @@ command says so: only the open-loop replay is possible there.
 Geomagic recording has none): always on, off, or on during the given intervals (seconds since
 the trial start; ``T0-`` runs to the end). The trial is then replayed as assisted.
 
-This module is a composition root like :mod:`replay.cli`: it imports ``datasets`` lazily.
+This module is part of the composition root with :mod:`replay.cli` (hence its ``cli_`` name):
+it imports ``datasets`` lazily, inside the functions that re-simulate an operator.
 """
 
 from __future__ import annotations

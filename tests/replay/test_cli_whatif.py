@@ -15,7 +15,7 @@ import pytest
 
 from preshape.cli import main
 from preshape.replay import ReplayError
-from preshape.replay.whatif import parse_toggle
+from preshape.replay.cli_whatif import parse_toggle
 
 REPO = Path(__file__).resolve().parents[2]
 
