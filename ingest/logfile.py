@@ -290,8 +290,10 @@ class _LogIngest:
         #: end of the last trial written, and whether a message at exactly that time was its
         self.floor: int | None = None
         self.floor_closed = False
-        #: log time of the last event or scene message
+        #: log time of the last trial event, the channels events come on, the scene's time
         self.handler_t: int | None = None
+        self.event_cids: set[int] = set()
+        self.scene_t: int | None = None
         #: events no trial was open for; what made the log's data incomplete
         self.outside_events: list[str] = []
         self.problems: list[str] = []
@@ -395,6 +397,7 @@ class _LogIngest:
                 )
                 R = quat_to_matrix(q) if len(q) else np.zeros((0, 3, 3))
                 self.scene = GraspConfigurations(names, C, R, p)
+                self.scene_t = t
                 self.scene_quats = q
             except (ModelError, AttributeError, ValueError) as exc:
                 raise IngestError(
@@ -404,6 +407,8 @@ class _LogIngest:
         return sink
 
     def _event_sink(self, channel: Channel) -> Callable[[int, bytes], None]:
+        self.event_cids.add(channel.id)
+
         def sink(t: int, raw: bytes) -> None:
             msg = self._decode(channel, raw)
             try:
@@ -485,6 +490,8 @@ class _LogIngest:
         assert trial is not None
         self._check_required()
         t_end = trial.t_end_ns if trial.t_end_ns is not None else (self.last_t or trial.t_start_ns)
+        if not self.in_time_order and self.scene_t is not None and self.scene_t > t_end:
+            raise _UnorderedError  # the scene in hand is a later trial's: stored ahead of time
         streams: dict[str, tuple[str, AlignedStream]] = {}
         flags = list(trial.flags)
         q = self.map.quality
@@ -655,13 +662,19 @@ class _LogIngest:
                     self._route(cids, times, datas, lo, stop)
                     if stop < len(cids):
                         t = int(times[stop])
-                        if self._late(t) or (self.handler_t is not None and t < self.handler_t):
+                        cid = int(cids[stop])
+                        if self._late(t) or (
+                            cid in self.event_cids
+                            and self.handler_t is not None
+                            and t < self.handler_t
+                        ):
                             raise _UnorderedError  # events out of time order, or after their trial
-                        self.handler_t = t
+                        if cid in self.event_cids:
+                            self.handler_t = t
                         if t > self.closing:
                             self._finish()
                         self.last_t = t if self.last_t is None else max(self.last_t, t)
-                        handlers[int(cids[stop])](t, datas[stop])
+                        handlers[cid](t, datas[stop])
                     lo = stop + 1
                 t_max = int(times.max())
                 last = t_max if last is None else max(last, t_max)
