@@ -5,8 +5,9 @@ puts them in log-time order (stable), and writes them in that order. MCAP and RO
 this package's vectorised container writers (:class:`~datasets.recording.mcap_file.McapFile`,
 :class:`~datasets.recording.bag1_file.Bag1File`); ROS 2 bags use rosbags' ``rosbag2.Writer``
 with bulk storage plugins (:mod:`datasets.recording.rosbag2_storage`). Container records are
-built per batch as numpy structured rows and become one bytes object each, which are then put
-in order and joined per chunk.
+built per batch as numpy structured rows; MCAP's are put in order by one compiled copy into a
+single buffer that the chunks are slices of, ROS 1's become one bytes object each, which are
+then put in order and joined per chunk.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from io import StringIO
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
+import numba
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
@@ -34,6 +36,8 @@ from preshape.datasets.recording.mcap_file import message_record_dtype as mcap_r
 from preshape.datasets.recording.rosbag2_storage import Rosbag2Writer
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from numpy.typing import NDArray
 
 __all__ = [
@@ -111,47 +115,84 @@ def _concat(batches: list[Batch]) -> tuple[NDArray[np.int64], NDArray[np.int64]]
     return t_all, keys
 
 
+def _jit(fn: Callable) -> Callable:
+    """``numba.njit`` with the on-disk cache where one can be written (see replay.kernel)."""
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return numba.njit(cache=False, nogil=True)(fn)
+
+
+@_jit
+def _gather(src, starts, lengths, out):  # pragma: no cover - compiled
+    """Copy the byte ranges ``starts[k] : starts[k] + lengths[k]`` of ``src`` back to back."""
+    pos = 0
+    for k in range(starts.shape[0]):
+        n = lengths[k]
+        out[pos : pos + n] = src[starts[k] : starts[k] + n]
+        pos += n
+
+
 def mcap_records(
     batches: list[Batch], order: NDArray[np.int64], channel_ids: list[int]
-) -> tuple[list[bytes], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+) -> tuple[NDArray[np.uint8], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """MCAP Message records of ``batches`` in output order, with lengths, channels, times.
 
-    ``channel_ids[key]`` is the MCAP channel of a batch key; publish time = log time.
+    The records are one byte array, back to back in output order: each batch's records are
+    built as numpy structured rows in one source array, then put in order by a compiled copy
+    per record (one Python ``bytes`` per message, then a list reorder and a join, cost a
+    second per 4 M messages). ``channel_ids[key]`` is the MCAP channel of a batch key;
+    publish time = log time.
     """
-    records: list[bytes] = []
     lengths: list[NDArray[np.int64]] = []
+    blobs: list[bytes | None] = []
     for batch in batches:
-        n = len(batch)
-        cid = channel_ids[batch.key]
-        seq = (batch.sequence + np.arange(n, dtype=np.int64)) % 2**32
         if batch.rows is not None:
-            data_len = batch.rows.shape[1]
-            rec = np.empty(n, dtype=mcap_record_dtype(data_len))
-            rec["opcode"] = 0x05
-            rec["length"] = 2 + 4 + 8 + 8 + data_len
-            rec["channel_id"] = cid
-            rec["sequence"] = seq
-            rec["log_time"] = batch.t_ns
-            rec["publish_time"] = batch.t_ns
-            rec["data"] = batch.rows
-            batch.rows = None  # the flush owns the batches: free each one once copied
-            records.extend(rec.view(f"V{rec.dtype.itemsize}").tolist())
-            lengths.append(np.full(n, rec.dtype.itemsize, dtype=np.int64))
+            itemsize = mcap_record_dtype(batch.rows.shape[1]).itemsize
+            lengths.append(np.full(len(batch), itemsize, dtype=np.int64))
+            blobs.append(None)
         else:
             assert batch.blobs is not None
-            records.extend(
-                struct.pack("<BQHIQQ", 0x05, 22 + len(data), cid, s, t, t) + data
-                for data, s, t in zip(batch.blobs, seq.tolist(), batch.t_ns.tolist(), strict=True)
+            seq = (batch.sequence + np.arange(len(batch), dtype=np.int64)) % 2**32
+            cid = channel_ids[batch.key]
+            blobs.append(
+                b"".join(
+                    struct.pack("<BQHIQQ", 0x05, 22 + len(data), cid, s, t, t) + data
+                    for data, s, t in zip(
+                        batch.blobs, seq.tolist(), batch.t_ns.tolist(), strict=True
+                    )
+                )
             )
             lengths.append(np.array([31 + len(d) for d in batch.blobs], dtype=np.int64))
+    length = np.concatenate(lengths)
+    src = np.empty(int(length.sum()), dtype=np.uint8)
+    pos = 0
+    for batch, blob in zip(batches, blobs, strict=True):
+        n = len(batch)
+        if blob is not None:
+            src[pos : pos + len(blob)] = np.frombuffer(blob, dtype=np.uint8)
+            pos += len(blob)
+            continue
+        assert batch.rows is not None
+        data_len = batch.rows.shape[1]
+        dtype = mcap_record_dtype(data_len)
+        rec = np.ndarray(n, dtype=dtype, buffer=src, offset=pos)
+        rec["opcode"] = 0x05
+        rec["length"] = 2 + 4 + 8 + 8 + data_len
+        rec["channel_id"] = channel_ids[batch.key]
+        rec["sequence"] = (batch.sequence + np.arange(n, dtype=np.int64)) % 2**32
+        rec["log_time"] = batch.t_ns
+        rec["publish_time"] = batch.t_ns
+        rec["data"] = batch.rows
+        batch.rows = None  # the flush owns the batches: free each one once copied
+        pos += n * dtype.itemsize
+    starts = np.cumsum(length) - length
+    records = np.empty_like(src)
+    _gather(src, starts[order], length[order], records)
+    del src
     t_all, keys = _concat(batches)
     channel_of_key = np.asarray(channel_ids, dtype=np.int64)
-    return (
-        [records[i] for i in order.tolist()],
-        np.concatenate(lengths)[order],
-        channel_of_key[keys[order]],
-        t_all[order],
-    )
+    return records, length[order], channel_of_key[keys[order]], t_all[order]
 
 
 def bag1_records(
@@ -305,6 +346,7 @@ class Bag2Backend:
 
     def write(self, batches: list[Batch], order: NDArray[np.int64]) -> None:
         t_all, keys = _concat(batches)
+        records: list[bytes] | NDArray[np.uint8]
         if self._mcap:
             channel_ids = [c.id for c in self._connections]
             records, lengths, _, _ = mcap_records(batches, order, channel_ids)

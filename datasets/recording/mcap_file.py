@@ -4,11 +4,12 @@
 message: about 250 k messages/s on this machine (measured in ``bench/bench_write.py``), i.e.
 ~40 s for the paper study's ~10 M messages before any serialisation. Here the message records of
 a whole flush are built as numpy structured rows (opcode, length, channel, sequence, log time,
-publish time, data), turned into one bytes object per record, put in log-time order and joined
-into chunks (a byte-level numpy gather was 5x slower than this: it needs an 8-byte index per
-byte); message index records are numpy arrays too. The small records (header, schemas,
-channels, chunk, chunk index, metadata, attachments, statistics, summary offsets, footer) are
-written with the ``mcap`` package's own record classes, so their layout is the library's.
+publish time, data) and put in log-time order by a compiled copy per record into one buffer
+whose slices are the chunks (``containers.mcap_records``; one bytes object per record and a
+join per chunk cost a second per 4 M messages); message index records are numpy arrays too.
+The small records (header, schemas, channels, chunk, chunk index, metadata, attachments,
+statistics, summary offsets, footer) are written with the ``mcap`` package's own record
+classes, so their layout is the library's.
 
 The output is deterministic: the header's library string is fixed (no version, no clock),
 attachments carry ``create_time = 0``, and every time in the file is a message time.
@@ -72,7 +73,9 @@ def message_record_dtype(data_len: int) -> np.dtype:
     )
 
 
-def _compressor(compression: str | None, path: str) -> tuple[str, Callable[[bytes], bytes]]:
+def _compressor(
+    compression: str | None, path: str
+) -> tuple[str, Callable[[bytes | memoryview], bytes]]:
     if compression in (None, ""):
         return "", bytes
     if compression == "zstd":
@@ -168,7 +171,7 @@ class McapFile:
     # -- messages -------------------------------------------------------------------------------
     def write_messages(
         self,
-        records: list[bytes],
+        records: list[bytes] | NDArray[np.uint8],
         record_length: NDArray[np.int64],
         channel_id: NDArray[np.integer],
         log_time: NDArray[np.int64],
@@ -176,12 +179,13 @@ class McapFile:
         """Write complete Message records, already in their final (log-time) order.
 
         Args:
-            records: (m,) serialised Message records (see :func:`message_record_dtype`).
+            records: (m,) serialised Message records (see :func:`message_record_dtype`), or
+                all of them back to back in one uint8 array (chunks are then its slices).
             record_length: (m,) byte length of each record (``31 + len(data)``).
             channel_id: (m,) channel of each record.
             log_time: (m,) log time of each record (ns).
         """
-        m = len(records)
+        m = len(record_length)
         if m == 0:
             return
         self._flush_defs()
@@ -191,8 +195,13 @@ class McapFile:
         while first < m:
             limit = start_csum[first] + self._chunk_size
             last = max(int(np.searchsorted(end_csum, limit, side="right")), first + 1)
+            chunk = (
+                b"".join(records[first:last])
+                if isinstance(records, list)
+                else records.data[int(start_csum[first]) : int(end_csum[last - 1])]
+            )
             self._write_chunk(
-                b"".join(records[first:last]),
+                chunk,
                 start_csum[first:last] - start_csum[first],
                 channel_id[first:last],
                 log_time[first:last],
@@ -211,7 +220,7 @@ class McapFile:
 
     def _write_chunk(
         self,
-        records: bytes,
+        records: bytes | memoryview,
         local_start: NDArray[np.int64],
         channel_id: NDArray[np.integer],
         log_time: NDArray[np.int64],

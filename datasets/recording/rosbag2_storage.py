@@ -56,11 +56,13 @@ class BulkSqlite3Storage(Sqlite3Writer):
         self,
         connection_ids: list[int],
         timestamps: list[int],
-        records: list[bytes],
+        records: list[bytes] | NDArray[np.uint8],
         record_length: NDArray[np.int64],
     ) -> None:
         """Insert messages (connection id, log time, CDR bytes) in the given order."""
         del record_length
+        if not isinstance(records, list):
+            raise DatasetError("sqlite3 storage takes one bytes object per message")
         self.cursor.executemany(
             "INSERT INTO messages (topic_id, timestamp, data) VALUES(?, ?, ?)",
             zip(connection_ids, timestamps, records, strict=True),
@@ -119,10 +121,10 @@ class BulkMcapStorage:
         self,
         connection_ids: list[int],
         timestamps: list[int],
-        records: list[bytes],
+        records: list[bytes] | NDArray[np.uint8],
         record_length: NDArray[np.int64],
     ) -> None:
-        """Append complete MCAP Message records in the given order."""
+        """Append complete MCAP Message records in the given order (a list, or one buffer)."""
         self._file.write_messages(
             records,
             record_length,
@@ -155,7 +157,7 @@ class Rosbag2Writer(Bag2Writer):
         connections: list[Connection],
         keys: NDArray[np.int64],
         timestamps: NDArray[np.int64],
-        records: list[bytes],
+        records: list[bytes] | NDArray[np.uint8],
         record_length: NDArray[np.int64],
     ) -> None:
         """Write messages in order, keeping the counts and time range ``metadata.yaml`` declares.
@@ -164,8 +166,8 @@ class Rosbag2Writer(Bag2Writer):
             connections: the bag's connections, indexed by ``keys``.
             keys: (m,) connection index of each message.
             timestamps: (m,) log times (ns).
-            records: the stored bytes of each message (CDR for sqlite3, MCAP Message records
-                for mcap storage).
+            records: the stored bytes of each message (CDR for sqlite3, a list), or MCAP
+                Message records for mcap storage (a list, or one buffer in order).
             record_length: (m,) byte length of each record.
         """
         if not len(keys):
