@@ -3,9 +3,10 @@
 A stage imports only the stages before it (``model`` ← ``replay`` ← ``datasets``; ``ingest`` reads
 ``model`` only; ``analysis`` reads ``model`` and, for the report's single-trial figures, the
 replay's figure and the study files of ``datasets``; ``sweeps`` sits above them all), and everyone
-may import the shared core. No stage imports one that imports it. The command-line modules (``cli*.py``) are the composition root: they may import any
-stage, but only inside a function, so that ``preshape --help`` stays cheap and one stage's import
-error cannot break another's command.
+may import the shared core. No stage imports one that imports it. The command-line modules
+(``cli*.py``) are the composition root: they may import any stage, but only inside a function,
+so that ``preshape --help`` stays cheap and one stage's import error cannot break another's
+command.
 """
 
 from __future__ import annotations
