@@ -297,6 +297,7 @@ class _LogIngest:
         #: events no trial was open for; what made the log's data incomplete
         self.outside_events: list[str] = []
         self.problems: list[str] = []
+        self.sentinel_messages = 0
         self.reader: LogReader | None = None
 
     # ---- binding -------------------------------------------------------------------------
@@ -645,6 +646,17 @@ class _LogIngest:
                         f"{self.path}: log time {int(times.min())} ns is negative (before 1970): "
                         "the recorder's clock cannot be right"
                     )
+                if int(times.max()) >= _END:
+                    # the int64 maximum is a sentinel, not a time: such a message would be
+                    # dropped past every trial, and its frame filled from the next, unsaid
+                    sentinel = times >= _END
+                    for cid in cids[sentinel].tolist():
+                        counts[cid] = counts.get(cid, 0) + 1
+                    self.sentinel_messages += int(sentinel.sum())
+                    keep = np.flatnonzero(~sentinel)
+                    cids, times, datas = cids[keep], times[keep], datas.take(keep)
+                    if len(cids) == 0:
+                        continue
                 present, per = np.unique(cids, return_counts=True)
                 handlers: dict[int, Callable[[int, bytes], None]] = {}
                 for cid, k in zip(present.tolist(), per.tolist(), strict=True):
@@ -699,6 +711,11 @@ class _LogIngest:
                     self.open_trial.flags.append("no_start_event")
                     self.open_trial.completed = False
                 self._finish()
+            if self.sentinel_messages:
+                self.problems.append(
+                    f"{self.sentinel_messages} message(s) stamped at the int64 maximum (not a "
+                    "time): left out"
+                )
             if self.outside_events:
                 shown = ", ".join(self.outside_events[:3])
                 more = len(self.outside_events) - 3

@@ -406,3 +406,27 @@ def test_a_ros1_chunk_never_decompresses_past_its_declared_size() -> None:
             _decompress(compression, packed, 1000)
         with pytest.raises(_ScanError, match="PRESHAPE_MAX_CHUNK_BYTES"):
             _decompress(compression, packed, 600 << 20)
+
+
+def test_a_message_stamped_at_the_int64_maximum_is_said_not_silently_dropped(
+    tmp_path: Path,
+) -> None:
+    import sqlite3
+
+    logs = tmp_path / "logs"
+    bag = logs / "sentinel"
+    write_log(bag, [TrialSpec("B01-test-000", n_frames=30)], fmt="ros2-sqlite")
+    with sqlite3.connect(next(bag.glob("*.db3"))) as con:
+        (topic_id,) = con.execute(
+            "SELECT id FROM topics WHERE name = '/wmra/joint_states'"
+        ).fetchone()
+        (mid,) = con.execute(
+            "SELECT id FROM messages WHERE topic_id = ? ORDER BY timestamp LIMIT 1 OFFSET 10",
+            (topic_id,),
+        ).fetchone()
+        con.execute("UPDATE messages SET timestamp = ? WHERE id = ?", (2**63 - 1, mid))
+    _, by_file, _ = _ingest(logs, tmp_path / "out")
+    outcome = by_file["sentinel"]
+    assert outcome.status == "partial"
+    assert "1 message(s) stamped at the int64 maximum" in outcome.error
+    assert "declared" not in outcome.error  # counted as read: one cause, one message
