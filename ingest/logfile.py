@@ -9,6 +9,20 @@ stream keeps raw bytes and decodes them in batches (:mod:`ingest.fastpath`) of
 current trial's decoded columns are held in memory; its frames go to the part writer as one
 row group. A log without events is one trial (metadata from a sidecar ``<file>.toml`` or the
 file name). Stream data outside every trial is not tabled (it is counted in the report).
+
+Storage order (issue 12): MCAP allows messages in any order, and the trials must not depend
+on it. Streaming is exact whenever no message arrives after the trial it belongs to was
+written, trial events come in log-time order, and the scene in hand when a trial is finished
+is not a later trial's; otherwise the log is read again, every message held in memory
+(:data:`MAX_SORT_BYTES`, ``PRESHAPE_MAX_SORT_BYTES``) and sorted by log time (stable), and the
+file is flagged ``storage_not_in_time_order``. Logs stored trial by trial, as recorders and
+the synthetic writer store them, take the one pass.
+
+Clocks that make no sense are not quietly wrong trials: negative log times fail the log;
+a message at the int64 maximum is left out and said; an event outside every trial (a
+``complete`` before its ``start`` in log time, or with none) makes the log partial; a jump
+longer than the map's ``quality.max_gap_s`` inside a trial leaves the trial out, said; messages
+dropped for a repeated log time make the log partial.
 """
 
 from __future__ import annotations
