@@ -44,10 +44,15 @@ ROWS_PER_GROUP = 65_536
 
 @dataclass
 class AlignedStream:
-    """One stream of a trial, time-sorted with repeated times removed."""
+    """One stream of a trial, time-sorted with repeated times removed.
+
+    ``cut_short``: the log ends (damaged) inside the trial, so nothing is known after the
+    stream's last sample: later frames are null rather than held from it (issue 12).
+    """
 
     t: NDArray[np.int64]
     columns: dict[str, NDArray[np.float64]]
+    cut_short: bool = False
 
 
 def estimate_rate_hz(t: NDArray[np.int64]) -> float:
@@ -117,6 +122,9 @@ def _stream_columns(
     for name in src.columns:
         if name not in out:
             out[name] = _linear(src, clock, name, tol)
+    if src.cut_short:
+        known = clock <= src.t[-1]
+        out = {name: (values, valid & known) for name, (values, valid) in out.items()}
     return out
 
 

@@ -536,7 +536,8 @@ class _LogIngest:
             for f in stream_flags:
                 flags.append(f"{f}:{stream.topic}")
                 self.topic_flags.setdefault(stream.topic, set()).add(f)
-            streams[name] = (stream.spec.kind, AlignedStream(t, columns))
+            cut_short = "truncated" in trial.flags
+            streams[name] = (stream.spec.kind, AlignedStream(t, columns, cut_short))
         flags.extend(
             f"absent:{name}"
             for name in ("clutch", "assist_enabled")

@@ -430,3 +430,35 @@ def test_a_message_stamped_at_the_int64_maximum_is_said_not_silently_dropped(
     assert outcome.status == "partial"
     assert "1 message(s) stamped at the int64 maximum" in outcome.error
     assert "declared" not in outcome.error  # counted as read: one cause, one message
+
+
+def test_the_salvaged_last_frame_of_a_truncated_log_is_null_not_repeated(tmp_path: Path) -> None:
+    src = tmp_path / "src.mcap"
+    specs = write_log(src, [TrialSpec("B01-test-000", n_frames=40)])
+    t = specs[0].t_ns
+    messages = sorted(read_mcap_messages(src), key=lambda m: m.log_time)  # frame by frame
+    # the recording stops after frame 30's master pose, before its arm joints
+    last = next(
+        i for i, m in enumerate(messages) if m.topic == "/omni/pose" and m.log_time == t[30]
+    )
+    whole = tmp_path / "whole.mcap"
+    write_mcap(whole, messages[: last + 1], use_chunking=False)
+    data = whole.read_bytes()
+    pos = 8
+    while True:  # cut at the DataEnd record: the footer is gone, every message is whole
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x0F:
+            break
+        pos += 9 + length
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / "cut.mcap").write_bytes(data[:pos])
+    _, by_file, trials = _ingest(logs, tmp_path / "out")
+    assert by_file["cut.mcap"].status == "partial"
+    assert "truncated" in trials.loc["B01-test-000"].quality_flags
+    frames = pd.read_parquet(tmp_path / "out" / "frames.parquet")
+    mine = frames[frames.trial_id == "B01-test-000"].reset_index(drop=True)
+    assert len(mine) == 31
+    q = specs[0].arrays["q"]
+    assert mine.q_0[29] == q[29, 0]
+    assert pd.isna(mine.q_0[30])  # not q[29] again: nothing is known there
