@@ -86,6 +86,9 @@ bench: $(STAMP) ## run every benchmark in bench/ (prints `bench: name = value un
 # under names that say so, next to the pooled ones.
 
 PIPELINE_GOALS := analysis data tables model replay stats figures report replay-trial
+# ingest reads WORKERS logs at once (the tables are the same), on the Dask cluster at SCHEDULER
+# when one is given
+PARALLEL = $(if $(SCHEDULER),--scheduler $(SCHEDULER),--workers $(WORKERS))
 HOLD := $(if $(HOLDOUT),-holdout-$(HOLDOUT),)
 STUDY_FILE := datasets/studies/$(STUDY).toml
 RAW := $(if $(LOGS),$(LOGS),$(DATA)/raw/$(STUDY))
@@ -110,7 +113,7 @@ endif
 $(RAW_DONE): $(STUDY_FILE) $(call code,datasets replay model) | $(STAMP)
 	@test -z "$(LOGS)" || { echo "make: LOGS is set; the synthetic study is not generated" >&2; exit 2; }
 	rm -rf $(DATA)/raw/$(STUDY)
-	$(PRESHAPE) synth --study $(STUDY_FILE) --out $(abspath $(DATA)/raw/$(STUDY))
+	$(PRESHAPE) synth --study $(STUDY_FILE) --out $(abspath $(DATA)/raw/$(STUDY)) --executor $(EXECUTOR) --workers $(WORKERS)
 	@touch $@
 
 data: $(if $(LOGS),,$(RAW_DONE)) ## generate the embedded synthetic study (skipped when LOGS is given)
@@ -119,7 +122,7 @@ data: $(if $(LOGS),,$(RAW_DONE)) ## generate the embedded synthetic study (skipp
 # report lists what failed, so the pipeline goes on; any other failure stops it.
 $(TABLES)/.complete: $(LOG_FILES) $(TOPIC_MAP_FILE) $(TABLES_SETTINGS) $(call code,ingest model) | $(STAMP)
 	@rm -f $@
-	$(PRESHAPE) ingest $(RAW) --out $(TABLES) --topic-map $(TOPIC_MAP) --study $(STUDY) || { \
+	$(PRESHAPE) ingest $(RAW) --out $(TABLES) --topic-map $(TOPIC_MAP) --study $(STUDY) $(PARALLEL) || { \
 	  rc=$$?; test $$rc -eq 1 && test -f $(TABLES)/trials.parquet || exit $$rc; \
 	  echo "make: some logs were not fully ingested; see $(TABLES)/ingest_report.parquet" >&2; }
 	@touch $@
@@ -135,7 +138,7 @@ model: $(MODEL) ## train the HMM on the training trials (HOLDOUT=S leaves subjec
 
 $(REPLAY)/.complete: $(MODEL) $(TABLES)/.complete $(call code,replay model) | $(STAMP)
 	@rm -f $@
-	$(PRESHAPE) replay --all --tables $(TABLES) --model $(MODEL) --out $(REPLAY) --executor $(EXECUTOR) --workers $(WORKERS)
+	$(PRESHAPE) replay --all --tables $(TABLES) --model $(MODEL) --out $(REPLAY) --executor $(EXECUTOR) --workers $(WORKERS) $(if $(SCHEDULER),--scheduler $(SCHEDULER),)
 	@touch $@
 
 replay: $(REPLAY)/.complete ## replay every trial against the kinematic WMRA

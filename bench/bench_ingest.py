@@ -202,7 +202,7 @@ def one_file() -> None:
         print(f"bench: ingest_messages = {n} messages")
         print(f"bench: anyreader_deserialise_rate = {base_rate:,.0f} msg/s")
         print(f"bench: ingest_rate = {rate:,.0f} msg/s")
-        print(f"bench: ingest_vs_anyreader = {rate / base_rate:.2f} x (goal >= 1.0)")
+        print(f"bench: ingest_vs_anyreader = {rate / base_rate:.2f} x (goal: keep 5.6, >= 1.0)")
         # the CPU is shared: the ratio of CPU times is the steadier number
         print(f"bench: ingest_vs_anyreader_cpu = {base['cpu_s'] / run['cpu_s']:.2f} x")
         print(f"bench: ingest_peak_rss = {run['rss_mb']:.0f} MB (goal < 300)")
