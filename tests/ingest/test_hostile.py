@@ -462,3 +462,24 @@ def test_the_salvaged_last_frame_of_a_truncated_log_is_null_not_repeated(tmp_pat
     q = specs[0].arrays["q"]
     assert mine.q_0[29] == q[29, 0]
     assert pd.isna(mine.q_0[30])  # not q[29] again: nothing is known there
+
+
+def test_a_trial_whose_clock_stream_has_no_messages_is_not_ok(tmp_path: Path) -> None:
+    src = tmp_path / "src.mcap"
+    second = 1_700_000_010_000_000_000
+    write_log(
+        src,
+        [TrialSpec("B01-test-000", n_frames=30), TrialSpec("B01-test-001", t0_ns=second)],
+    )
+    logs = tmp_path / "logs"
+    kept = [
+        m
+        for m in read_mcap_messages(src)
+        if not (m.topic.startswith("/omni/") and m.log_time >= second)
+    ]
+    write_mcap(logs / "silent.mcap", kept)
+    _, by_file, trials = _ingest(logs, tmp_path / "out")
+    outcome = by_file["silent.mcap"]
+    assert outcome.status == "partial"
+    assert "trial B01-test-001: no clock stream samples (0 frames)" in outcome.error
+    assert trials.loc["B01-test-000"].n_frames == 30
