@@ -9,10 +9,14 @@ the stage's process tree as ``os.wait4`` reports it: the largest single process)
 
 Goals (issue 14): per-trial cost at 16x within 1.2x of that at 1x (wall time; the CPU-time
 ratio is printed beside it, steadier on a shared machine), and peak memory of every stage
-< 1.5 GB at 16x. Prints the table and ``bench: <name> = <value> <unit>`` lines. Not a test: it
-takes minutes (about 25 on the shared 2-core machine). ``BENCH_SCALE_SUBJECTS=5,20`` runs
+< 1.5 GB at 16x. synth runs in lockstep batches of ``BENCH_SCALE_SYNTH_CHUNK`` trials (default
+64, one subject's; the outputs do not depend on it): with make's default, one batch per phase,
+its memory grows with the study and the 4x study passed 8 GB. Prints the table and
+``bench: <name> = <value> <unit>`` lines. Not a test: it takes most of an hour on the shared
+2-core machine. ``BENCH_SCALE_SUBJECTS=5,20`` runs
 other sizes (the first is the 1x the others are compared with); ``EXECUTOR`` and ``WORKERS``
-are passed to replay (and ``--workers`` to ingest) as ``make`` does.
+are passed to replay as ``make`` does, and ``--workers`` to ingest only with an ``EXECUTOR``
+other than sequential (one process otherwise, so that its cost per trial is one core's).
 """
 
 from __future__ import annotations
@@ -33,6 +37,9 @@ GOAL_RATIO = 1.2
 GOAL_RSS_MB = 1536.0
 #: a stage's process tree beyond this is killed (BENCH_SCALE_CAP_MB)
 CAP_MB = float(os.environ.get("BENCH_SCALE_CAP_MB", "6144"))
+#: trials per lockstep batch of synth (BENCH_SCALE_SYNTH_CHUNK; "" = make's default, a whole
+#: phase per batch, whose engine state grows with the study: 3 GB at 1x, killed at 8 GB at 4x)
+SYNTH_CHUNK = os.environ.get("BENCH_SCALE_SYNTH_CHUNK", "64")
 
 
 @dataclass(frozen=True)
@@ -115,7 +122,11 @@ def run_study(subjects: int, root: Path) -> tuple[int, dict[str, Cost]]:
     py = [sys.executable, "-m", "preshape"]
     on = ["--tables", str(tables), "--replay", str(replay), "--out", str(report)]
     commands = {
-        "synth": [*py, "synth", "--study", str(study), "--out", str(raw), "--no-progress"],
+        "synth": [
+            *py,
+            *("synth", "--study", str(study), "--out", str(raw), "--no-progress"),
+            *(("--chunk-size", SYNTH_CHUNK) if SYNTH_CHUNK else ()),
+        ],
         "ingest": [
             *py,
             "ingest",
