@@ -247,8 +247,12 @@ def _fig_indices(plan: SensitivityPlan, indices: pd.DataFrame, stem: Path) -> No
     outs = ["saving_overall", "saving_paired_overall"]
     outs += [f"detection_median_{n}" for n in plan.names]
     with figure_style():
-        fig, axes = plt.subplots(1, len(outs), figsize=(7.2, 3.2), squeeze=False)
-        for ax, output in zip(axes.flat, outs, strict=True):
+        ncol = 2
+        nrow = -(-len(outs) // ncol)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(7.2, 2.6 * nrow), squeeze=False)
+        for ax in list(axes.flat)[len(outs) :]:
+            ax.set_visible(False)
+        for ax, output in zip(axes.flat, outs, strict=False):
             g = _ranked(indices, output).head(8)[::-1]
             if g.empty:
                 ax.set_visible(False)
