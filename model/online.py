@@ -51,7 +51,7 @@ from preshape.model.errors import ModelError
 if TYPE_CHECKING:
     from preshape.model.hmm import GaussianHMM
 
-__all__ = ["OnlineDecoder", "windowed_intention"]
+__all__ = ["OnlineDecoder", "windowed_intention", "windowed_intention_rows"]
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -67,10 +67,11 @@ def windowed_intention(
 ) -> int:
     """The windowed intention of one trial from its window's counts (the module docstring).
 
-    This is the one implementation of the rule: the online decoder calls it (scalar and
-    batched paths), and the compiled frame step (``replay.kernel``) compiles this very
-    function with numba. It therefore uses only integer arithmetic, indexing and ``len`` on
-    its sequences (lists or int64 arrays), nothing numba would read differently.
+    This is the rule: the single-trial decoder calls it, the compiled frame step
+    (``replay.kernel``) compiles this very function with numba, and the batched decoder runs
+    its vectorised form :func:`windowed_intention_rows`, tested equal to it. It therefore
+    uses only integer arithmetic, indexing and ``len`` on its sequences (lists or int64
+    arrays), nothing numba would read differently.
 
     Args:
         counts: (N + 1,) frames of each online state in the window; entry N counts the frames
@@ -116,6 +117,70 @@ def windowed_intention(
         k_hi = (2 * W if hi == prev else 0) + max(last[hi] - base, -1)
         return hi if k_hi > k_lo else lo
     return (two_s + tot) // (2 * tot)
+
+
+def windowed_intention_rows(
+    counts: IntArray,
+    last: IntArray,
+    prev: IntArray,
+    seen: int | IntArray,
+    window: int,
+    mean_rule: bool,
+    *,
+    all_decided: bool = False,
+) -> IntArray:
+    """:func:`windowed_intention` of B rows at once, for the batched decoder.
+
+    The same rule vectorised over the rows (a per-row call of the scalar function would cost
+    the batched decoder half its speed); ``tests/model/test_online.py`` holds the two equal on
+    drawn windows. The majority's key drops the window's base frame, which is the same for
+    every state of a row and so changes no argmax.
+
+    Args:
+        counts: (B, N + 1) as in :func:`windowed_intention`, one row per trial.
+        last: (B, N + 1).
+        prev: (B,) previous intentions.
+        seen: frames seen, (B,) or one int for every row.
+        window: W.
+        mean_rule: True for ``rule="mean"``.
+        all_decided: every row has seen more than W frames, holds no −1 frame in its window
+            and has an intention (prev ≥ 0): the majority then skips its undecided cases.
+
+    Returns:
+        (B,) intentions, −1 undecided (a fresh array).
+    """
+    W = window
+    B, n1 = counts.shape
+    n = n1 - 1
+    seen_rows = np.asarray(seen)
+    if not mean_rule:
+        flat = np.arange(B) * n1
+        # key = count·2W + last seen + W if it was the intention: the argmax is the majority,
+        # ties to the previous intention, then to the state seen most recently
+        key = counts * (2 * W)
+        key += last
+        prev_code = prev if all_decided else np.where(prev < 0, n, prev)
+        key.reshape(-1)[flat + prev_code] += W
+        best = key[:, :n].argmax(axis=1)
+        if all_decided:
+            return best
+        ok = (seen_rows >= W) & (counts.reshape(-1)[flat + best] > 0)
+        return np.where(ok, best, -1)
+    ar = np.arange(B)
+    c = counts[:, :n]
+    rel = last[:, :n] - np.reshape(seen_rows - W, (-1, 1))
+    tot_c = W - counts[:, n]
+    safe = np.maximum(tot_c, 1)
+    two_s = 2 * (c * np.arange(n)).sum(axis=1)
+    nearest = (two_s + safe) // (2 * safe)
+    half = (two_s % safe == 0) & ((two_s // safe) % 2 == 1)
+    lo = np.clip((two_s // safe - 1) // 2, 0, n - 1)
+    hi = np.clip(lo + 1, 0, n - 1)
+    # a neighbour not in the window counts as never seen (-1)
+    k_lo = (lo == prev) * (2 * W) + np.maximum(rel[ar, lo], -1)
+    k_hi = (hi == prev) * (2 * W) + np.maximum(rel[ar, hi], -1)
+    chosen = np.where(half, np.where(k_hi > k_lo, hi, lo), nearest)
+    return np.where((seen_rows >= W) & (tot_c > 0), chosen, -1)
 
 
 class OnlineDecoder:
@@ -461,8 +526,7 @@ class OnlineDecoder:
         counts_flat = counts.reshape(-1)
         if uniform:
             p_col = self._t % W
-            old = ring[:, p_col].copy()
-            counts_flat[base + old] -= 1
+            counts_flat[base + ring[:, p_col]] -= 1
             counts_flat[base + code] += 1
             ring[:, p_col] = code
             last.reshape(-1)[base + code] = self._t
@@ -472,8 +536,7 @@ class OnlineDecoder:
         else:
             pos = self._pos if full else self._pos[idx]
             seen = self._seen if full else self._seen[idx]
-            old = ring[ar, pos]
-            counts_flat[base + old] -= 1
+            counts_flat[base + ring[ar, pos]] -= 1
             counts_flat[base + code] += 1
             ring[ar, pos] = code
             last.reshape(-1)[base + code] = seen
@@ -484,26 +547,17 @@ class OnlineDecoder:
         if uniform and self._t < W:
             intention = np.full(ar.size, -1, dtype=np.int64)
         else:
-            # the rule (windowed_intention) for the rows whose window may have changed it:
-            # with the same counts (the frame dropped equals the frame added), or, for the
-            # majority, one more frame for the intention, the previous intention stays
-            seen_rows = np.broadcast_to(np.asarray(seen, dtype=np.int64), (ar.size,))
-            keep = (prev >= 0) & (old == code)
-            if self.rule == "majority":
-                keep |= (prev >= 0) & (code == prev)
-            intention = np.where(keep, prev, -1)
-            rows = np.flatnonzero(~keep & (seen_rows >= W))
-            if rows.size:
-                mean_rule = self.rule == "mean"
-                for r, c_r, l_r, p_r, s_r in zip(
-                    rows.tolist(),
-                    counts[rows].tolist(),
-                    last[rows].tolist(),
-                    prev[rows].tolist(),
-                    seen_rows[rows].tolist(),
-                    strict=True,
-                ):
-                    intention[r] = windowed_intention(c_r, l_r, p_r, s_r, W, mean_rule)
+            intention = windowed_intention_rows(
+                counts,
+                last,
+                prev,
+                seen,
+                W,
+                self.rule == "mean",
+                # lockstep Viterbi past the first decision: every window is full of states and
+                # every row has an intention, so the rule needs no undecided case
+                all_decided=uniform and self._t > W and code is state,
+            )
         if full:
             self._scores = scores
             self._state = state

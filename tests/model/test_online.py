@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.stats import multivariate_normal
 
 from preshape.model import GaussianHMM, ModelError, paper_transmat
+from preshape.model.online import windowed_intention, windowed_intention_rows
 from tests.model.test_hmm import random_model, reference, sample
 
 
@@ -223,3 +226,43 @@ def check_emission_shapes(model: GaussianHMM, n: int) -> None:
         np.testing.assert_array_equal(model.log_emission(X[t]), whole[t])
         np.testing.assert_array_equal(model.log_emission(X[t : t + 1])[0], whole[t])
         assert model._emission.log_density_one(X[t].tolist()) == whole[t].tolist()
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    data=st.data(),
+    n=st.integers(1, 6),
+    window=st.integers(1, 30),
+    mean_rule=st.booleans(),
+    rows=st.integers(1, 5),
+)
+def test_the_batched_window_rule_is_the_scalar_rule(
+    data: st.DataObject, n: int, window: int, mean_rule: bool, rows: int
+) -> None:
+    """windowed_intention_rows gives, row by row, what windowed_intention gives."""
+    counts = np.zeros((rows, n + 1), dtype=np.int64)
+    last = np.full((rows, n + 1), -1, dtype=np.int64)
+    prev = np.empty(rows, dtype=np.int64)
+    seen = np.empty(rows, dtype=np.int64)
+    for r in range(rows):
+        seen[r] = data.draw(st.integers(0, 3 * window))
+        # the window's codes (a state, or n for "no state"), oldest first
+        codes = data.draw(st.lists(st.integers(0, n), min_size=window, max_size=window))
+        counts[r] = np.bincount(codes, minlength=n + 1)
+        base = seen[r] - window
+        for k, c in enumerate(codes):
+            last[r, c] = base + k
+        for j in np.flatnonzero(counts[r] == 0):
+            last[r, j] = data.draw(st.integers(-1, max(base - 1, -1)))  # before the window
+        prev[r] = data.draw(st.integers(-1, n - 1))
+    expected = [
+        windowed_intention(counts[r].tolist(), last[r].tolist(), int(prev[r]), int(seen[r]),
+                           window, mean_rule)
+        for r in range(rows)
+    ]  # fmt: skip
+    got = windowed_intention_rows(counts, last, prev, seen, window, mean_rule)
+    assert got.tolist() == expected
+    decided = (seen > window) & (counts[:, n] == 0) & (prev >= 0)
+    if not mean_rule and decided.all():
+        fast = windowed_intention_rows(counts, last, prev, seen, window, False, all_decided=True)
+        assert fast.tolist() == expected
