@@ -5,7 +5,7 @@ the library's own laws, each vectorised over the trials of a batch:
 
 1. the observation of the gripper z-axis (eq. 1, :func:`model.observations`);
 2. one online step and the windowed intention (:class:`model.online.OnlineDecoder`, whose
-   rule is :func:`model.online.windowed_intention`);
+   rule is :func:`model.online.windowed_intention`, for a batch its vectorised form);
 3. ω_d by eq. 10 toward the intended configuration (:mod:`replay.frame_math`) and ω_new by
    eqs. 11–13 (:func:`model.scale_angular_velocity`) when assisted;
 4. one USF resolved-rate step (:meth:`replay.wmra.WMRA.step_batch_last`);
