@@ -149,10 +149,11 @@ _trial = st.fixed_dictionaries(
     s_up=st.floats(1.0, 4.0),
     s_down=st.floats(0.05, 1.0),
     toggle_every=st.integers(5, 60),
+    qdot_max=st.floats(0.3, 2.0),
 )
 def test_kernel_matches_the_reference_for_every_option(
     conf, table, rate_clamp, decoder, rule, scaling_mode, trials, window, threshold, s_up,
-    s_down, toggle_every,
+    s_down, toggle_every, qdot_max,
 ):  # fmt: skip
     """Kernel == reference path, one batch per option: toggle on / switching / unavailable."""
     cfg = EngineConfig(
@@ -165,6 +166,7 @@ def test_kernel_matches_the_reference_for_every_option(
         filter_threshold=threshold,
         s_up=s_up,
         s_down=s_down,
+        wmra_qdot_max=qdot_max,
     )
     model = None if decoder is None else kit.hmm(conf)
     ready = WMRA(table).ready_pose
