@@ -19,19 +19,9 @@ from tests.analysis.fixtures import random_study_specs, write_study
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _pipeline(root: Path, seed: int | None = 7) -> Path:
-    w = write_study(root, random_study_specs(n_subjects=3, n_compare=2), seed=seed)
-    out = root / "reports"
-    common = ["--tables", str(w.tables), "--replay", str(w.replay), "--out", str(out)]
-    assert main(["analyze", *common, "--no-progress"]) == 0
-    assert main(["report", "--figures-only", *common]) == 0
-    assert main(["report", "--no-figures", *common]) == 0
-    return out
-
-
-@pytest.fixture(scope="module")
-def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _pipeline(tmp_path_factory.mktemp("report"))
+@pytest.fixture
+def report(synthetic_report: Path) -> Path:
+    return synthetic_report
 
 
 def test_every_figure_file_exists_and_is_not_empty(report: Path) -> None:
@@ -97,12 +87,11 @@ def test_html_is_self_contained(report: Path) -> None:
         assert href.startswith("#") or (report / href).is_file(), href
 
 
-def test_synthetic_study_says_so_on_top(report: Path, tmp_path: Path) -> None:
+def test_synthetic_study_says_so_on_top(report: Path, human_report: Path) -> None:
     md = (report / "report.md").read_text()
     head = md.split("## ")[0]
     assert "simulated" in head
-    real = _pipeline(tmp_path, seed=None)
-    assert "simulated" not in (real / "report.md").read_text().split("## ")[0]
+    assert "simulated" not in (human_report / "report.md").read_text().split("## ")[0]
 
 
 def test_side_by_side_table_has_the_papers_column_and_this_runs(report: Path) -> None:
@@ -242,7 +231,7 @@ def test_per_trial_table_lists_every_trial_and_links_drawn_figures(report: Path)
         assert f"(figures/trials/{name})" in section
 
 
-def test_figures_of_a_synthetic_study_are_marked(report: Path, tmp_path: Path) -> None:
+def test_figures_of_a_synthetic_study_are_marked(report: Path, human_report: Path) -> None:
     from PIL import Image
 
     def corner(path: Path) -> int:
@@ -255,8 +244,7 @@ def test_figures_of_a_synthetic_study_are_marked(report: Path, tmp_path: Path) -
         return int(((r > 180) & (g > 60) & (g < 140) & (b < 60)).sum())
 
     assert corner(report / "figures" / "fig7_knob.png") > 20
-    real = _pipeline(tmp_path, seed=None)
-    assert corner(real / "figures" / "fig7_knob.png") == 0
+    assert corner(human_report / "figures" / "fig7_knob.png") == 0
 
 
 def test_outputs_get_the_users_permissions(report: Path) -> None:

@@ -24,7 +24,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from tests.analysis.test_report import _pipeline
+from tests.analysis.conftest import copy_report
 
 PROBE = r"""
 <script>
@@ -103,10 +103,13 @@ class _Quiet(SimpleHTTPRequestHandler):
 
 
 @pytest.fixture(scope="module")
-def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str]]:
+def served(
+    tmp_path_factory: pytest.TempPathFactory, synthetic_report: Path
+) -> Iterator[tuple[Path, str]]:
     if _chromium() is None:
         pytest.skip("chromium not found (install Debian's chromium, or set PRESHAPE_CHROMIUM)")
-    report = _pipeline(tmp_path_factory.mktemp("browser"))
+    # a copy: the probe page is written into the folder served
+    report = copy_report(synthetic_report, tmp_path_factory.mktemp("browser") / "study")
     handler = functools.partial(_Quiet, directory=str(report))
     server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
