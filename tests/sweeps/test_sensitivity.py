@@ -122,10 +122,16 @@ def _run(tmp_path: Path, name: str, *extra: str) -> Path:
     return out / "rep"
 
 
+@pytest.fixture(scope="module")
+def sequential(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny analysis run sequentially: the reference the Dask and resumed runs must equal."""
+    return _run(tmp_path_factory.mktemp("sensitivity"), "seq", "--executor", "sequential")
+
+
 def test_a_tiny_run_is_bit_identical_sequentially_and_on_two_dask_workers(
-    tmp_path: Path,
+    tmp_path: Path, sequential: Path
 ) -> None:
-    seq = _run(tmp_path, "seq", "--executor", "sequential")
+    seq = sequential
     dask = _run(tmp_path, "dask", "--executor", "dask", "--workers", "2")
     for name in ("samples.parquet", "indices.csv", "summary.json", "report.md"):
         assert (seq / name).read_bytes() == (dask / name).read_bytes(), name
@@ -147,8 +153,8 @@ def test_a_tiny_run_is_bit_identical_sequentially_and_on_two_dask_workers(
     assert "data:image/png;base64," in (seq / "report.html").read_text()  # self-contained
 
 
-def test_an_interrupted_run_resumes_to_the_same_samples(tmp_path: Path) -> None:
-    full = _run(tmp_path, "full", "--executor", "sequential")
+def test_an_interrupted_run_resumes_to_the_same_samples(tmp_path: Path, sequential: Path) -> None:
+    full = sequential
     out = tmp_path / "part"
     argv = ["sensitivity", str(SMOKE), "--runs", str(out / "runs"), "--out", str(out / "rep")]
     argv += ["--no-progress", "--executor", "sequential"]
