@@ -17,10 +17,12 @@ random numbers), in one lockstep batch, so the per-trial saving isolates the ass
 every point uses the same trials, so differences between points are paired too.
 
 The operators, their task knowledge and the start poses are those of ``preshape synth``
-(``datasets.synth.OperatorFactory``, ``operator_settings``; ``datasets.startposes`` with both
-goals of a change trial reachable), the time-out being the sweep's. The HMM's emissions are
-those ``preshape synth`` fits (eqs. 7–8) on the study's own training trials (or come from
-``model`` in the sweep file); each point then uses A of eq. 6 with its own diagonal.
+(``datasets.synth.OperatorFactory``, ``operator_settings``, ``start_poses``: the study's random
+kind, drawn independently of the target, DESIGN §8), the time-out being the sweep's: sweep
+trial ``i`` starts where the study's trial with stream index ``i`` starts for the same seed.
+The HMM's emissions are those ``preshape synth`` fits (eqs. 7–8) on the study's own training
+trials, which start where they do in the study (or come from ``model`` in the sweep file);
+each point then uses A of eq. 6 with its own diagonal.
 """
 
 from __future__ import annotations
@@ -40,15 +42,16 @@ from preshape.datasets.operator.params import (
     SubjectParams,
     draw_subject,
     subject_rng,
-    trial_streams,
 )
-from preshape.datasets.startposes import sample_start_poses
-from preshape.datasets.study import STUDIES_DIR, Study, load_study
+from preshape.datasets.study import STUDIES_DIR, Study, TrialSpec, load_study
 from preshape.datasets.synth import (
     OperatorFactory,
     fit_study_hmm,
     operator_rows,
     operator_settings,
+)
+from preshape.datasets.synth import (
+    start_poses as synth_start_poses,
 )
 from preshape.io import atomic_write_text, contained
 from preshape.model.configurations import GraspConfigurations
@@ -56,7 +59,6 @@ from preshape.model.errors import ModelError
 from preshape.model.hmm import GaussianHMM
 from preshape.replay.engine import Engine
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
-from preshape.replay.wmra import WMRA
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.metrics import closed_loop_metrics, target_per_frame
 from preshape.sweeps.points import canonical_json
@@ -74,6 +76,7 @@ __all__ = [
     "population_field_names",
     "prepare_closed_loop",
     "run_closed_loop_task",
+    "sweep_start_poses",
     "sweep_tasks",
     "train_study_hmm",
 ]
@@ -125,42 +128,50 @@ def _subject(seed: int, subject: int, factors: Mapping[str, float]) -> SubjectPa
     )
 
 
-def _start_poses(
+def sweep_start_poses(
     study: Study,
     conf: GraspConfigurations,
     seed: int,
     indices: Sequence[int],
     targets: Sequence[int],
-    seconds: Sequence[int],
-    ranges_deg: Sequence[tuple[float, float]],
+    *,
+    kind: str = "random",
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Start poses as ``preshape synth`` samples them: from each trial's ``start`` stream, with
-    both goals of a change-of-intention trial reachable (``datasets.startposes``).
+    """Start poses exactly as ``preshape synth`` draws them: ``datasets.synth.start_poses``
+    (the target-independent design sampler, DESIGN §8) on trials of the given ``kind`` whose
+    stream index is ``indices[b]`` and first target ``targets[b]``, with the study's ranges and
+    ``seed`` in place of the study's seed. So sweep trial ``i`` starts where the study's trial
+    with stream index ``i`` (a comparison pair, both members) starts for the same study and seed;
+    and the two runs of a sweep trial (assisted and unassisted) share it, as a pair does.
 
     Returns:
-        ``(q0 (B, 7), start_error_rad (B,))``.
+        ``(q0 (B, 7), start_error_rad (B,))``, the error to each trial's first target.
 
     Raises:
         SweepError: a trial has no valid start pose (names the study file and the trial).
     """
     if not indices:
         return np.zeros((0, 7)), np.zeros(0)
-    first, second = np.asarray(targets, np.int64), np.asarray(seconds, np.int64)
-    try:
-        return sample_start_poses(
-            WMRA(table="2014"),
-            conf.desired_rotations[first],
-            conf.desired_positions_m[first],
-            list(ranges_deg),
-            [trial_streams(seed, i).start for i in indices],
-            min_manipulability=study.min_manipulability,
-            min_joint_margin_deg=study.min_joint_margin_deg,
-            trial_ids=[str(i) for i in indices],
-            also_R=conf.desired_rotations[second],
-            also_p_m=conf.desired_positions_m[second],
+    specs = [
+        TrialSpec(
+            trial_id=f"sweep trial {i}",
+            trial_index=int(i),
+            subject="sweep",
+            subject_index=0,
+            phase="compare",
+            mode="unassisted",
+            target=conf.names[int(t)],
+            change_to=None,
+            start_kind=kind,
+            stream_index=int(i),
         )
+        for i, t in zip(indices, targets, strict=True)
+    ]
+    try:
+        q0, err, _ = synth_start_poses(dataclasses.replace(study, seed=int(seed)), conf, specs)
     except DatasetError as exc:
         raise SweepError(f"{study.path}: sampling start poses: {exc}") from exc
+    return q0, err
 
 
 def _run(
@@ -220,16 +231,10 @@ def train_study_hmm(study: Study, *, log: Callable[[str], None] | None = None) -
     specs = [s for s in study.trials() if s.phase == "train"]
     if log:
         log(f"sweep: fitting the HMM of study {study.name!r} on {len(specs)} simulated trials")
-    targets = [conf.index(s.target) for s in specs]
-    q0, _ = _start_poses(
-        study,
-        conf,
-        study.seed,
-        [s.trial_index for s in specs],
-        targets,
-        [conf.index(s.change_to or s.target) for s in specs],
-        [study.range_deg(s.start_kind) for s in specs],
-    )
+    try:
+        q0, _, _ = synth_start_poses(study, conf, specs)  # the study's own trials and poses
+    except DatasetError as exc:
+        raise SweepError(f"{study.path}: sampling start poses: {exc}") from exc
     subjects = [draw_subject(subject_rng(study.seed, k)) for k in range(study.n_subjects)]
     engine = Engine(
         None, conf, EngineConfig(rate_hz=study.control_hz, max_duration_s=study.max_duration_s)
@@ -315,15 +320,7 @@ def prepare_closed_loop(
     max_duration_s = spec.max_duration_s or study.max_duration_s
     if log:
         log(f"sweep: sampling start poses of {n} trials")
-    q0, start_error = _start_poses(
-        study,
-        conf,
-        spec.seed,
-        list(range(n)),
-        targets,
-        [t if c < 0 else c for t, c in zip(targets, changes, strict=True)],
-        [study.range_deg("random")] * n,
-    )
+    q0, start_error = sweep_start_poses(study, conf, spec.seed, list(range(n)), targets)
     base = {
         "kind": "closed-loop",
         "seed": spec.seed,

@@ -66,9 +66,7 @@ from preshape.datasets.operator.params import (
     SubjectParams,
     draw_subject,
     subject_rng,
-    trial_streams,
 )
-from preshape.datasets.startposes import sample_design_start_poses
 from preshape.datasets.study import STUDIES_DIR, Study, load_study
 from preshape.datasets.synth import (
     OperatorFactory,
@@ -82,7 +80,7 @@ from preshape.model.errors import ModelError
 from preshape.model.hmm import GaussianHMM
 from preshape.replay.engine import Engine
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
-from preshape.replay.wmra import WMRA
+from preshape.sweeps.closed_loop import sweep_start_poses
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.execute import ExecSummary, execute
 from preshape.sweeps.metrics import closed_loop_metrics, target_per_frame
@@ -660,21 +658,11 @@ def run_sensitivity_task(context: Mapping[str, Any], task: Task) -> pa.Table:
     # pair p: subject p // (tasks × per_task), task (p // per_task) % tasks, repetition
     subj = [p // (len(tasks) * per_task) for p in pairs]
     kinds = [tasks[(p // per_task) % len(tasks)] for p in pairs]
+    # the start poses of ``preshape synth`` and of a sweep (one function): pair p starts where
+    # the study's pair with stream index p starts for this seed (and the sample's spread)
     try:
-        q0, err, _ = sample_design_start_poses(
-            WMRA(table="2014"),
-            conf.desired_rotations,
-            conf.desired_positions_m,
-            [int(k[0]) for k in kinds],
-            [study.range_deg("random")] * len(pairs),
-            [study.other_range_deg("random")] * len(pairs),
-            study.home_spread_deg,
-            [trial_streams(seed, p).start for p in pairs],
-            min_manipulability=study.min_manipulability,
-            min_joint_margin_deg=study.min_joint_margin_deg,
-            trial_ids=[f"pair {p}" for p in pairs],
-        )
-    except DatasetError as exc:
+        q0, err = sweep_start_poses(study, conf, seed, pairs, [int(k[0]) for k in kinds])
+    except SweepError as exc:
         raise SweepError(f"sample {task.point.index}: start poses: {exc}") from exc
     qdot = float(params.get("arm.qdot_max", EngineConfig().wmra_qdot_max))
     engine = Engine(

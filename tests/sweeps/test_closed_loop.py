@@ -12,6 +12,8 @@ import pytest
 
 from preshape.cli import main
 from preshape.datasets.errors import DatasetError
+from preshape.datasets.study import load_study
+from preshape.datasets.synth import prepare as synth_prepare
 from preshape.sweeps import SweepError, load_results, parse_sweep, sweep_status
 from preshape.sweeps.cli import population_fields
 from preshape.sweeps.runner import SweepPlan, prepare, run_sweep
@@ -135,3 +137,36 @@ def test_cli_runs_resumes_and_reports(
     # the same HMM given as a file: the same results as the fitted one
     cols = ["trial", "status", "duration_assisted_s", "duration_unassisted_s", "saving"]
     pd.testing.assert_frame_equal(got[cols], sequential[cols])
+
+
+def test_a_sweeps_start_poses_are_synths_for_the_same_study_and_seed(
+    plan: SweepPlan, tmp_path: Path
+):
+    """Sweep trial i starts where ``preshape synth`` starts the study's trial with stream index
+    i (the target-independent design, DESIGN §8), both runs of a pair included: a sweep and the
+    study run the same design. (The sweep drew starts about each trial's own goal before.)"""
+    study = load_study("smoke")
+    model = tmp_path / "hmm.json"
+    model.write_text(plan.context["hmm_json"])  # a given model: no training run needed here
+    text = (
+        SWEEP.replace('study = "smoke"', f'study = "smoke"\nmodel = "{model}"')
+        .replace("seed = 3", f"seed = {study.seed}")
+        .replace("trials_per_subject = 1", "trials_per_subject = 8")
+    )
+    sweep = prepare(parse_sweep(text, population_fields=population_fields()))
+    q0 = np.asarray(sweep.context["q0"], dtype=np.float64)
+    assert q0.shape == (16, 7)
+    synth = synth_prepare(study)
+    compared = [s for s in synth.specs if s.start_kind == "random" and s.streams < len(q0)]
+    # S01's training trials (own streams) and both members of S01's comparison pairs
+    assert {s.phase for s in compared} == {"train", "compare"}
+    assert sum(s.mode == "assisted" for s in compared) >= 2
+    for s in compared:
+        np.testing.assert_array_equal(q0[s.streams], synth.q0[s.trial_id], err_msg=s.trial_id)
+    # and a sweep's starts follow its own seed
+    other = prepare(
+        parse_sweep(
+            text.replace(f"seed = {study.seed}", "seed = 4"), population_fields=population_fields()
+        )
+    )
+    assert not np.array_equal(np.asarray(other.context["q0"]), q0)

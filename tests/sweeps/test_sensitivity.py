@@ -238,3 +238,42 @@ def test_a_samples_rows_do_not_depend_on_its_lockstep_batches(
         monkeypatch.setattr(sensitivity, "CHUNK", chunk)
         tables.append(sensitivity.run_sensitivity_task(plan.context, task))
     assert tables[0].equals(tables[1])
+
+
+def test_a_samples_pairs_start_where_synth_starts_the_same_streams(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Pair p of a sample starts, both runs, where ``preshape synth`` starts the study's trial
+    with stream index p for the analysis seed: the sensitivity analysis runs the study's design
+    (target-independent starts, DESIGN §8), through the sweeps' one start-pose function."""
+    import dataclasses
+
+    import preshape.sweeps.sensitivity as sensitivity
+    from preshape.datasets.study import load_study
+    from preshape.datasets.synth import prepare as synth_prepare
+    from preshape.sweeps.tasks import Task
+
+    class Stop(Exception):
+        pass
+
+    seen: list = []
+
+    class Recording(sensitivity.Engine):
+        def run_closed_loop(self, trials, operators):  # the trials as the engine gets them
+            seen.extend(trials)
+            raise Stop
+
+    spec = load_sensitivity(SMOKE)
+    plan = sensitivity.plan_sensitivity(spec, out=tmp_path)
+    monkeypatch.setattr(sensitivity, "Engine", Recording)
+    monkeypatch.setattr(sensitivity, "CHUNK", 10_000)  # one batch: every trial recorded
+    with pytest.raises(Stop):
+        sensitivity.run_sensitivity_task(
+            plan.context, Task(plan.points[0], tuple(range(plan.pairs_per_sample)))
+        )
+    assert len(seen) == 2 * plan.pairs_per_sample
+    synth = synth_prepare(dataclasses.replace(load_study("smoke"), seed=spec.seed))
+    by_stream = {s.streams: synth.q0[s.trial_id] for s in synth.specs if s.start_kind == "random"}
+    for trial in seen:
+        pair = int(trial.trial_id.split("-")[1])
+        np.testing.assert_array_equal(trial.q0, by_stream[pair], err_msg=trial.trial_id)
