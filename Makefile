@@ -23,6 +23,9 @@ RUN ?= main
 EXECUTOR ?= sequential
 WORKERS ?= 2
 HOLDOUT ?=
+# pytest-xdist workers for `make test` (auto: one per CPU); a test file runs on one worker, so its
+# module fixtures (a synthetic study, a report) are made once
+TEST_WORKERS ?= auto
 
 .PHONY: help setup browser test lint typecheck format bench clean analysis data tables model replay stats figures report replay-trial sensitivity
 
@@ -51,7 +54,7 @@ test: $(STAMP) browser ## run ruff, mypy and the test suite
 	$(BIN)/ruff check --quiet .
 	$(BIN)/ruff format --check --quiet .
 	@$(MAKE) --no-print-directory typecheck
-	$(BIN)/python -m pytest -q -p no:cacheprovider
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP) ## ruff check and format check, then mypy
 	$(BIN)/ruff check .
