@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -128,7 +130,7 @@ def _scattered(raws: list[bytes], cuts: list[int], pad: bytes) -> Raws:
     between filler bytes, assembled by ``take`` and ``extend`` as the reader and the streams do."""
     out = Raws()
     bounds = sorted({0, len(raws), *(c % (len(raws) + 1) for c in cuts)})
-    for lo, hi in zip(bounds[:-1], bounds[1:], strict=False):
+    for lo, hi in itertools.pairwise(bounds):
         chunk, offsets = bytearray(), []
         for raw in raws[lo:hi]:
             chunk += pad
