@@ -39,18 +39,8 @@ def population_fields() -> frozenset[str]:
     return population_field_names()
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``preshape sweep``."""
-    parser.add_argument("sweep", type=Path, help="the sweep file (TOML)")
-    parser.add_argument(
-        "--out", type=Path, default=None, help="results directory (default data/sweeps/<name>)"
-    )
-    parser.add_argument(
-        "--report-dir",
-        type=Path,
-        default=None,
-        help="report directory (default reports/sweeps/<name>)",
-    )
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    """Where the runs go and how far they are: shared by ``preshape sweep`` and ``sensitivity``."""
     parser.add_argument(
         "--executor",
         choices=("dask", "sequential"),
@@ -64,6 +54,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--scheduler", default=None, help="address of an existing Dask scheduler, tcp://HOST:PORT"
     )
     parser.add_argument("--status", action="store_true", help="report progress and exit")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``preshape sweep``."""
+    parser.add_argument("sweep", type=Path, help="the sweep file (TOML)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="results directory (default data/sweeps/<name>)"
+    )
+    parser.add_argument(
+        "--report-dir",
+        type=Path,
+        default=None,
+        help="report directory (default reports/sweeps/<name>)",
+    )
+    add_executor_arguments(parser)
     parser.add_argument(
         "--report-only", action="store_true", help="write the report from the results so far"
     )

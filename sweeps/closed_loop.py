@@ -47,8 +47,10 @@ from preshape.datasets.study import STUDIES_DIR, Study, TrialSpec, load_study
 from preshape.datasets.synth import (
     OperatorFactory,
     fit_study_hmm,
-    operator_rows,
     operator_settings,
+)
+from preshape.datasets.synth import (
+    prepare as synth_prepare,
 )
 from preshape.datasets.synth import (
     start_poses as synth_start_poses,
@@ -58,7 +60,7 @@ from preshape.model.configurations import GraspConfigurations
 from preshape.model.errors import ModelError
 from preshape.model.hmm import GaussianHMM
 from preshape.replay.engine import Engine
-from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
+from preshape.replay.types import ClosedLoopTrial, TrialResult
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.metrics import closed_loop_metrics, target_per_frame
 from preshape.sweeps.points import canonical_json
@@ -73,11 +75,15 @@ from preshape.sweeps.spec import SweepSpec
 from preshape.sweeps.tasks import Task
 
 __all__ = [
+    "cached_study_hmm",
     "population_field_names",
     "prepare_closed_loop",
     "run_closed_loop_task",
+    "study_ref",
     "sweep_start_poses",
     "sweep_tasks",
+    "task_name",
+    "task_study",
     "train_study_hmm",
 ]
 
@@ -96,11 +102,12 @@ def sweep_tasks(study: Study) -> list[tuple[int, int]]:
     return tasks
 
 
-def _task_name(names: Sequence[str], target: int, change_to: int) -> str:
+def task_name(names: Sequence[str], target: int, change_to: int) -> str:
+    """The task id of (target, change_to) as the trial tables name it (``plate_to_knob``)."""
     return names[target] if change_to < 0 else f"{names[target]}_to_{names[change_to]}"
 
 
-def _study_ref(study: Study) -> str:
+def study_ref(study: Study) -> str:
     """How workers find the study: its name when it is one of the package's studies (so a
     cluster's own installation resolves it), else its absolute path."""
     path = Path(study.path).resolve()
@@ -110,7 +117,7 @@ def _study_ref(study: Study) -> str:
 
 
 @functools.lru_cache(maxsize=4)
-def _study(ref: str) -> tuple[Study, GraspConfigurations]:
+def task_study(ref: str) -> tuple[Study, GraspConfigurations]:
     """The study a task names (loaded once per worker process)."""
     try:
         study = load_study(ref)
@@ -220,42 +227,28 @@ def _run(
 def train_study_hmm(study: Study, *, log: Callable[[str], None] | None = None) -> GaussianHMM:
     """The study's HMM as ``preshape synth`` fits it (eqs. 7–8, A per the study file).
 
-    Its training trials run unassisted without recognition (``Engine(hmm=None)``) with the
-    study's seed, subjects and start poses, and ``datasets.synth.fit_study_hmm`` fits the model;
-    the engine being batch-independent, this is the model the study's synthetic logs carry.
+    ``preshape synth``'s own preparation gives the training trials (the study's seed, subjects
+    and start poses), they run unassisted without recognition (``Engine(hmm=None)``), and
+    ``datasets.synth.fit_study_hmm`` fits the model; the engine being batch-independent, this is
+    the model the study's synthetic logs carry. Sweeps and the sensitivity analysis both use it.
 
     Raises:
-        SweepError: a training trial has no start pose, or none ran (names the study file).
+        SweepError: the training trials cannot be simulated or fitted (names the study file).
     """
-    conf = study.grasp_configurations()
-    specs = [s for s in study.trials() if s.phase == "train"]
     if log:
-        log(f"sweep: fitting the HMM of study {study.name!r} on {len(specs)} simulated trials")
+        log(f"sweep: fitting the HMM of study {study.name!r} on its training trials")
     try:
-        q0, _, _ = synth_start_poses(study, conf, specs)  # the study's own trials and poses
+        prep = synth_prepare(study)  # the study's own trials, subjects and start poses
+        train = [s for s in prep.specs if s.phase == "train"]
+        engine = Engine(None, prep.configurations, prep.engine_config)
+        trials = prep.closed_loop_trials(train, study)
+        results = engine.run_closed_loop(trials, prep.operators(trials))
+        return fit_study_hmm(study, prep.configurations, {r.trial_id: r for r in results}, train)
     except DatasetError as exc:
-        raise SweepError(f"{study.path}: sampling start poses: {exc}") from exc
-    subjects = [draw_subject(subject_rng(study.seed, k)) for k in range(study.n_subjects)]
-    engine = Engine(
-        None, conf, EngineConfig(rate_hz=study.control_hz, max_duration_s=study.max_duration_s)
-    )
-    results = _run(
-        engine,
-        study,
-        conf,
-        seed=study.seed,
-        rows=operator_rows(specs, conf),
-        subjects=subjects,
-        q0={s.trial_id: q0[k] for k, s in enumerate(specs)},
-        max_duration_s=study.max_duration_s,
-    )
-    try:
-        return fit_study_hmm(study, conf, {r.trial_id: r for r in results}, specs)
-    except DatasetError as exc:
-        raise SweepError(f"study {study.name!r}: fitting its HMM: {exc}") from exc
+        raise SweepError(f"{study.path}: fitting the study's HMM: {exc}") from exc
 
 
-def _cached_study_hmm(
+def cached_study_hmm(
     study: Study, out: str | Path | None, log: Callable[[str], None] | None
 ) -> GaussianHMM:
     """The study's fitted HMM, from ``<out>/study_hmm.json`` when that was fitted on the same
@@ -307,7 +300,7 @@ def prepare_closed_loop(
         except ModelError as exc:
             raise SweepError(f"{spec.path}: [sweep] model {spec.model!r}: {exc}") from exc
     else:
-        hmm = _cached_study_hmm(study, out, log)
+        hmm = cached_study_hmm(study, out, log)
     if hmm.names != conf.names:
         raise SweepError(
             f"{spec.path}: the model's states {list(hmm.names)} are not the study's "
@@ -333,7 +326,7 @@ def prepare_closed_loop(
     context = {
         "kind": "closed-loop",
         "seed": spec.seed,
-        "study": _study_ref(study),
+        "study": study_ref(study),
         "hmm_json": hmm.to_json(),
         "trials_per_subject": spec.trials_per_subject,
         "max_duration_s": max_duration_s,
@@ -353,7 +346,7 @@ def _study_key(study: Study) -> str:
 
 def run_closed_loop_task(context: Mapping[str, Any], task: Task) -> pa.Table:
     """Run one task's trials assisted and unassisted in one lockstep batch; one row each."""
-    study, conf = _study(context["study"])
+    study, conf = task_study(context["study"])
     seed = int(context["seed"])
     tps = int(context["trials_per_subject"])
     max_duration_s = float(context["max_duration_s"])
@@ -398,7 +391,7 @@ def run_closed_loop_task(context: Mapping[str, Any], task: Task) -> pa.Table:
             "trial_id": ids[b],
             "subject": subj_index[b],
             "seed": seed,
-            "task": _task_name(names, targets[b], changes[b]),
+            "task": task_name(names, targets[b], changes[b]),
         }
         bad = [r for r in (a, u) if r.status != "ok"]
         if bad:

@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
 import math
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
@@ -67,24 +66,25 @@ from preshape.datasets.operator.params import (
     draw_subject,
     subject_rng,
 )
-from preshape.datasets.study import STUDIES_DIR, Study, load_study
+from preshape.datasets.study import Study, load_study
 from preshape.datasets.synth import (
     OperatorFactory,
-    fit_study_hmm,
     operator_settings,
-    prepare,
 )
-from preshape.io import atomic_write_text, contained
-from preshape.model.configurations import GraspConfigurations
-from preshape.model.errors import ModelError
 from preshape.model.hmm import GaussianHMM
 from preshape.replay.engine import Engine
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
-from preshape.sweeps.closed_loop import sweep_start_poses
+from preshape.sweeps.closed_loop import (
+    cached_study_hmm,
+    study_ref,
+    sweep_start_poses,
+    task_name,
+    task_study,
+)
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.execute import ExecSummary, execute
 from preshape.sweeps.metrics import closed_loop_metrics, target_per_frame
-from preshape.sweeps.points import Point, canonical_json, point_hash
+from preshape.sweeps.points import Point, point_hash
 from preshape.sweeps.results import done_keys, drop_failed, load_results, rows_table, write_manifest
 from preshape.sweeps.tasks import Task, plan_tasks
 
@@ -396,10 +396,6 @@ def task_list(names: Sequence[str], with_changes: bool) -> list[tuple[int, int]]
     return tasks
 
 
-def _task_name(names: Sequence[str], target: int, change_to: int) -> str:
-    return names[target] if change_to < 0 else f"{names[target]}_to_{names[change_to]}"
-
-
 @dataclass(frozen=True)
 class SensitivityPlan:
     """A prepared analysis: the design, its points and what every task receives.
@@ -437,45 +433,6 @@ class SensitivityPlan:
         }
 
 
-def _study_ref(study: Study) -> str:
-    path = Path(study.path).resolve()
-    return path.stem if path.parent == STUDIES_DIR.resolve() else str(path)
-
-
-def study_hmm(study: Study, out: Path | None, log: Callable[[str], None] | None) -> GaussianHMM:
-    """The HMM ``preshape synth`` fits on the study's training trials (cached in ``out``).
-
-    Raises:
-        SweepError: the training trials cannot be simulated or fitted.
-    """
-    key = hashlib.sha256(canonical_json(study.to_dict()).encode("utf-8")).hexdigest()
-    cache = contained(out, "study_hmm.json") if out is not None else None
-    if cache is not None and cache.is_file():
-        try:
-            cached = GaussianHMM.from_json(cache.read_bytes(), source=str(cache))
-        except ModelError:
-            cached = None  # a damaged cache is refitted, not trusted
-        if cached is not None and cached.training_.get("sensitivity_study_key") == key:
-            return cached
-    if log:
-        log(f"sensitivity: fitting the HMM of study {study.name!r} on its training trials")
-    try:
-        prep = prepare(study)
-        train = [s for s in prep.specs if s.phase == "train"]
-        engine = Engine(None, prep.configurations, prep.engine_config)
-        results = engine.run_closed_loop(
-            prep.closed_loop_trials(train, study),
-            prep.operators(prep.closed_loop_trials(train, study)),
-        )
-        hmm = fit_study_hmm(study, prep.configurations, {r.trial_id: r for r in results}, train)
-    except DatasetError as exc:
-        raise SweepError(f"study {study.name!r}: fitting its HMM: {exc}") from exc
-    hmm = hmm.replace(training={**hmm.training_, "sensitivity_study_key": key})
-    if cache is not None:
-        atomic_write_text(cache, hmm.to_json())
-    return hmm
-
-
 def plan_sensitivity(
     spec: SensitivitySpec,
     *,
@@ -492,7 +449,7 @@ def plan_sensitivity(
         conf = study.grasp_configurations()
     except DatasetError as exc:
         raise SweepError(f"{spec.path}: [sensitivity] study {spec.study!r}: {exc}") from exc
-    hmm = study_hmm(study, Path(out) if out is not None else None, log)
+    hmm = cached_study_hmm(study, out, log)
     unit = unit_design(spec)
     values = np.column_stack([p.value(unit[:, j]) for j, p in enumerate(spec.priors)])
     names = tuple(conf.names)
@@ -519,7 +476,7 @@ def plan_sensitivity(
     context = {
         "kind": "sensitivity",
         "seed": spec.seed,
-        "study": _study_ref(study),
+        "study": study_ref(study),
         "hmm_json": hmm.to_json(),
         "subjects": spec.subjects,
         "pairs_per_task": spec.pairs_per_task,
@@ -532,7 +489,7 @@ def plan_sensitivity(
         values=values,
         points=points,
         pairs_per_sample=spec.subjects * len(tasks) * spec.pairs_per_task,
-        tasks=[_task_name(names, t, c) for t, c in tasks],
+        tasks=[task_name(names, t, c) for t, c in tasks],
         names=names,
         context=context,
         base=base,
@@ -570,15 +527,6 @@ def run_sensitivity(
 
 
 # ---- one sample (runs on a worker) -----------------------------------------------------------
-
-
-@functools.lru_cache(maxsize=4)
-def _study(ref: str) -> tuple[Study, GraspConfigurations]:
-    try:
-        study = load_study(ref)
-        return study, study.grasp_configurations()
-    except DatasetError as exc:
-        raise SweepError(f"study {ref!r}, as this worker finds it: {exc}") from exc
 
 
 @functools.lru_cache(maxsize=4)
@@ -644,7 +592,7 @@ def _detection(result: TrialResult, names: Sequence[str], target: int) -> tuple[
 
 def run_sensitivity_task(context: Mapping[str, Any], task: Task) -> pa.Table:
     """Run one sample's pairs (the task's trials) and return one results row per pair."""
-    study0, conf = _study(str(context["study"]))
+    study0, conf = task_study(str(context["study"]))
     params = dict(task.point.params)
     study = _sample_study(study0, params)
     seed = int(context["seed"])
@@ -718,7 +666,7 @@ def run_sensitivity_task(context: Mapping[str, Any], task: Task) -> pa.Table:
             "trial_id": f"S{subj[b] + 1:02d}-pair-{p:05d}",
             "subject": subj[b],
             "seed": seed,
-            "task": _task_name(names, target, change),
+            "task": task_name(names, target, change),
         }
         bad = [r for r in (u, a) if r.status != "ok"]
         if bad:
@@ -808,7 +756,7 @@ def sample_table(plan: SensitivityPlan, out: str | Path) -> pd.DataFrame:
     res = load_results(out, points=[p.hash for p in plan.points])
     by_point = dict(iter(res.groupby("point_hash", sort=False)))
     cap = float(plan.context["max_duration_s"]) * float(
-        _study(str(plan.context["study"]))[0].control_hz
+        task_study(str(plan.context["study"]))[0].control_hz
     )
     records = []
     for point in plan.points:

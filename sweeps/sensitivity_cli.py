@@ -21,6 +21,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from preshape.sweeps.cli import add_executor_arguments
 from preshape.sweeps.errors import SweepError
 
 __all__ = ["DEFAULT_FILE", "add_arguments", "run"]
@@ -52,19 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="report directory (default reports/sensitivity/<name>)",
     )
-    parser.add_argument(
-        "--executor",
-        choices=("dask", "sequential"),
-        default="dask",
-        help="dask (default: a LocalCluster, or --scheduler) or sequential (one process)",
-    )
-    parser.add_argument(
-        "--workers", type=int, default=None, help="LocalCluster workers (default: one per CPU)"
-    )
-    parser.add_argument(
-        "--scheduler", default=None, help="address of an existing Dask scheduler, tcp://HOST:PORT"
-    )
-    parser.add_argument("--status", action="store_true", help="report progress and exit")
+    add_executor_arguments(parser)
     parser.add_argument(
         "--stop-after", type=int, default=None, help="stop after K samples (resume later)"
     )
