@@ -3,9 +3,11 @@
 Reads the ingest tables and one replay run (nothing else) and writes, under the output
 directory, ``stats.json`` (every number the report shows, deterministic, keys named after the
 tasks and tests) and ``tables/{completion_times,detection,change_detection,savings,pairs,
-recognition}.csv``. Where the comparison trials come in pairs (synthetic studies), the paired
-saving is reported beside the paper's unpaired estimand, with the start-error balance of the
-two modes. The estimands are defined in :mod:`analysis.detection` and
+recognition,influence}.csv``. Where the comparison trials come in pairs (synthetic studies),
+the paired saving is reported beside the paper's unpaired estimand, with the start-error
+balance of the two modes. Each saving comes with its leave-one-pair-out influence
+(:mod:`analysis.influence`) and each comparison run with its time damped near a singularity
+(``damped_s``). The estimands are defined in :mod:`analysis.detection` and
 :mod:`analysis.completion`, the tests in :mod:`analysis.mixed_model` and :mod:`analysis.paired`.
 """
 
@@ -23,6 +25,7 @@ from tqdm import tqdm
 
 from preshape.analysis import completion as comp
 from preshape.analysis import detection as det
+from preshape.analysis import influence as infl
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.loading import (
     ReplayRun,
@@ -428,6 +431,15 @@ def analyze(
 
     completion = comp.completion_table(trials)
     tasks = comp.task_order(completion["task"].unique().tolist(), names)
+    has_damping = "damping" in frame_columns(replay.frames_path)
+    replayed = sorted(set(completion["trial_id"]) & usable)
+    damped = (
+        comp.damped_seconds(read_frames(replay.frames_path, ["damping"], replayed), rate)
+        if has_damping and replayed
+        else pd.Series(dtype=float)
+    )
+    completion["damped_s"] = completion["trial_id"].map(damped).astype(float)
+    influence = infl.influence_table(completion, tasks)
     per_subject, primary = _completion_stats(completion, tasks)
     paired = comp.paired_savings(completion, tasks)
     pairs = comp.pair_table(completion)
@@ -542,6 +554,23 @@ def analyze(
                 **paired,
             },
             "start_balance": comp.start_balance(completion, tasks),
+            "influence": {
+                "definition": (
+                    "each task's saving recomputed with one unit left out: a pair (both runs) "
+                    "where the comparison trials come in pairs, else one trial; shift = saving "
+                    "without it - saving; most influential = largest |shift|; a sign flip = "
+                    "the saving without it on the other side of zero"
+                ),
+                **infl.influence_summary(influence, tasks),
+            },
+            "damped": {
+                "definition": (
+                    "seconds of a run's replay with the WMRA's weighted manipulability below "
+                    "w0 (damping lambda^2 > 0, DESIGN 3.3), one frame = 1 / rate_hz"
+                ),
+                "available": has_damping,
+                **comp.damped_summary(completion, tasks),
+            },
             "wilcoxon_p_floor": wilcoxon_floor(n_subjects_compare) if n_subjects_compare else None,
         },
         "example_trial": _example_trial(trials, usable),
@@ -553,7 +582,10 @@ def analyze(
     }
     stats = json_ready(stats)
     tables_out = contained(out_dir, "tables")
-    write_csv(completion[comp.COMPLETION_COLUMNS], tables_out / "completion_times.csv")
+    write_csv(
+        completion[[*comp.COMPLETION_COLUMNS, "damped_s"]], tables_out / "completion_times.csv"
+    )
+    write_csv(influence, tables_out / "influence.csv")
     write_csv(detection, tables_out / "detection.csv")
     write_csv(change_detection, tables_out / "change_detection.csv")
     write_csv(pairs, tables_out / "pairs.csv")

@@ -14,6 +14,11 @@
   of a pair is (unassisted − assisted) / unassisted of its two runs; a subject's figure in a
   task is the mean over its pairs, the task figure the mean over subjects and the overall figure
   the unweighted mean of the task figures, as above. Pairs missing a member are left out.
+- *Damped time* of a run (DESIGN §3.3): the seconds its replay spent with the WMRA's weighted
+  manipulability w = sqrt(det(J W⁻¹ Jᵀ)) below w0, where the USF damping λ² = k0 (1 − w/w0)²
+  is on and passes little of the commanded rotation near a singularity. It is read from the
+  replay frames' ``damping`` column (λ² > 0 exactly when w < w0, so the threshold the replay
+  ran with is the one counted, without the analysis restating w0), one frame = 1 / rate_hz.
 """
 
 from __future__ import annotations
@@ -30,6 +35,8 @@ __all__ = [
     "COMPLETION_COLUMNS",
     "DESIGN_COLUMNS",
     "completion_table",
+    "damped_seconds",
+    "damped_summary",
     "overall_saving",
     "pair_table",
     "paired_savings",
@@ -88,6 +95,72 @@ def completion_table(trials: pd.DataFrame) -> pd.DataFrame:
         raise AnalysisError(f"trials: comparison trial(s) without a positive duration_s, e.g. {ex}")
     compare["completed"] = compare["completed"].fillna(False).astype(bool)
     return compare.sort_values(["subject", "task", "mode", "trial_id"]).reset_index(drop=True)
+
+
+def damped_seconds(frames: pd.DataFrame, rate_hz: float) -> pd.Series:
+    """Per trial, the seconds its replay spent damped near a singularity (module docstring).
+
+    Args:
+        frames: replay frames with ``trial_id`` and ``damping`` (λ² per frame).
+        rate_hz: the control rate: each frame lasts 1 / rate_hz.
+
+    Returns:
+        damped_s indexed by trial_id (sorted); NaN damping counts as not damped.
+
+    Raises:
+        AnalysisError: the rate is not finite and positive.
+    """
+    if not (np.isfinite(rate_hz) and rate_hz > 0):
+        raise AnalysisError(f"replay frames: damped time needs a positive rate_hz, got {rate_hz}")
+    damped = pd.to_numeric(frames["damping"], errors="coerce").to_numpy(float) > 0
+    counts = pd.Series(damped.astype(np.int64), index=frames["trial_id"].astype(str).to_numpy())
+    per_trial = counts.groupby(level=0, sort=True).sum()
+    return (per_trial / float(rate_hz)).rename("damped_s").rename_axis("trial_id")
+
+
+def damped_summary(completion: pd.DataFrame, tasks: Sequence[str]) -> dict[str, object]:
+    """Damped time (column ``damped_s``) per mode, per task and mode, and the longest run.
+
+    Runs without a replay (NaN damped_s) are left out of the means and counted apart.
+    """
+
+    def block(g: pd.DataFrame) -> dict[str, object]:
+        x = g["damped_s"].to_numpy(float)
+        x = x[np.isfinite(x)]
+        return {
+            "n_runs": int(x.size),
+            "n_damped_runs": int((x > 0).sum()),
+            "mean_s": float(x.mean()) if x.size else None,
+            "max_s": float(x.max()) if x.size else None,
+            "total_s": float(x.sum()),
+        }
+
+    modes = ("unassisted", "assisted")
+    have = completion[np.isfinite(completion["damped_s"].to_numpy(float))]
+    longest = None
+    if len(have):
+        r = have.sort_values(["damped_s", "trial_id"], ascending=[False, True]).iloc[0]
+        longest = {
+            "trial_id": str(r["trial_id"]),
+            "subject": str(r["subject"]),
+            "task": str(r["task"]),
+            "mode": str(r["mode"]),
+            "pair_id": r["pair_id"] if isinstance(r["pair_id"], str) else None,
+            "damped_s": float(r["damped_s"]),
+            "duration_s": float(r["duration_s"]),
+        }
+    return {
+        "n_without_replay": int(len(completion) - len(have)),
+        "per_mode": {m: block(completion[completion["mode"] == m]) for m in modes},
+        "per_task": {
+            t: {
+                m: block(completion[(completion["task"] == t) & (completion["mode"] == m)])
+                for m in modes
+            }
+            for t in tasks
+        },
+        "longest": longest,
+    }
 
 
 def subject_savings(completion: pd.DataFrame, tasks: Sequence[str]) -> pd.DataFrame:

@@ -37,6 +37,7 @@ from preshape.analysis.document import (
 )
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.figures import FigureInfo, read_manifest, trial_figure_name
+from preshape.analysis.influence import ESTIMANDS, influence_move, influence_sentence
 from preshape.analysis.paper_reported import (
     PAPER_REPORTED_OVERALL_SAVING_PCT,
     PAPER_REPORTED_SAVING_PCT,
@@ -259,6 +260,102 @@ def _side_by_side(stats: dict[str, Any]) -> list[Block]:
             f"({PAPER_SOURCE}); it is not computed here. Every other number is this run's.",
         ),
     ]
+
+
+# ---- influence of single pairs and damped time (issue: one stalled run decides a sign) --------
+
+
+def _influence(stats: dict[str, Any]) -> list[Block]:
+    """Leave-one-out range of each saving, its most influential unit, and the damped time."""
+    comp = stats["completion"]
+    block = comp.get("influence") or {}
+    labels = {"unpaired": "paper's estimand", "paired": "paired estimand"}
+    rows: list[list[Cell]] = []
+    sentences: list[str] = []
+    units: set[str] = set()
+    largest: tuple[float, str, str, Mapping[str, Any]] | None = None
+    for estimand in ESTIMANDS:
+        for task in stats["study"]["tasks"]:
+            s = (block.get(estimand) or {}).get(task)
+            if not s:
+                continue
+            top = s.get("most_influential") or {}
+            units.add(str(s["unit"]))
+            shift = abs(float(top.get("shift") or 0.0))
+            if estimand == "unpaired" and (largest is None or shift > largest[0]):
+                largest = (shift, estimand, task, s)
+            n = int(s["n_units"])
+            rows.append(
+                [
+                    task_label(task),
+                    labels[estimand],
+                    fmt_pct(s.get("estimate")),
+                    f"{fmt_pct(s.get('loo_min'))} to {fmt_pct(s.get('loo_max'))}",
+                    f"{top.get('left_out', NA)} ({fmt_pct(top.get('estimate_without'))})",
+                    f"{s['n_sign_flips']} of {n} {s['unit']}{'s' if n != 1 else ''}",
+                ]
+            )
+            if s["n_sign_flips"]:
+                sentences.append(f"{labels[estimand]}: {influence_sentence(task, s)}")
+    blocks: list[Block] = []
+    if rows:
+        if sentences:
+            lead = "; ".join(sentences) + "."
+        else:
+            unit = " or ".join(sorted(units))
+            lead = f"No single {unit} left out changes the sign of any task's saving"
+            if largest is not None:
+                move = influence_move(largest[2], largest[3])
+                lead += f" (the paper's estimand's largest move: {move})" if move else ""
+            lead += "."
+        blocks += [
+            Heading(3, "Influence of single pairs on the savings", "influence"),
+            Paragraph(
+                "Each task's saving recomputed with one unit left out (a pair, both of its "
+                "runs, where the trials come in pairs; else one trial): the range of those "
+                f"estimates and the unit that moves the saving most. {lead[0].upper()}{lead[1:]}"
+            ),
+            Table(
+                [
+                    "task",
+                    "estimand",
+                    "saving",
+                    "leave-one-out range",
+                    "most influential (saving without it)",
+                    "sign flips when left out",
+                ],
+                rows,
+                note="Every leave-one-out estimate is in tables/influence.csv.",
+            ),
+        ]
+    damped = comp.get("damped") or {}
+    if damped.get("available"):
+        per_mode = damped.get("per_mode") or {}
+        means = ", ".join(
+            f"{m} {fmt_num((per_mode.get(m) or {}).get('mean_s'), 1)} s "
+            f"({(per_mode.get(m) or {}).get('n_damped_runs', 0)} of "
+            f"{(per_mode.get(m) or {}).get('n_runs', 0)} runs damped at all)"
+            for m in ("unassisted", "assisted")
+        )
+        lr = damped.get("longest") or {}
+        longest = (
+            f"; the longest is {lr['trial_id']} ({task_label(lr['task'])}, {lr['mode']}"
+            f"{', pair ' + lr['pair_id'] if lr.get('pair_id') else ''}): "
+            f"{fmt_num(lr['damped_s'], 1)} s of its {fmt_num(lr['duration_s'], 1)} s"
+            if lr and lr.get("damped_s")
+            else ""
+        )
+        blocks.append(
+            Paragraph(
+                "Time damped near a singularity (weighted manipulability below w0, where the "
+                f"WMRA's damping passes little of the commanded rotation), mean per run: {means}"
+                f"{longest}. Per run: column damped_s of tables/completion_times.csv."
+            )
+        )
+    return blocks
+
+
+# ---- end of influence ---------------------------------------------------------------------------
 
 
 def _apa_paired(r: Mapping[str, Any], holm: bool = True) -> str:
@@ -928,6 +1025,7 @@ def build_blocks(
         sections = [x for x in sections if x[0] not in {"trials", "data"}]
     blocks.append(Contents([Link(text, f"#{a}") for a, text in sections]))
     blocks += _side_by_side(stats)
+    blocks += _influence(stats)  # leave-one-out influence and damped time, next to the savings
     if out_dir is not None:  # each saving beside its prior-predictive interval (issue 11)
         blocks += sensitivity_blocks(stats, out_dir)
     blocks += _statistics(

@@ -46,6 +46,8 @@ class TrialSpec:
     start_error_deg: float | None = None
     start_error_other_deg: float | None = None
     onset_s: float | None = None
+    # the replay's per-frame damping λ² (None: zeros, never damped)
+    damping: Sequence[float] | None = None
 
     @property
     def task(self) -> str:
@@ -123,6 +125,8 @@ def write_study(
         frames_parts.append(_columns(T.frames_schema(len(NAMES)), data, n))
         rdata = dict(data)
         rdata.update(intention=intention, online_state=intention, gripper_qw=np.ones(n))
+        if s.damping is not None:
+            rdata["damping"] = np.asarray(s.damping, dtype=float)  # one value per frame
         replay_parts.append(_columns(T.replay_frames_schema(len(NAMES)), rdata, n))
         conf_parts.append(
             {

@@ -42,7 +42,7 @@ def test_outputs_exist_with_the_documented_columns(analysed: tuple[Path, dict, l
     ct = pd.read_csv(out / "tables" / "completion_times.csv")
     assert list(ct.columns) == [
         "subject", "task", "mode", "trial_id", "duration_s", "completed", "pair_id",
-        "start_error_deg", "start_error_other_deg",
+        "start_error_deg", "start_error_other_deg", "damped_s",
     ]  # fmt: skip
     assert ct["pair_id"].isna().all()  # a study without pairs (as recordings of people)
     dt = pd.read_csv(out / "tables" / "detection.csv")
