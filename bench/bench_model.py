@@ -24,16 +24,21 @@ nothing here is a test.
 from __future__ import annotations
 
 import os
+import sys
 import time
 import warnings
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
-from hmmlearn.hmm import GaussianHMM as RefHMM
 
 from preshape.model import GaussianHMM, paper_transmat
+
+# the tests' hmmlearn reference builder, the one copy (the checkout's root on the path)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.model.hmmlearn_reference import reference
 
 RATE_HZ = 450.0
 DURATION_S = 10.0
@@ -55,16 +60,6 @@ def make_model(n: int, seed: int) -> GaussianHMM:
         M = rng.normal(size=(n, n))
         covars.append(M @ M.T / n + 0.3 * np.eye(n))
     return GaussianHMM(np.full(n, 1.0 / n), paper_transmat(n), means, np.array(covars))
-
-
-def reference(model: GaussianHMM) -> RefHMM:
-    ref = RefHMM(model.n_states, covariance_type="full", init_params="", params="")
-    ref.n_features = model.n_features
-    ref.startprob_ = np.array(model.startprob_)
-    ref.transmat_ = np.array(model.transmat_)
-    ref.means_ = np.array(model.means_)
-    ref.covars_ = np.array(model.covars_)
-    return ref
 
 
 def best_of(fn, repeats: int = 5) -> float:

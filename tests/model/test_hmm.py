@@ -7,9 +7,9 @@ import re
 
 import numpy as np
 import pytest
-from hmmlearn.hmm import GaussianHMM as RefHMM
 
 from preshape.model import GaussianHMM, ModelError, paper_transmat
+from tests.model.hmmlearn_reference import reference
 
 
 def random_model(rng: np.random.Generator, n: int, d: int | None = None, spread: float = 1.0):
@@ -24,16 +24,6 @@ def random_model(rng: np.random.Generator, n: int, d: int | None = None, spread:
         M = rng.normal(size=(d, d))
         covars.append(M @ M.T / d + 0.3 * np.eye(d))
     return GaussianHMM(pi, A, means, np.array(covars))
-
-
-def reference(model: GaussianHMM) -> RefHMM:
-    ref = RefHMM(model.n_states, covariance_type="full", init_params="", params="")
-    ref.n_features = model.n_features
-    ref.startprob_ = np.array(model.startprob_)
-    ref.transmat_ = np.array(model.transmat_)
-    ref.means_ = np.array(model.means_)
-    ref.covars_ = np.array(model.covars_)
-    return ref
 
 
 def sample(model: GaussianHMM, T: int, seed: int) -> np.ndarray:
