@@ -297,8 +297,12 @@ def _influence(stats: dict[str, Any]) -> list[Block]:
             )
             if s["n_sign_flips"]:
                 sentences.append(f"{labels[estimand]}: {influence_sentence(task, s)}")
-    blocks: list[Block] = []
-    if rows:
+    blocks: list[Block] = [
+        Heading(2, "Influence of single pairs on the savings", "influence"),
+    ]
+    if not rows:
+        blocks.append(Paragraph("No task saving to leave a pair or trial out of."))
+    else:
         if sentences:
             lead = "; ".join(sentences) + "."
         else:
@@ -309,7 +313,6 @@ def _influence(stats: dict[str, Any]) -> list[Block]:
                 lead += f" (the paper's estimand's largest move: {move})" if move else ""
             lead += "."
         blocks += [
-            Heading(3, "Influence of single pairs on the savings", "influence"),
             Paragraph(
                 "Each task's saving recomputed with one unit left out (a pair, both of its "
                 "runs, where the trials come in pairs; else one trial): the range of those "
@@ -1011,6 +1014,7 @@ def build_blocks(
     blocks += _summary(stats)
     sections = [
         ("savings", "Time savings beside the paper's"),
+        ("influence", "Influence of single pairs on the savings"),
         ("primary", "Statistics (primary analysis)"),
         ("excluding", "Sensitivity analysis: incomplete trials excluded"),
         ("detection", "Frames to detection"),

@@ -208,7 +208,7 @@ def test_analyze_writes_influence_and_damped_time(study: tuple[Path, dict]) -> N
     assert d["per_mode"]["assisted"]["mean_s"] == pytest.approx(0.5 / 5)
 
     md = to_markdown(build_blocks(stats, []))
-    section = md.split("Influence of single pairs on the savings")[1]
+    section = md.split("## Influence of single pairs on the savings")[1].split("\n## ")[0]
     assert "leaving out p2 moves knob from -12.5 % to 7.5 %: one pair decides the sign" in section
     assert "the longest is " in section
     assert "pair p2): 0.5 s of its 18.0 s" in section
