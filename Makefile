@@ -54,7 +54,7 @@ test: $(STAMP) browser ## run ruff, mypy and the test suite
 	$(BIN)/ruff check --quiet .
 	$(BIN)/ruff format --check --quiet .
 	@$(MAKE) --no-print-directory typecheck
-	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 lint: $(STAMP) ## ruff check and format check, then mypy
 	$(BIN)/ruff check .
