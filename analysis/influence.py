@@ -212,8 +212,8 @@ def influence_move(task: str, s: Mapping[str, Any]) -> str | None:
 def influence_sentence(task: str, s: Mapping[str, Any]) -> str:
     """What one task's leave-one-out summary says, in words generated from its numbers.
 
-    E.g. "leaving out S05-pair-06 moves plate → knob from -34.0 % to 7.3 %: one pair decides
-    the sign" or "... from 24.4 % to 20.1 % (the largest shift of its 30 pairs); no single pair
+    E.g. "leaving out S02-pair-03 moves plate → knob from -12.0 % to 4.0 %: one pair decides
+    the sign" or "... from 22.0 % to 19.5 % (the largest shift of its 30 pairs); no single pair
     changes the sign".
     """
     unit = str(s.get("unit", "unit"))

@@ -197,7 +197,7 @@ def summarise(plan: SensitivityPlan, samples: pd.DataFrame) -> dict[str, Any]:
         "tasks": plan.tasks,
         "configurations": list(plan.names),
         "units": {
-            "saving": "fraction (0.36 = 36 %)",
+            "saving": "fraction (0.5 = 50 %)",
             "detection": "control frames (one online Viterbi run each, 450 Hz)",
         },
         "paper_source": PAPER_SOURCE,
