@@ -52,7 +52,7 @@ from preshape.datasets.recording.containers import (
 from preshape.datasets.recording.rows import numeric
 
 if TYPE_CHECKING:
-    from collections.abc import Mapping, Sequence
+    from collections.abc import Callable, Mapping, Sequence
     from types import TracebackType
 
     from numpy.typing import ArrayLike, NDArray
@@ -397,19 +397,21 @@ class LogWriter:
 
     def write_bool(self, topic: str, t_ns: ArrayLike, values: ArrayLike) -> None:
         """``std_msgs/Bool`` at each time."""
-        msgtype = "std_msgs/msg/Bool"
-        t = self._times(topic, t_ns)
-        self._key(topic, msgtype)
-        values = numeric(values, f"{self.path}: topic {topic}: values")
-        if values.shape != t.shape:
-            raise DatasetError(
-                f"{self.path}: topic {topic}: values: expected shape {t.shape}, got {values.shape}"
-            )
-        self._push(topic, msgtype, t, self._encode(topic, encoders.encode_bool, values))
+        self._write_scalar(topic, "std_msgs/msg/Bool", t_ns, values, encoders.encode_bool)
 
     def write_float64(self, topic: str, t_ns: ArrayLike, values: ArrayLike) -> None:
         """``std_msgs/Float64`` at each time (a plotted signal, e.g. ``/signals/omega_i``)."""
-        msgtype = "std_msgs/msg/Float64"
+        self._write_scalar(topic, "std_msgs/msg/Float64", t_ns, values, encoders.encode_float64)
+
+    def _write_scalar(
+        self,
+        topic: str,
+        msgtype: str,
+        t_ns: ArrayLike,
+        values: ArrayLike,
+        encode: Callable[..., Any],
+    ) -> None:
+        """One scalar message type at each time: the values checked against the times."""
         t = self._times(topic, t_ns)
         self._key(topic, msgtype)
         values = numeric(values, f"{self.path}: topic {topic}: values")
@@ -417,7 +419,7 @@ class LogWriter:
             raise DatasetError(
                 f"{self.path}: topic {topic}: values: expected shape {t.shape}, got {values.shape}"
             )
-        self._push(topic, msgtype, t, self._encode(topic, encoders.encode_float64, values))
+        self._push(topic, msgtype, t, self._encode(topic, encode, values))
 
     def write_joy(
         self,
