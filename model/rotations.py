@@ -53,10 +53,13 @@ def quat_to_matrix(q: ArrayLike) -> Array:
         ModelError: wrong shape, or a quaternion of zero norm.
     """
     q = _as_float(q, (4,), "q")
-    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    x0, y0, z0, w0 = np.moveaxis(q, -1, 0)
+    # the norm's sum written out in one order: a numpy reduction associates it by memory
+    # layout, and the compiled closed loop (replay.kernel) repeats these operations bit for bit
+    norm = np.sqrt(x0 * x0 + y0 * y0 + z0 * z0 + w0 * w0)
     if np.any(norm == 0.0) or not np.all(np.isfinite(norm)):
         raise ModelError("q: quaternions must be finite and non-zero")
-    x, y, z, w = np.moveaxis(q / norm, -1, 0)
+    x, y, z, w = x0 / norm, y0 / norm, z0 / norm, w0 / norm
     R = np.empty((*q.shape[:-1], 3, 3))
     R[..., 0, 0] = 1.0 - 2.0 * (y * y + z * z)
     R[..., 0, 1] = 2.0 * (x * y - z * w)

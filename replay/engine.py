@@ -35,10 +35,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from preshape.model import matrix_to_quat, quat_to_matrix
 from preshape.replay.errors import ReplayError
-from preshape.replay.frame_math import master_twist_mm, quat_angle, rotation_to_quat
+from preshape.replay.frame_math import master_twist_mm, quat_angle, rotation_to_quat, stylus_rows
 from preshape.replay.kernel import RECORD_FIELDS, FrameKernel, KernelState
+from preshape.replay.kernel import stylus_rows as kernel_stylus_rows
 from preshape.replay.omni import MASTER_TO_WMRA
 from preshape.replay.reference import ReferenceState
 from preshape.replay.types import (
@@ -60,8 +60,10 @@ __all__ = ["Engine"]
 
 Array = NDArray[np.float64]
 
-#: frames per record block: trials of unknown length grow block by block.
-_BLOCK = 1024
+#: frames per record stage of a lockstep run, and the stage's size in bytes it aims at
+_STAGE_MIN = 4
+_STAGE_MAX = 64
+_STAGE_BYTES = 32 << 20
 _MM_PER_M = 1000.0
 #: frame-trials per span of the open-loop master mapping (keeps its temporaries in cache)
 _TWIST_SPAN = 8192
@@ -101,7 +103,17 @@ class _Layout:
 
 
 class _Recorder:
-    """Per-frame record of B trials, kept in blocks of frames so long runs grow in steps."""
+    """Per-frame record of B trials.
+
+    Lockstep (the closed loop and the numpy open loop): the frame loop writes frame t of every
+    trial into one (B, ·) row of a small *stage* of frames, reused for the whole run; a full
+    stage is copied out, trial by trial, into column chunks of the trials that were running at
+    its first frame. Memory is therefore the frames the trials actually ran (not B × the
+    longest trial, which a time-out makes 10–30× larger), and nothing writes scattered rows
+    into freshly mapped memory (a first touch of a page costs ~1 ms on some virtual machines,
+    more than a frame's arithmetic). Trial-major (the compiled open loop): one (B, ·, T)
+    block the kernel fills; a trial's columns are views of it.
+    """
 
     def __init__(
         self,
@@ -110,13 +122,14 @@ class _Recorder:
         expected_frames: int | None = None,
         *,
         trial_major: bool = False,
+        derive_quaternions: bool = False,
     ) -> None:
         self.batch = batch
         self.layout = layout
-        # a run of known length gets one block of exactly that length
-        self.block = _BLOCK if expected_frames is None else max(1, int(expected_frames))
-        self.blocks: list[tuple[Array, NDArray[np.int64], NDArray[np.bool_]]] = []
         self.n_frames = 0
+        #: the gripper quaternion columns are derived here from the recorded rotations (the
+        #: numpy path; the kernel writes them itself)
+        self.derive_quaternions = derive_quaternions
         #: one (B, ·, T) block filled by the compiled open loop: each field of each trial is
         #: one contiguous run of its frames, so a trial's columns are read back as views,
         #: without a transposing copy of the whole record
@@ -124,64 +137,98 @@ class _Recorder:
         if trial_major:
             if expected_frames is None:
                 raise ReplayError("recorder: a trial-major record needs its number of frames")
-            self.f = np.empty((batch, layout.width, self.block))
-            self.i = np.empty((batch, 2, self.block), dtype=np.int64)
-            self.b = np.empty((batch, 3, self.block), dtype=bool)
-            self.blocks.append((self.f, self.i, self.b))
+            self.f = np.empty((batch, layout.width, expected_frames))
+            self.i = np.empty((batch, 2, expected_frames), dtype=np.int64)
+            self.b = np.empty((batch, 3, expected_frames), dtype=bool)
             return
-        self._new_block()
+        per_frame = max(1, batch * layout.width * 8)
+        self.stage_frames = max(_STAGE_MIN, min(_STAGE_MAX, _STAGE_BYTES // per_frame))
+        # uninitialised: every row a trial reads back is written by its frame
+        self.f = np.empty((self.stage_frames, batch, layout.width))
+        self.i = np.empty((self.stage_frames, batch, 2), dtype=np.int64)
+        self.b = np.empty((self.stage_frames, batch, 3), dtype=bool)
+        self.t0 = 0  # frame index of the stage's first row
+        self.rows = np.zeros(batch, dtype=bool)  # trials running at the stage's first frame
+        self.chunks: list[list[tuple[Array, NDArray[np.int64], NDArray[np.bool_]]]] = [
+            [] for _ in range(batch)
+        ]
+        self.finished = False
 
-    def _new_block(self) -> None:
-        # uninitialised: every row a trial reads back is written by its frame (filling a
-        # block of a big batch first would cost as much as the arithmetic of the frames)
-        self.f = np.empty((self.block, self.batch, self.layout.width))
-        self.i = np.empty((self.block, self.batch, 2), dtype=np.int64)
-        self.b = np.empty((self.block, self.batch, 3), dtype=bool)
-        self.blocks.append((self.f, self.i, self.b))
+    def row(
+        self, t: int, active: NDArray[np.bool_]
+    ) -> tuple[Array, NDArray[np.int64], NDArray[np.bool_]]:
+        """The (B, ·) record rows of frame t, for the trials ``active`` in it.
 
-    def row(self, t: int) -> tuple[Array, NDArray[np.int64], NDArray[np.bool_]]:
-        """The (B, ·) record rows of frame t (allocating a new block when needed)."""
-        k = t % self.block
-        if k == 0 and t > 0:
-            self._new_block()
+        Frames come in order 0, 1, 2, …; a trial that has ended never runs again.
+        """
+        if self.trial_major or self.finished:
+            raise ReplayError("recorder: rows are written only while a lockstep run is going")
+        if t != self.n_frames:
+            raise ReplayError(f"recorder: frame {t} after frame {self.n_frames - 1}")
+        k = t - self.t0
+        if k == self.stage_frames:
+            self._flush()
+            k = 0
+        if k == 0:
+            self.rows = np.array(active, dtype=bool)
         self.n_frames = t + 1
         return self.f[k], self.i[k], self.b[k]
 
-    def finalize(self) -> None:
-        """Derive the gripper quaternions of every recorded frame, block by block."""
-        L = self.layout.slices
-        for k, (f, _, _) in enumerate(self.blocks):
-            filled = min(self.block, self.n_frames - k * self.block)
-            if filled <= 0:
-                break
-            R = f[:filled, :, L["gripper_R"]].reshape(filled * self.batch, 3, 3)
-            # rows of trials that had ended hold garbage, which is never read back
-            with np.errstate(all="ignore"):
-                quat = rotation_to_quat(R)
-            f[:filled, :, L["gripper_q"]] = quat.reshape(filled, self.batch, 4)
+    def _flush(self) -> None:
+        """Copy the stage's frames out to the chunks of the trials it holds."""
+        m = self.n_frames - self.t0
+        rows = np.flatnonzero(self.rows)
+        if m > 0 and rows.size:
+            f = self.f[:m]
+            if self.derive_quaternions:
+                L = self.layout.slices
+                R = f[:, rows, L["gripper_R"]].reshape(m * rows.size, 3, 3)
+                # frames after a trial's end in its last stage hold garbage, never read back
+                with np.errstate(all="ignore"):
+                    quat = rotation_to_quat(R)
+                f[:, rows, L["gripper_q"]] = quat.reshape(m, rows.size, 4)
+            for b in rows:
+                self.chunks[b].append(
+                    (f[:, b].T.copy(), self.i[:m, b].T.copy(), self.b[:m, b].T.copy())
+                )
+        self.t0 = self.n_frames
+
+    def finish(self) -> None:
+        """End a lockstep run: copy out the last, partly filled stage."""
+        if not self.trial_major and not self.finished:
+            self._flush()
+            self.finished = True
 
     def trial(self, b: int, n_frames: int) -> tuple[Array, NDArray[np.int64], NDArray[np.bool_]]:
         """Trial b's first n_frames frames, column-major: (k, T) arrays with contiguous rows.
 
         A trial-major record gives views of its block (the results share it); a lockstep
-        record gives copies gathered from its (T, B, ·) blocks.
+        record gives one copy gathered from the trial's chunks, and then lets them go (each
+        trial is read once, by its result).
         """
         if self.trial_major:
             return self.f[b, :, :n_frames], self.i[b, :, :n_frames], self.b[b, :, :n_frames]
-        pieces: list[tuple[Array, NDArray[np.int64], NDArray[np.bool_]]] = []
-        left = n_frames
-        for f, i, bo in self.blocks:
-            if left <= 0:
-                break
-            n = min(left, self.block)
-            pieces.append((f[:n, b].T, i[:n, b].T, bo[:n, b].T))
-            left -= n
-        return tuple(  # type: ignore[return-value]
-            np.concatenate([p[k] for p in pieces], axis=1)
-            if len(pieces) > 1
-            else np.ascontiguousarray(pieces[0][k])
-            for k in range(3)
+        if not self.finished:
+            raise ReplayError("recorder: a trial is read back after the run has finished")
+        pieces = self.chunks[b]
+        have = sum(p[0].shape[1] for p in pieces)
+        if have < n_frames:
+            raise ReplayError(f"recorder: trial {b} has {have} frames, {n_frames} asked")
+        out = (
+            np.empty((self.layout.width, n_frames)),
+            np.empty((2, n_frames), dtype=np.int64),
+            np.empty((3, n_frames), dtype=bool),
         )
+        at = 0
+        for piece in pieces:
+            if at >= n_frames:
+                break
+            n = min(piece[0].shape[1], n_frames - at)
+            for dst, src in zip(out, piece, strict=True):
+                dst[:, at : at + n] = src[:, :n]
+            at += n
+        self.chunks[b] = []
+        return out
 
 
 class Engine:
@@ -321,7 +368,7 @@ class Engine:
                     toggle_all[t],
                     active_all[t],
                 )
-            state.recorder.finalize()
+            state.recorder.finish()
             if any(tr.master_quat is None for tr in trials):
                 # stylus quaternions for the record, derived once for every frame of the batch
                 master_q = rotation_to_quat(R_all.reshape(-1, 3, 3)).reshape(T_max, B, 4)
@@ -431,26 +478,20 @@ class Engine:
         n_frames = np.zeros(B, dtype=np.int64)
         completed = np.zeros(B, dtype=bool)
         state = _BatchState(self, q0, available)
-        prev_R = prev_p = None
+        stylus = _Stylus(B, self.config.dt, self._M, compiled=self._kernel is not None)
         t = 0
         while active.any():
             view = state.view(t, active)
             cmd = operator.reset(view) if t == 0 else operator(view)
-            R, quat, p, clutch, toggle, done = _check_command(cmd, B, ids, active, prev_R, prev_p)
-            if prev_R is None or prev_p is None:
-                prev_R, prev_p = R, p
-            omega_i, v_mm = master_twist_mm(
-                prev_R, R, prev_p, p, active & ~clutch, self.config.dt, self._M
-            )
+            R_cmd, p_cmd, clutch, toggle, done = _check_command(cmd, B, ids, active)
+            quat, p, omega_i, v_mm = stylus.step(R_cmd, p_cmd, active, clutch)
             state.frame(t, omega_i, v_mm, p, quat, clutch, toggle, active)
-            prev_R, prev_p = R, p
             t += 1
             ended = active & (done | (t >= max_frames))
             completed |= active & done
             n_frames[ended] = t
             active = active & ~ended
-        if state.kernel is None:  # the kernel records the gripper quaternions itself
-            state.recorder.finalize()
+        state.recorder.finish()
         events = operator.events()
         if len(events) != B:
             raise ReplayError(f"operator.events(): expected {B} event lists, got {len(events)}")
@@ -562,7 +603,14 @@ class _BatchState:
     ) -> None:
         self.engine = engine
         self.B = q0.shape[0]
-        self.recorder = _Recorder(self.B, engine._layout, expected_frames, trial_major=trial_major)
+        self.recorder = _Recorder(
+            self.B,
+            engine._layout,
+            expected_frames,
+            trial_major=trial_major,
+            # the kernel writes the gripper quaternions itself
+            derive_quaternions=engine._kernel is None,
+        )
         self.kernel: KernelState | None = None
         self.step: KernelState | ReferenceState
         if engine._kernel is not None:
@@ -614,10 +662,49 @@ class _BatchState:
             toggle: (B,) the user's assistance toggle.
             active: (B,) trials still running.
         """
-        rec_f, rec_i, rec_b = self.recorder.row(t)
+        rec_f, rec_i, rec_b = self.recorder.row(t, active)
         self.step.frame(
             t, omega_i, v_mm, master_p, master_q, clutch, toggle, active, rec_f, rec_i, rec_b
         )
+
+
+class _Stylus:
+    """The closed loop's stylus from frame to frame: the commanded pose as a log holds it,
+    and the master twist between consecutive poses (``frame_math.stylus_rows``; compiled:
+    ``kernel.stylus_rows``, the same bits without a dozen numpy calls per frame)."""
+
+    def __init__(self, B: int, dt: float, M: Array, *, compiled: bool) -> None:
+        self.dt, self.M, self.compiled = dt, M, compiled
+        self.first = True
+        self.R = np.empty((B, 3, 3))
+        self.p = np.empty((B, 3))
+        if compiled:  # the pose of the previous frame and of this one, swapped each frame
+            self.R_next = np.empty((B, 3, 3))
+            self.p_next = np.empty((B, 3))
+            self.quat = np.empty((B, 4))
+            self.omega_i = np.empty((B, 3))
+            self.v_mm = np.empty((B, 3))
+
+    def step(
+        self, R_cmd: Array, p_cmd: Array, active: NDArray[np.bool_], clutch: NDArray[np.bool_]
+    ) -> tuple[Array, Array, Array, Array]:
+        """``(quat, p, omega_i, v_mm)`` of this frame's command (arrays reused next frame)."""
+        first, self.first = self.first, False
+        if not self.compiled:
+            R, quat, p, omega_i, v_mm = stylus_rows(
+                first, R_cmd, p_cmd, active, clutch, self.R, self.p, self.dt, self.M
+            )
+            self.R, self.p = R, p
+            return quat, p, omega_i, v_mm
+        c = np.ascontiguousarray
+        kernel_stylus_rows(
+            first, c(R_cmd, dtype=np.float64), c(p_cmd, dtype=np.float64),
+            c(active, dtype=np.bool_), c(clutch, dtype=np.bool_), self.R, self.p, self.dt,
+            self.M, self.R_next, self.quat, self.p_next, self.omega_i, self.v_mm,
+        )  # fmt: skip
+        self.R, self.R_next = self.R_next, self.R
+        self.p, self.p_next = self.p_next, self.p
+        return self.quat, self.p, self.omega_i, self.v_mm
 
 
 def _check_command(
@@ -625,14 +712,8 @@ def _check_command(
     B: int,
     ids: list[str],
     active: NDArray[np.bool_],
-    prev_R: Array | None,
-    prev_p: Array | None,
-) -> tuple[Array, Array, Array, NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
-    """Validate an operator command and pass its stylus pose through the logged form.
-
-    Rows of ended trials are replaced by the previous pose (no increment). The stylus
-    orientation goes rotation → quaternion → rotation, the representation a log stores, so an
-    open-loop replay of the recorded run reproduces it bit for bit.
+) -> tuple[Array, Array, NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
+    """Validate an operator command: ``(stylus_R, stylus_p_m, clutch, toggle, done)``.
 
     Raises:
         ReplayError: wrong shapes, or non-finite values in a running trial (names it).
@@ -652,11 +733,7 @@ def _check_command(
             f"operator command: non-finite stylus pose for trial(s) "
             f"{[ids[b] for b in np.flatnonzero(bad)]}"
         )
-    if prev_R is not None and prev_p is not None:
-        R = np.where(active[:, None, None], R, prev_R)
-        p = np.where(active[:, None], p, prev_p)
-    quat = matrix_to_quat(R)
-    return quat_to_matrix(quat), quat, p, flags[0], flags[1], flags[2]
+    return R, p, flags[0], flags[1], flags[2]
 
 
 def _divergence(frames: dict[str, np.ndarray], logged: LoggedTrial) -> dict[str, float]:

@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from preshape.model import quat_to_matrix
+
 __all__ = [
     "master_twist_mm",
     "master_twist_si",
@@ -21,6 +23,7 @@ __all__ = [
     "quat_angle",
     "rotation_increment_rows",
     "rotation_to_quat",
+    "stylus_rows",
 ]
 
 Array = NDArray[np.float64]
@@ -161,3 +164,52 @@ def rotation_to_quat(R: Array) -> Array:
     norm = np.sqrt(x * x + y * y + z * z + w * w)
     q /= np.where(w < 0.0, -norm, norm)[..., None]  # canonical sign: w ≥ 0
     return q
+
+
+def stylus_rows(
+    first: bool,
+    R_cmd: Array,
+    p_cmd: Array,
+    active: NDArray[np.bool_],
+    clutch: NDArray[np.bool_],
+    prev_R: Array | None,
+    prev_p: Array | None,
+    dt: float,
+    master_to_wmra: Array,
+) -> tuple[Array, Array, Array, Array, Array]:
+    """The closed loop's operator command of one frame, as a log holds it, and its twist.
+
+    A running row (every row on the first frame) takes the commanded stylus pose, an ended
+    row keeps its previous one. The orientation goes rotation → quaternion
+    (:func:`rotation_to_quat`) → rotation (``model.quat_to_matrix``), the representation a
+    log stores, so an open-loop replay of the recorded run reproduces it bit for bit. The
+    twist (:func:`master_twist_mm`) is between the previous and this pose: zero on the first
+    frame, for ended rows and while the clutch is pressed. ``replay.kernel.stylus_rows`` is
+    the compiled twin (tested equal bit for bit).
+
+    Args:
+        first: the trials' first frame (no previous pose).
+        R_cmd: (B, 3, 3) commanded stylus orientations.
+        p_cmd: (B, 3) commanded stylus positions (m).
+        active: (B,) trials still running.
+        clutch: (B,) clutch pressed.
+        prev_R: (B, 3, 3) last frame's stylus orientations (None on the first frame).
+        prev_p: (B, 3) last frame's stylus positions (None on the first frame).
+        dt: control period (s).
+        master_to_wmra: (3, 3) axis map.
+
+    Returns:
+        ``(R, quat, p, omega_i rad/s, v mm/s)``, each (B, ·).
+    """
+    if first or prev_R is None or prev_p is None:
+        R, p = R_cmd, p_cmd
+    else:
+        R = np.where(active[:, None, None], R_cmd, prev_R)
+        p = np.where(active[:, None], p_cmd, prev_p)
+    quat = rotation_to_quat(R)
+    R = quat_to_matrix(quat)
+    p = np.array(p, dtype=np.float64)
+    if first or prev_R is None or prev_p is None:
+        prev_R, prev_p = R, p
+    omega_i, v_mm = master_twist_mm(prev_R, R, prev_p, p, active & ~clutch, dt, master_to_wmra)
+    return R, quat, p, omega_i, v_mm

@@ -692,6 +692,60 @@ def frame_batch(
     )  # fmt: skip
 
 
+@_jit(_HOT)
+def stylus_rows(
+    first, R_cmd, p_cmd, active, clutch, prev_R, prev_p, dt, M, R_out, q_out, p_out, omega_i, v_mm
+):  # pragma: no cover - compiled
+    """The closed loop's operator command of one frame, every row: what a log would hold,
+    and the master twist it drives (``replay.frame_math.stylus_rows``, bit for bit).
+
+    A running row (every row on the first frame) takes the commanded stylus pose, an ended
+    row keeps its previous one. The orientation goes rotation → quaternion (Shepperd, as
+    :func:`_quat`) → rotation (``model.quat_to_matrix``), the representation a log stores,
+    so an open-loop replay of the recorded run reproduces it bit for bit. The twist is the
+    master mapping between the previous and this pose, zero on the first frame, for ended
+    rows and while the clutch is pressed. Outputs are (B, ·) arrays written in place.
+    """
+    for b in range(R_cmd.shape[0]):
+        take = first or active[b]
+        R = R_cmd[b] if take else prev_R[b]
+        p = p_cmd[b] if take else prev_p[b]
+        _quat(
+            R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2],
+            q_out[b], 0,
+        )  # fmt: skip
+        _quat_matrix(q_out[b], R_out[b])
+        for c in range(3):
+            p_out[b, c] = p[c]
+        if first:
+            _master_twist(
+                R_out[b], R_out[b], p_out[b], p_out[b], active[b] and not clutch[b], dt, M,
+                omega_i[b], v_mm[b],
+            )  # fmt: skip
+        else:
+            _master_twist(
+                prev_R[b], R_out[b], prev_p[b], p_out[b], active[b] and not clutch[b], dt, M,
+                omega_i[b], v_mm[b],
+            )  # fmt: skip
+
+
+@_jit(_INLINE)
+def _quat_matrix(q, R):  # pragma: no cover - compiled
+    """``model.quat_to_matrix`` of one quaternion (normalised first), its operations in order."""
+    x0, y0, z0, w0 = q[0], q[1], q[2], q[3]
+    norm = math.sqrt(x0 * x0 + y0 * y0 + z0 * z0 + w0 * w0)
+    x, y, z, w = x0 / norm, y0 / norm, z0 / norm, w0 / norm
+    R[0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    R[0, 1] = 2.0 * (x * y - z * w)
+    R[0, 2] = 2.0 * (x * z + y * w)
+    R[1, 0] = 2.0 * (x * y + z * w)
+    R[1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    R[1, 2] = 2.0 * (y * z - x * w)
+    R[2, 0] = 2.0 * (x * z - y * w)
+    R[2, 1] = 2.0 * (y * z + x * w)
+    R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
+
+
 @_jit(_JIT)
 def open_loop_batch(
     lengths,

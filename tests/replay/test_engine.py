@@ -314,3 +314,36 @@ def test_the_engine_builds_the_arm_its_config_names(conf, compiled):
     eng = Engine(kit.hmm(conf), conf, cfg, compiled=compiled)
     assert (eng.wmra.table, eng.wmra.rate_clamp) == ("2010", "per_joint")
     np.testing.assert_array_equal(eng.wmra.d_mm, WMRA("2010").d_mm)
+
+
+@pytest.mark.parametrize("width", [3, 40])
+def test_the_lockstep_record_keeps_each_trials_frames_and_only_those(width):
+    """Trials of very different lengths (a time-out among quick ones): each reads back
+    exactly the frames written for it, across stage boundaries, and the record holds about
+    the frames the trials ran, not batch × the longest trial."""
+    from preshape.replay.engine import _Layout, _Recorder
+
+    layout = _Layout(2)
+    layout.width = width  # a narrow or wide row; the recorder only needs the width
+    lengths = np.array([5, 1000, 64, 65, 1])
+    rec = _Recorder(len(lengths), layout)
+    S = rec.stage_frames
+    for t in range(int(lengths.max())):
+        active = t < lengths
+        f, i, b = rec.row(t, active)
+        # every row is written, as a kernel writes its rows; ended rows hold garbage
+        f[:] = np.where(active[:, None], t + 1000.0 * np.arange(len(lengths))[:, None], -1.0)
+        i[:] = np.where(active[:, None], t, -1)
+        b[:] = active[:, None]
+    rec.finish()
+    held = sum(c[0].shape[1] for chunks in rec.chunks for c in chunks)
+    assert held <= int(sum(-(-n // S) * S for n in lengths))
+    for k, n in enumerate(lengths):
+        f, i, b = rec.trial(k, int(n))
+        assert f.shape == (width, n)
+        assert f.flags.c_contiguous
+        assert (f == (np.arange(n) + 1000.0 * k)[None, :]).all()
+        assert (i == np.arange(n)[None, :]).all()
+        assert b.all()
+    with pytest.raises(ReplayError, match="after frame"):
+        _Recorder(2, layout).row(3, np.ones(2, dtype=bool))

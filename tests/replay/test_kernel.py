@@ -26,8 +26,9 @@ from hypothesis import strategies as st
 from preshape.model import quat_to_matrix
 from preshape.model.online import windowed_intention
 from preshape.replay import Engine, EngineConfig, ReplayError
-from preshape.replay.frame_math import master_twist_mm
+from preshape.replay.frame_math import master_twist_mm, stylus_rows
 from preshape.replay.kernel import _master_twist, _windowed_intention, chain_batch
+from preshape.replay.kernel import stylus_rows as kernel_stylus_rows
 from preshape.replay.omni import MASTER_TO_WMRA
 from preshape.replay.types import DECODERS, RULES, SCALING_MODES, WMRA_RATE_CLAMPS, WMRA_TABLES
 from preshape.replay.wmra import QDOT_MAX, WMRA
@@ -258,6 +259,61 @@ def test_the_kernels_master_mapping_is_master_twist_mm_bit_for_bit(
     _master_twist(R[0], R[1], p[0], p[1], moving, dt, M, w_k, v_k)
     assert w_k.tobytes() == omega[0].tobytes()
     assert v_k.tobytes() == v[0].tobytes()
+
+
+def _rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Random rotations, with half turns and the identity among them (Shepperd's branches)."""
+    q = rng.normal(size=(n, 4))
+    q[0] = (0.0, 0.0, 0.0, 1.0)
+    q[1] = (1.0, 0.0, 0.0, 0.0)
+    q[2] = (0.0, 0.6, 0.8, 0.0)
+    q[3] = (0.5, 0.5, 0.5, 0.5)
+    return quat_to_matrix(q)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    B=st.integers(4, 9),
+    rate_hz=st.sampled_from([100.0, 450.0, 1000.0]),
+)
+def test_the_compiled_stylus_command_is_the_numpy_one_bit_for_bit(seed, B, rate_hz):
+    """Three frames of a closed loop's stylus (the first, then with rows ended and clutched):
+    the compiled roundtrip through the logged quaternion and the twist it drives have the
+    bits of ``frame_math.stylus_rows`` — so the open-loop replay of a closed-loop log, which
+    rebuilds the orientation with ``model.quat_to_matrix``, reproduces it."""
+    rng = np.random.default_rng(seed)
+    M = np.ascontiguousarray(MASTER_TO_WMRA, dtype=np.float64)
+    dt = 1.0 / rate_hz
+    prev_n = None
+    R_k, R_next = np.empty((B, 3, 3)), np.empty((B, 3, 3))
+    p_k, p_next = np.empty((B, 3)), np.empty((B, 3))
+    q_k, w_k, v_k = np.empty((B, 4)), np.empty((B, 3)), np.empty((B, 3))
+    active = np.ones(B, dtype=bool)
+    for frame in range(3):
+        R_cmd = _rotations(rng, B)
+        p_cmd = rng.normal(scale=0.1, size=(B, 3))
+        clutch = rng.random(B) < 0.3
+        if frame:
+            active &= rng.random(B) < 0.7
+        first = frame == 0
+        prev_R, prev_p = (None, None) if prev_n is None else prev_n
+        R_n, quat_n, p_n, w_n, v_n = stylus_rows(
+            first, R_cmd, p_cmd, active, clutch, prev_R, prev_p, dt, M
+        )
+        kernel_stylus_rows(
+            first, R_cmd, p_cmd, active, clutch, R_k, p_k, dt, M, R_next, q_k, p_next, w_k, v_k
+        )
+        live = active | first
+        for got, want in ((R_next, R_n), (q_k, quat_n), (p_next, p_n)):
+            assert got[live].tobytes() == want[live].tobytes()
+        assert w_k.tobytes() == w_n.tobytes()
+        assert v_k.tobytes() == v_n.tobytes()
+        # what a log stores rebuilds the same orientation
+        assert quat_to_matrix(q_k)[live].tobytes() == R_next[live].tobytes()
+        prev_n = (R_n, p_n)
+        R_k, R_next = R_next, R_k
+        p_k, p_next = p_next, p_k
 
 
 @pytest.mark.parametrize("table", WMRA_TABLES)
