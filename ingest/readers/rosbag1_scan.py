@@ -14,7 +14,7 @@ from __future__ import annotations
 import bz2
 import os
 import struct
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import lz4.frame
 
@@ -24,7 +24,7 @@ if TYPE_CHECKING:
     from collections.abc import Callable, Iterator
     from io import BufferedReader
 
-__all__ = ["BagScan"]
+__all__ = ["BagScan", "bounded_chunks"]
 
 _OP_MSG, _OP_BAG_HEADER, _OP_CHUNK, _OP_CONNECTION = 0x02, 0x03, 0x05, 0x07
 _U32 = struct.Struct("<I")
@@ -32,27 +32,106 @@ _U32 = struct.Struct("<I")
 MAX_CHUNK_BYTES = 256 << 20
 
 
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
-    """A chunk's records, never more than the ``size`` its header declares (plus one byte, to
-    see a lie): a compressed chunk cannot grow past what was checked (issue 12)."""
+def _max_chunk_bytes() -> int:
     raw = os.environ.get("PRESHAPE_MAX_CHUNK_BYTES", "")
-    most = int(raw) if raw.isdigit() else MAX_CHUNK_BYTES
+    return int(raw) if raw.isdigit() else MAX_CHUNK_BYTES
+
+
+def _check_declared(size: int) -> None:
+    most = _max_chunk_bytes()
     if size > most:
         raise _ScanError(
             f"chunk declares {size} uncompressed bytes, more than {most} "
             "(set PRESHAPE_MAX_CHUNK_BYTES to allow more)"
         )
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    """A chunk's records, never more than the ``size`` its header declares (plus one byte, to
+    see a lie): a compressed chunk cannot grow past what was checked (issue 12). A second
+    compressed stream after the first (``bz2.decompress`` would inflate it too) is a lie as
+    well: the chunk then holds more than it declares."""
+    _check_declared(size)
     if compression == "none":
         out = data
-    elif compression == "bz2":
-        out = bz2.BZ2Decompressor().decompress(data, max_length=size + 1)
-    elif compression == "lz4":
-        out = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=size + 1)
+    elif compression in ("bz2", "lz4"):
+        dec = bz2.BZ2Decompressor() if compression == "bz2" else lz4.frame.LZ4FrameDecompressor()
+        out = dec.decompress(data, max_length=size + 1)
+        if len(out) > size or (len(out) == size and not dec.eof):
+            raise _ScanError(f"chunk's {compression} data inflate past the {size} bytes declared")
+        if dec.eof and dec.unused_data:
+            raise _ScanError(f"chunk holds more {compression} data after its stream ends")
     else:
         raise _ScanError(f"unknown chunk compression {compression!r}")
     if len(out) != size:
         raise _ScanError(f"chunk holds {len(out)} bytes, its header declares {size}")
     return out
+
+
+class ChunkBoundError(Exception):
+    """An indexed bag's chunk declares more than may be read (the message says what)."""
+
+
+def bounded_chunks(fh: BufferedReader, file_size: int, chunks: dict[int, Any]) -> dict[int, Any]:
+    """rosbags' chunk table of an indexed bag, each chunk's decompressor bounded by its header.
+
+    rosbags inflates a chunk with ``bz2.decompress``/``lz4.frame.decompress``, which grow to
+    whatever the data expand to (a 16 KB chunk can claim hundreds of MiB). Each chunk record's
+    own header is read here (``compression``, ``size``): a declared size over the limit, or
+    data running past the file, is refused before anything is read; the decompressor that
+    replaces rosbags' stops one byte past the declared size and refuses a chunk that lies.
+
+    Args:
+        fh: the bag file.
+        file_size: its size in bytes.
+        chunks: ``rosbags.rosbag1.Reader.chunks`` (position → ``Chunk(datasize, datapos,
+            decompressor)``).
+
+    Raises:
+        ChunkBoundError: a chunk header that cannot be read, or sizes that cannot be.
+    """
+    out: dict[int, Any] = {}
+    for pos, chunk in chunks.items():
+        try:
+            fh.seek(pos)
+            fields, _ = next(_records_head(fh.read, file_size))
+            compression = fields.get("compression", b"").decode("ascii", "replace")
+            (size,) = _U32.unpack(fields["size"]) if len(fields.get("size", b"")) == 4 else (-1,)
+            if size < 0:
+                raise _ScanError("chunk header has no 4-byte size field")
+            _check_declared(size)
+            if chunk.datapos + chunk.datasize > file_size:
+                raise _ScanError(
+                    f"chunk data of {chunk.datasize} bytes run past the end of the file"
+                )
+        except (_ScanError, StopIteration, OSError) as exc:
+            raise ChunkBoundError(f"chunk at byte {pos}: {exc or 'header cut short'}") from None
+
+        def inflate(data: bytes, compression: str = compression, size: int = size) -> bytes:
+            try:
+                return _decompress(compression, data, size)
+            except _ScanError as exc:
+                raise ChunkBoundError(str(exc)) from None
+
+        out[pos] = chunk._replace(decompressor=inflate)
+    return out
+
+
+def _records_head(
+    read: Callable[[int], bytes], limit: int
+) -> Iterator[tuple[dict[str, bytes], int]]:
+    """The header fields of the record at the current position, and its data length."""
+    head = read(4)
+    if len(head) < 4:
+        raise _ScanError("record cut short")
+    (n,) = _U32.unpack(head)
+    if n > limit:
+        raise _ScanError(f"header of {n} bytes is longer than the file")
+    header = read(n)
+    size = read(4)
+    if len(header) < n or len(size) < 4:
+        raise _ScanError("record cut short")
+    yield _fields(header), _U32.unpack(size)[0]
 
 
 class _ScanError(Exception):

@@ -23,7 +23,7 @@ from rosbags.rosbag2 import Reader as Reader2
 
 from preshape.ingest.errors import IngestError
 from preshape.ingest.readers.base import Channel, LogReader, library_errors
-from preshape.ingest.readers.rosbag1_scan import BagScan
+from preshape.ingest.readers.rosbag1_scan import BagScan, ChunkBoundError, bounded_chunks
 from preshape.ingest.typestores import normalize_type
 
 if TYPE_CHECKING:
@@ -97,6 +97,13 @@ class Ros1Reader(_RosbagsReader):
             self._open_scan(exc)
             return
         self._stack.callback(reader.close)
+        try:
+            fh = self._stack.enter_context(open(self.path, "rb"))  # noqa: SIM115
+            reader.chunks = bounded_chunks(fh, self.path.stat().st_size, reader.chunks)
+        except ChunkBoundError as exc:
+            raise IngestError(f"{self.path}: {exc}") from None
+        except OSError as exc:
+            raise IngestError(f"{self.path}: cannot open ({exc})") from exc
         self._register([reader])
 
     def _open_scan(self, cause: Exception) -> None:

@@ -402,10 +402,48 @@ def test_a_ros1_chunk_never_decompresses_past_its_declared_size() -> None:
     zeros = b"\0" * 1_000_000
     for compression, packed in (("lz4", lz4.frame.compress(zeros)), ("bz2", bz2.compress(zeros))):
         assert _decompress(compression, packed, len(zeros)) == zeros
-        with pytest.raises(_ScanError, match="chunk holds 1001 bytes, its header declares 1000"):
+        with pytest.raises(_ScanError, match="inflate past the 1000 bytes declared"):
             _decompress(compression, packed, 1000)
         with pytest.raises(_ScanError, match="PRESHAPE_MAX_CHUNK_BYTES"):
             _decompress(compression, packed, 600 << 20)
+        # a second stream after the declared one (bz2.decompress would inflate it too)
+        with pytest.raises(_ScanError, match=r"more .* data after its stream ends"):
+            _decompress(compression, packed + packed, len(zeros))
+
+
+def _ros1_bag_with_a_chunk_size(path: Path, declared: int) -> None:
+    """An indexed, bz2-compressed ROS 1 bag whose first chunk header's ``size`` is changed."""
+    write_log(
+        path, [TrialSpec("B01-test-000", n_frames=200)], fmt="bag", compression="bz2",
+        chunk_size=4096,
+    )  # fmt: skip
+    data = bytearray(path.read_bytes())
+    at = data.index(b"size=", data.index(b"compression=bz2"))
+    struct.pack_into("<I", data, at + 5, declared)
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    ("declared", "message"),
+    [
+        (500 << 20, "declares 524288000 uncompressed bytes, more than"),
+        (100, "inflate past the 100 bytes declared"),
+    ],
+)
+def test_an_indexed_ros1_chunk_is_bounded_by_its_declared_size(
+    tmp_path: Path, declared: int, message: str
+) -> None:
+    """rosbags inflates a chunk to whatever it expands to; preshape checks each chunk header of
+    an indexed bag before reading and stops inflating one byte past what it declares."""
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    _ros1_bag_with_a_chunk_size(logs / "bomb.bag", declared)
+    _, by_file, trials = _ingest(logs, tmp_path / "out")
+    outcome = by_file["bomb.bag"]
+    assert outcome.status == "failed"
+    assert message in outcome.error
+    assert "bomb.bag" in outcome.error
+    assert "B01-test-000" not in trials.index
 
 
 def test_a_message_stamped_at_the_int64_maximum_is_said_not_silently_dropped(
