@@ -27,6 +27,7 @@ error to the target *and* to every other configuration (``start_poses.*_other_de
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -301,6 +302,33 @@ def _bool(fields: Fields, key: str, default: bool) -> bool:
     return v
 
 
+#: the largest count a study file may give for subjects or trials per cell
+_MAX_COUNT = 100_000
+#: trials a study may expand to (``PRESHAPE_MAX_STUDY_TRIALS``): 80 subjects of the paper's
+#: protocol are ~5,100; a million is beyond one machine's day
+MAX_STUDY_TRIALS = 1_000_000
+
+
+def _check_study_size(study: Study, path: Path | str) -> None:
+    """Refuse a study whose trial list would not fit before it is expanded (issue 12)."""
+    raw = os.environ.get("PRESHAPE_MAX_STUDY_TRIALS", "")
+    if raw and not raw.isdigit():
+        raise DatasetError(f"PRESHAPE_MAX_STUDY_TRIALS={raw!r}: expected a whole number")
+    limit = int(raw) if raw else MAX_STUDY_TRIALS
+    per_conf = (
+        study.train_per_configuration
+        + study.test_per_configuration
+        + len(study.compare_modes) * study.compare_per_mode_configuration
+    )
+    n_conf = len(study.scene().configurations.names)
+    total = study.n_subjects * n_conf * per_conf
+    if total > limit:
+        raise DatasetError(
+            f"{path}: {study.n_subjects} subjects x {n_conf} configurations x {per_conf} trials "
+            f"= {total} trials, more than {limit} (set PRESHAPE_MAX_STUDY_TRIALS to allow more)"
+        )
+
+
 def load_study(name_or_path: str | Path) -> Study:
     """Read and validate a study file.
 
@@ -380,13 +408,13 @@ def load_study(name_or_path: str | Path) -> Study:
         )
     paired = _bool(compare, "paired", True)
     key_on = _bool(assistance, "key_initially_on", False)
-    test_n = test.int("per_configuration", 10)
+    test_n = test.int("per_configuration", 10, maximum=_MAX_COUNT)
     near, far = test.int("near", test_n // 2), test.int("far", test_n - test_n // 2)
     if near + far != test_n:
         raise DatasetError(
             f"{test.where}: near ({near}) + far ({far}) must equal per_configuration ({test_n})"
         )
-    n_cmp = compare.int("per_mode_configuration", 6)
+    n_cmp = compare.int("per_mode_configuration", 6, maximum=_MAX_COUNT)
     n_changes = compare.int("changes", n_cmp // 2)
     if n_changes > n_cmp:
         raise DatasetError(
@@ -397,13 +425,13 @@ def load_study(name_or_path: str | Path) -> Study:
         description=top.str("description", ""),
         seed=seed,
         scene_name=top.str("scene"),
-        n_subjects=top.int("subjects", minimum=1),
+        n_subjects=top.int("subjects", minimum=1, maximum=_MAX_COUNT),
         configurations=(),
-        control_hz=rates.float("control_hz", 450.0),
-        tf_hz=rates.float("tf_hz", 30.0),
-        max_duration_s=trial.float("max_duration_s", 60.0),
-        tolerance_deg=trial.float("tolerance_deg", 6.0),
-        dwell_s=trial.float("dwell_s", 0.5),
+        control_hz=rates.float("control_hz", 450.0, maximum=10_000.0),
+        tf_hz=rates.float("tf_hz", 30.0, maximum=10_000.0),
+        max_duration_s=trial.float("max_duration_s", 60.0, maximum=3600.0),
+        tolerance_deg=trial.float("tolerance_deg", 6.0, maximum=90.0),
+        dwell_s=trial.float("dwell_s", 0.5, maximum=60.0),
         near_deg=starts.range("near_deg", 0.0, 180.0),
         far_deg=starts.range("far_deg", 0.0, 180.0),
         random_deg=starts.range("random_deg", 0.0, 180.0),
@@ -413,7 +441,7 @@ def load_study(name_or_path: str | Path) -> Study:
         home_spread_deg=starts.range("home_spread_deg", 0.0, 180.0, [0.0, 60.0]),
         min_manipulability=starts.float("min_manipulability", 5.0e7),
         min_joint_margin_deg=starts.float("min_joint_margin_deg", 5.0, positive=False),
-        train_per_configuration=train.int("per_configuration", 10, minimum=1),
+        train_per_configuration=train.int("per_configuration", 10, minimum=1, maximum=_MAX_COUNT),
         test_per_configuration=test_n,
         test_near=near,
         test_far=far,
@@ -431,6 +459,7 @@ def load_study(name_or_path: str | Path) -> Study:
         path=path,
         raw=data,
     )
+    _check_study_size(study, path)
     if study.tolerance_deg >= study.near_deg[0]:
         raise DatasetError(
             f"{path}.trial.tolerance_deg: {study.tolerance_deg} must be below the smallest start "

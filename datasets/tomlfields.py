@@ -102,22 +102,46 @@ class Fields:
     # The getters named str, int and float shadow the builtins in the rest of the class body,
     # so the annotations below spell them builtins.str, builtins.int, builtins.float.
     def int(
-        self, key: builtins.str, default: builtins.int | None = None, minimum: builtins.int = 0
+        self,
+        key: builtins.str,
+        default: builtins.int | None = None,
+        minimum: builtins.int = 0,
+        maximum: builtins.int | None = None,
     ) -> builtins.int:
-        """An integer (not a bool) of at least ``minimum``."""
-        expected = f"an integer >= {minimum}"
+        """An integer (not a bool) of at least ``minimum`` (and at most ``maximum``)."""
+        expected = (
+            f"an integer >= {minimum}"
+            if maximum is None
+            else f"an integer in [{minimum}, {maximum}]"
+        )
         v = self.get(key, default, expected)
-        if not isinstance(v, int) or isinstance(v, bool) or v < minimum:
+        if (
+            not isinstance(v, int)
+            or isinstance(v, bool)
+            or v < minimum
+            or (maximum is not None and v > maximum)
+        ):
             raise DatasetError(f"{self.where}.{key}: expected {expected}, got {v!r}")
         return v
 
     def float(
-        self, key: builtins.str, default: builtins.float | None = None, positive: bool = True
+        self,
+        key: builtins.str,
+        default: builtins.float | None = None,
+        positive: bool = True,
+        maximum: builtins.float | None = None,
     ) -> builtins.float:
-        """A finite number, by default also > 0."""
+        """A finite number, by default also > 0 (and at most ``maximum``)."""
         expected = "a positive number" if positive else "a finite number"
+        if maximum is not None:
+            expected += f" <= {maximum:g}"
         v = self.get(key, default, expected)
-        if not _is_number(v) or not math.isfinite(float(v)) or (positive and float(v) <= 0):
+        if (
+            not _is_number(v)
+            or not math.isfinite(float(v))
+            or (positive and float(v) <= 0)
+            or (maximum is not None and float(v) > maximum)
+        ):
             raise DatasetError(f"{self.where}.{key}: expected {expected}, got {v!r}")
         return float(v)
 

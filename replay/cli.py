@@ -36,7 +36,7 @@ from preshape.io import (
 from preshape.replay.errors import ReplayError
 from preshape.replay.executors import EXECUTORS, EngineFactory, iter_trials
 from preshape.replay.resample import MASTER_ESTIMATORS
-from preshape.replay.types import DECODERS, SCALING_MODES, EngineConfig, TrialResult
+from preshape.replay.types import DECODERS, MAX_SCALE, SCALING_MODES, EngineConfig, TrialResult
 
 if TYPE_CHECKING:
     from preshape.model import GaussianHMM, GraspConfigurations
@@ -58,7 +58,7 @@ _CONFIG_OVERRIDES = {
 #: what a run folder written before output markers existed holds
 _RUN_LEGACY = ("run.json", "trials.parquet")
 #: largest --s-up / --s-down accepted (the paper's s_up is 3)
-_MAX_SCALE = 100.0
+_MAX_SCALE = MAX_SCALE
 #: largest --window accepted (frames; the paper's is 100)
 _MAX_WINDOW = 1_000_000
 

@@ -40,6 +40,9 @@ RULES = ("majority", "mean")
 WMRA_TABLES = ("2014", "2010")
 WMRA_RATE_CLAMPS = ("scale", "per_joint")
 
+#: the largest scaling factor s_up or s_down accepted (eq. 12; the paper's are 3 and 0.2)
+MAX_SCALE = 100.0
+
 ReplayMode = Literal["fidelity", "counterfactual", "closed-loop"]
 Array = NDArray[np.float64]
 
@@ -113,14 +116,35 @@ class EngineConfig:
             raise ReplayError(
                 f"EngineConfig.wmra_qdot_max: expected a positive rate, got {self.wmra_qdot_max}"
             )
-        for name in ("s_up", "s_down", "filter_threshold"):
+        for name in ("s_up", "s_down"):
             value = getattr(self, name)
-            if not math.isfinite(value):
-                raise ReplayError(f"EngineConfig.{name}: expected a finite number, got {value}")
-        if not (math.isfinite(self.max_duration_s) and self.max_duration_s > 0.0):
+            if not (math.isfinite(value) and 0.0 < value <= MAX_SCALE):
+                raise ReplayError(
+                    f"EngineConfig.{name}: expected a factor in (0, {MAX_SCALE:g}], got {value}"
+                )
+        if self.s_down > self.s_up:
+            # eq. 12 scales up along the intended direction and down across it
             raise ReplayError(
-                f"EngineConfig.max_duration_s: expected a positive duration, "
+                f"EngineConfig: s_down {self.s_down} is above s_up {self.s_up} "
+                "(eq. 12 needs s_down <= s_up)"
+            )
+        if not (math.isfinite(self.max_duration_s) and 0.0 < self.max_duration_s <= 3600.0):
+            raise ReplayError(
+                f"EngineConfig.max_duration_s: expected a duration in (0, 3600] s, "
                 f"got {self.max_duration_s}"
+            )
+        if self.rate_hz > 10_000.0:
+            raise ReplayError(
+                f"EngineConfig.rate_hz: expected at most 10000 Hz, got {self.rate_hz}"
+            )
+        if self.window > 1_000_000:
+            raise ReplayError(
+                f"EngineConfig.window: expected an integer in [1, 1000000], got {self.window}"
+            )
+        if self.wmra_qdot_max > 100.0:
+            raise ReplayError(
+                f"EngineConfig.wmra_qdot_max: expected a rate in (0, 100] rad/s, "
+                f"got {self.wmra_qdot_max}"
             )
 
     @property

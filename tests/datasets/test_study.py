@@ -94,6 +94,9 @@ def _copy(tmp_path: Path, old: str, new: str) -> Path:
         ("tolerance_deg = 6.0", "tolerance_deg = 15.0", "trial.tolerance_deg"),
         ("[trial]", "[trail]", "unknown field"),
         ("subjects = 2", "subjects = 2\nconfigurations = ['knob', 'handle']", "configurations"),
+        ("subjects = 2", "subjects = 1000000000", "subjects: expected an integer in [1, 100000]"),
+        ("control_hz = 450.0", "control_hz = 1e9", "control_hz: expected a positive number <="),
+        ("subjects = 2", "subjects = 90000", "trials, more than 1000000"),
     ],
 )
 def test_bad_study_files_name_the_file_and_field(

@@ -372,7 +372,7 @@ def test_the_operator_only_consumes_what_a_user_sees_even_with_absurd_scaling(
         q0 = np.array([f[f"q_{j}"][0] for j in range(7)])
         trials.append(ClosedLoopTrial(s.trial_id, s.trial_index, study.seed, q0, True, 4.0))
     seen: set[str] = set()
-    cfg = EngineConfig(rate_hz=study.control_hz, s_up=1e6, s_down=1e-6, max_duration_s=4.0)
+    cfg = EngineConfig(rate_hz=study.control_hz, s_up=100.0, s_down=0.01, max_duration_s=4.0)
     results = Engine(smoke_run.hmm, conf, cfg).run_closed_loop(
         trials, _Watched(factory(trials), seen)
     )

@@ -303,6 +303,18 @@ def test_engine_config_validates_and_round_trips():
         EngineConfig(scaling_mode="sideways")
     with pytest.raises(ReplayError, match="wmra_rate_clamp"):
         EngineConfig(wmra_rate_clamp="none")
+    # impossible values, however they arrive (a sweep file, a run's JSON), name their range
+    for bad, message in (
+        ({"s_up": -1.0}, r"s_up: expected a factor in \(0, 100\], got -1.0"),
+        ({"s_down": 0.0}, r"s_down: expected a factor in \(0, 100\]"),
+        ({"s_up": 0.1, "s_down": 4.0}, "s_down 4.0 is above s_up 0.1"),
+        ({"window": 10**9}, r"window: expected an integer in \[1, 1000000\]"),
+        ({"rate_hz": 1e9}, "rate_hz: expected at most 10000 Hz"),
+        ({"max_duration_s": 1e12}, r"max_duration_s: expected a duration in \(0, 3600\]"),
+        ({"wmra_qdot_max": 1e6}, "wmra_qdot_max: expected a rate in"),
+    ):
+        with pytest.raises(ReplayError, match=message):
+            EngineConfig.from_dict({**cfg.to_dict(), **bad})
     # a config written before the rate clamp was an option reads back with the default
     old = {k: v for k, v in cfg.to_dict().items() if k != "wmra_rate_clamp"}
     assert EngineConfig.from_dict(old).wmra_rate_clamp == "scale"
