@@ -183,7 +183,7 @@ replay-trial: $(MODEL) | $(STAMP) ## replay one trial: make replay-trial TRIAL=<
 # dwell drawn from the priors of SENSITIVITY (each with its source), the comparison phase run for
 # every sample (Morris by default; METHOD=sobol for S1/ST), on a Dask LocalCluster of WORKERS
 # processes or SCHEDULER=tcp://HOST:PORT. Resumable: the runs stay in data/sensitivity/<name>/;
-# the report goes to reports/sensitivity/<name>/. The default prior takes ~15 min on 2 cores.
+# the report goes to reports/sensitivity/<name>/. The default prior takes ~11 min on 2 cores.
 SENSITIVITY ?= sweeps/specs/sensitivity.toml
 METHOD ?=
 SCHEDULER ?=
