@@ -149,7 +149,10 @@ def trial_figure(
     other = compare.frames if compare is not None and compare.status == "ok" else None
     label_b = compare_label or (compare.replay_mode if compare is not None else "")
 
-    fig, axes = plt.subplots(7, 1, figsize=(10, 15), sharex=True, constrained_layout=True)
+    # fixed margins: constrained layout re-measures every text of the seven panels several
+    # times, most of the figure's cost
+    fig, axes = plt.subplots(7, 1, figsize=(10, 15), sharex=True)
+    fig.subplots_adjust(left=0.09, right=0.985, top=0.975, bottom=0.035, hspace=0.12)
     ax = axes[0]
     err = _errors_deg(f, configurations)
     for j, name in enumerate(names):

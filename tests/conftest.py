@@ -6,6 +6,11 @@ from pathlib import Path
 
 import pytest
 
+from preshape.pages import no_hugepage_advice
+
+# the tests call preshape in process: the same page advice as the `preshape` command
+no_hugepage_advice()
+
 REPO = Path(__file__).resolve().parent.parent
 SHARED_DATA = REPO.parent / "shared" / "data"
 REAL_BAG = SHARED_DATA / "geomagic1_2016-11-29-21-49-47.bag"

@@ -15,23 +15,52 @@ REPO = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
 
 
+def _make() -> list[str] | None:
+    """The make command of this checkout, or None without GNU make or the project's .venv."""
+    import shutil
+
+    if shutil.which("make") is None or not (REPO / ".venv" / "bin" / "preshape").exists():
+        return None
+    return ["make", "--no-print-directory", "-C", str(REPO)]
+
+
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The smoke study, synthesised in process, then taken to the report once: by ``make
+    analysis`` (each stage a ``preshape`` command) where make is available, else by calling
+    ``preshape.cli.main`` stage by stage. Every test reads these outputs."""
+    import subprocess
+
     root = tmp_path_factory.mktemp("pipeline")
+    data, reports = root / "data", root / "reports"
     p = {
-        "raw": root / "raw" / "smoke",
-        "tables": root / "tables" / "smoke",
-        "model": root / "models" / "smoke" / "hmm.json",
-        "replay": root / "replay" / "smoke" / "main",
-        "report": root / "reports" / "smoke",
+        "root": root,
+        "raw": data / "raw" / "smoke",
+        "tables": data / "tables" / "smoke",
+        "model": data / "models" / "smoke" / "hmm.json",
+        "replay": data / "replay" / "smoke" / "main",
+        "report": reports / "smoke",
     }
     study = str(REPO / "datasets" / "studies" / "smoke.toml")
     assert main(["synth", "--study", study, "--out", str(p["raw"])]) == 0
+    make = _make()
+    if make is not None:
+        stamp = root / "installed-stamp"
+        stamp.touch()
+        # the logs are where make keeps them and marked complete, so make starts at the ingest
+        # (the data stage's own rule is covered by tests/test_pipeline_make.py). code= drops
+        # the source-file prerequisites, so that edits elsewhere in a shared tree during the
+        # test cannot make the second run redo work (test_pipeline_make covers them too).
+        (p["raw"] / ".complete").touch()
+        variables = [f"DATA={data}", f"REPORTS={reports}", "STUDY=smoke", f"STAMP={stamp}",
+                     "code="]  # fmt: skip
+        first = subprocess.run([*make, "analysis", *variables], capture_output=True, text=True)
+        assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
+        (root / "make-first.log").write_text(first.stdout, encoding="utf-8")
+        return p
     assert main(["ingest", str(p["raw"]), "--out", str(p["tables"]), "--quiet"]) == 0
     argv = ["train", "--tables", str(p["tables"]), "--out", str(p["model"])]
-    recorded = p["raw"] / "hmm.json"
-    if recorded.is_file():
-        argv += ["--recorded", str(recorded)]
+    argv += ["--recorded", str(p["raw"] / "hmm.json")]
     assert main(argv) == 0
     replay = ["replay", "--all", "--tables", str(p["tables"]), "--model", str(p["model"])]
     assert main([*replay, "--out", str(p["replay"])]) == 0
@@ -81,30 +110,21 @@ def test_fidelity_replay_of_the_synthetic_logs_is_bit_exact(pipeline: dict[str, 
 
 
 def test_make_analysis_runs_the_smoke_study_and_a_second_run_does_nothing(
-    pipeline: dict[str, Path], tmp_path: Path
+    pipeline: dict[str, Path],
 ) -> None:
-    import shutil
     import subprocess
 
-    if shutil.which("make") is None or not (REPO / ".venv" / "bin" / "preshape").exists():
+    make = _make()
+    if make is None:
         pytest.skip("needs GNU make and the project's .venv")
-    stamp = tmp_path / "installed-stamp"
-    stamp.touch()
-    # The smoke logs synthesised above, placed where make keeps them and marked complete, so
-    # make starts at the ingest (the data stage's own rule is covered by the stub test).
-    shutil.copytree(pipeline["raw"], tmp_path / "data" / "raw" / "smoke")
-    (tmp_path / "data" / "raw" / "smoke" / ".complete").touch()
-    # code= drops the source-file prerequisites, so that edits elsewhere in a shared tree during
-    # the test cannot make the second run redo work (tests/test_pipeline_make.py covers them).
-    variables = [f"DATA={tmp_path}/data", f"REPORTS={tmp_path}/reports", "STUDY=smoke",
-                 f"STAMP={stamp}", "code="]  # fmt: skip
-    make = ["make", "--no-print-directory", "-C", str(REPO)]
-    first = subprocess.run([*make, "analysis", *variables], capture_output=True, text=True)
-    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
-    assert "preshape synth" not in first.stdout
-    assert "preshape ingest" in first.stdout
+    root = pipeline["root"]
+    first = (root / "make-first.log").read_text(encoding="utf-8")
+    assert "preshape synth" not in first
+    assert "preshape ingest" in first
     for name in ("stats.json", "report.md", "report.html", "tables/completion_times.csv"):
-        assert (tmp_path / "reports" / "smoke" / name).is_file(), name
+        assert (pipeline["report"] / name).is_file(), name
+    variables = [f"DATA={root / 'data'}", f"REPORTS={root / 'reports'}", "STUDY=smoke",
+                 f"STAMP={root / 'installed-stamp'}", "code="]  # fmt: skip
     again = subprocess.run([*make, "analysis", *variables], capture_output=True, text=True)
     assert again.returncode == 0
     assert "bin/preshape" not in again.stdout
