@@ -143,9 +143,9 @@ def _progress_switches(args: argparse.Namespace) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``preshape`` command; returns the process exit code."""
-    from preshape.pages import no_hugepage_advice
+    from preshape.pages import tune_memory
 
-    no_hugepage_advice()  # before any large array (preshape.pages)
+    tune_memory()  # before any large array (preshape.pages)
     parser = build_parser()
     _Parser.argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)

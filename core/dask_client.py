@@ -36,8 +36,10 @@ __all__ = ["CONNECT_TIMEOUT_S", "PINNED_ENV", "dask_client", "error_text"]
 
 #: the thread pools of a worker process, each pinned to one thread (see the module docstring)
 PINNED_ENV: dict[str, str] = {
-    # numpy's huge-page advice off (preshape.pages), before numpy is imported in the worker
+    # numpy's huge-page advice off and Arrow's system allocator (preshape.pages), set before
+    # the worker imports either
     "NUMPY_MADVISE_HUGEPAGE": "0",
+    "ARROW_DEFAULT_MEMORY_POOL": "system",
     "OMP_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from preshape.pages import no_hugepage_advice
+from preshape.pages import tune_memory
 
-# the tests call preshape in process: the same page advice as the `preshape` command
-no_hugepage_advice()
+# the tests call preshape in process: the same memory settings as the `preshape` command
+tune_memory()
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED_DATA = REPO.parent / "shared" / "data"

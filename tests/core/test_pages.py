@@ -1,38 +1,49 @@
-"""numpy's huge-page advice is off in preshape's processes unless the user chose (pages.py)."""
+"""numpy's huge-page advice off and Arrow's system allocator in preshape's processes, unless
+the user chose otherwise (preshape.pages)."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
 import pytest
 
-from preshape.pages import ENV
+from preshape.pages import ARROW_ENV, NUMPY_ENV
 
-PROBE = (
-    "import os, numpy as np\n"
-    "from preshape.pages import no_hugepage_advice\n"
-    "off = no_hugepage_advice()\n"
-    "prev = np._core.multiarray._set_madvise_hugepage(True)\n"
-    "print(off, os.environ['{env}'], prev)\n"
-)
+PROBE = """
+import os, numpy as np, pyarrow as pa
+from preshape.pages import tune_memory
+tune_memory()
+advice = np._core.multiarray._set_madvise_hugepage(True)
+print(os.environ["{numpy}"], advice, os.environ["{arrow}"], pa.default_memory_pool().backend_name)
+"""
 
 
 @pytest.mark.parametrize(
     ("user", "expected"),
-    [(None, "True 0 False"), ("1", "False 1 True"), ("0", "True 0 False")],
+    [
+        ({}, "0 False system system"),
+        ({NUMPY_ENV: "1", ARROW_ENV: "jemalloc"}, "1 True jemalloc jemalloc"),
+    ],
 )
-def test_the_advice_is_off_unless_the_user_set_numpys_switch(
-    user: str | None, expected: str
+def test_memory_settings_apply_unless_the_user_set_them(
+    user: dict[str, str], expected: str
 ) -> None:
-    import os
-
-    env = {k: v for k, v in os.environ.items() if k != ENV}
-    if user is not None:
-        env[ENV] = user
-    out = subprocess.run(
-        [sys.executable, "-c", PROBE.format(env=ENV)], env=env, capture_output=True, text=True
-    )
+    env = {k: v for k, v in os.environ.items() if k not in (NUMPY_ENV, ARROW_ENV)} | user
+    probe = PROBE.format(numpy=NUMPY_ENV, arrow=ARROW_ENV)
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    # the flag numpy held when the probe switched it back on: False where preshape turned it off
+    # `advice` is the flag numpy held when the probe switched it back on
     assert out.stdout.strip() == expected
+
+
+def test_a_pool_set_after_pyarrow_was_imported_is_used() -> None:
+    probe = (
+        "import pyarrow as pa\nfrom preshape.pages import tune_memory\n"
+        "pa.default_memory_pool()\ntune_memory()\nprint(pa.default_memory_pool().backend_name)"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in (NUMPY_ENV, ARROW_ENV)}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "system"
