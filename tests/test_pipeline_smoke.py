@@ -52,8 +52,9 @@ def pipeline(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         # the source-file prerequisites, so that edits elsewhere in a shared tree during the
         # test cannot make the second run redo work (test_pipeline_make covers them too).
         (p["raw"] / ".complete").touch()
+        # TRIALS=none: the single-trial figures are the analysis tests' (tests/analysis)
         variables = [f"DATA={data}", f"REPORTS={reports}", "STUDY=smoke", f"STAMP={stamp}",
-                     "code="]  # fmt: skip
+                     "code=", "TRIALS=none"]  # fmt: skip
         first = subprocess.run([*make, "analysis", *variables], capture_output=True, text=True)
         assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-2000:]
         (root / "make-first.log").write_text(first.stdout, encoding="utf-8")
@@ -124,7 +125,7 @@ def test_make_analysis_runs_the_smoke_study_and_a_second_run_does_nothing(
     for name in ("stats.json", "report.md", "report.html", "tables/completion_times.csv"):
         assert (pipeline["report"] / name).is_file(), name
     variables = [f"DATA={root / 'data'}", f"REPORTS={root / 'reports'}", "STUDY=smoke",
-                 f"STAMP={root / 'installed-stamp'}", "code="]  # fmt: skip
+                 f"STAMP={root / 'installed-stamp'}", "code=", "TRIALS=none"]  # fmt: skip
     again = subprocess.run([*make, "analysis", *variables], capture_output=True, text=True)
     assert again.returncode == 0
     assert "bin/preshape" not in again.stdout
