@@ -94,7 +94,10 @@ def bounded_chunks(fh: BufferedReader, file_size: int, chunks: dict[int, Any]) -
     for pos, chunk in chunks.items():
         try:
             fh.seek(pos)
-            fields, _ = next(_records_head(fh.read, file_size))
+            head = _record_head(fh.read, file_size)
+            if head is None:
+                raise _ScanError("header cut short")
+            fields = head[0]
             compression = fields.get("compression", b"").decode("ascii", "replace")
             (size,) = _U32.unpack(fields["size"]) if len(fields.get("size", b"")) == 4 else (-1,)
             if size < 0:
@@ -104,8 +107,8 @@ def bounded_chunks(fh: BufferedReader, file_size: int, chunks: dict[int, Any]) -
                 raise _ScanError(
                     f"chunk data of {chunk.datasize} bytes run past the end of the file"
                 )
-        except (_ScanError, StopIteration, OSError) as exc:
-            raise ChunkBoundError(f"chunk at byte {pos}: {exc or 'header cut short'}") from None
+        except (_ScanError, OSError) as exc:
+            raise ChunkBoundError(f"chunk at byte {pos}: {exc}") from None
 
         def inflate(data: bytes, compression: str = compression, size: int = size) -> bytes:
             try:
@@ -115,23 +118,6 @@ def bounded_chunks(fh: BufferedReader, file_size: int, chunks: dict[int, Any]) -
 
         out[pos] = chunk._replace(decompressor=inflate)
     return out
-
-
-def _records_head(
-    read: Callable[[int], bytes], limit: int
-) -> Iterator[tuple[dict[str, bytes], int]]:
-    """The header fields of the record at the current position, and its data length."""
-    head = read(4)
-    if len(head) < 4:
-        raise _ScanError("record cut short")
-    (n,) = _U32.unpack(head)
-    if n > limit:
-        raise _ScanError(f"header of {n} bytes is longer than the file")
-    header = read(n)
-    size = read(4)
-    if len(header) < n or len(size) < 4:
-        raise _ScanError("record cut short")
-    yield _fields(header), _U32.unpack(size)[0]
 
 
 class _ScanError(Exception):
@@ -154,28 +140,35 @@ def _fields(header: bytes) -> dict[str, bytes]:
     return out
 
 
+def _record_head(read: Callable[[int], bytes], limit: int) -> tuple[dict[str, bytes], int] | None:
+    """The header fields of the record at the current position and its data length (None
+    where the bytes end cleanly); raises :class:`_ScanError` on damage."""
+    head = read(4)
+    if not head:
+        return None
+    if len(head) < 4:
+        raise _ScanError("record cut short")
+    (n,) = _U32.unpack(head)
+    if n > limit:
+        raise _ScanError(f"header of {n} bytes is longer than the file")
+    header = read(n)
+    size = read(4)
+    if len(header) < n or len(size) < 4:
+        raise _ScanError("record cut short")
+    (m,) = _U32.unpack(size)
+    if m > limit:
+        raise _ScanError(f"data of {m} bytes is longer than the file")
+    return _fields(header), m
+
+
 def _records(read: Callable[[int], bytes], limit: int) -> Iterator[tuple[dict[str, bytes], bytes]]:
     """``(header fields, data)`` until the bytes end; raises :class:`_ScanError` on damage."""
-    while True:
-        head = read(4)
-        if not head:
-            return
-        if len(head) < 4:
-            raise _ScanError("record cut short")
-        (n,) = _U32.unpack(head)
-        if n > limit:
-            raise _ScanError(f"header of {n} bytes is longer than the file")
-        header = read(n)
-        size = read(4)
-        if len(header) < n or len(size) < 4:
-            raise _ScanError("record cut short")
-        (m,) = _U32.unpack(size)
-        if m > limit:
-            raise _ScanError(f"data of {m} bytes is longer than the file")
+    while (head := _record_head(read, limit)) is not None:
+        fields, m = head
         data = read(m)
         if len(data) < m:
             raise _ScanError("record cut short")
-        yield _fields(header), data
+        yield fields, data
 
 
 class BagScan:
