@@ -26,8 +26,8 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TypedDict
 
@@ -56,7 +56,7 @@ from preshape.io import (
     contained,
 )
 from preshape.model import GaussianHMM, GraspConfigurations
-from preshape.replay.executors import EngineFactory, run_trials
+from preshape.replay.executors import EngineFactory, iter_trials
 from preshape.replay.omni import MASTER_TO_WMRA
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
 from preshape.replay.wmra import WMRA
@@ -78,7 +78,8 @@ __all__ = [
 
 #: log clock of the first subject's session: 2014-09-14 10:00:00 UTC (no wall clock enters a log)
 SESSION_BASE_NS = 1_410_688_800 * 1_000_000_000
-#: sessions of consecutive subjects are a day apart; trials within one 10 s apart
+#: sessions of consecutive subjects are a day apart; within one, each trial has a slot of the
+#: time-out plus TRIAL_GAP_NS (see _timeline)
 SESSION_STEP_NS = 86_400 * 1_000_000_000
 TRIAL_GAP_NS = 10 * 1_000_000_000
 #: what a synth output made before output markers existed holds (it may be replaced)
@@ -202,6 +203,11 @@ class _ExecutorOptions(TypedDict):
     chunk_size: int | None
 
 
+#: trials per lockstep batch at most: a batch's record is its trials' frames, so a large study
+#: runs in batches of bounded memory (a trial's numbers do not depend on its batch)
+_MAX_BATCH = 256
+
+
 def _run_phase(
     factory: EngineFactory,
     specs: Sequence[TrialSpec],
@@ -212,9 +218,10 @@ def _run_phase(
     workers: int | None,
     chunk_size: int | None,
     progress: Progress | None,
-) -> dict[str, TrialResult]:
+) -> Iterator[tuple[TrialSpec, TrialResult]]:
+    """The phase's trials and their results, batch by batch as the batches end."""
     if not specs:
-        return {}
+        return
     # a lockstep batch runs until its slowest trial ends: batch trials of similar effort (the
     # start error, plus the turn to the other goal in trials with a change), longest first so
     # that the longest batch starts first and the others fill the remaining workers
@@ -227,16 +234,22 @@ def _run_phase(
         size = len(trials)
     else:
         size = -(-len(trials) // (2 * (workers or os.cpu_count() or 1)))
-    results = run_trials(
+    results = iter_trials(
         factory,
         trials,
         executor=executor,
         workers=workers,
-        chunk_size=size,
+        chunk_size=min(size, _MAX_BATCH),
         operator_factory=prep.operators,
         progress=progress,
     )
-    return {r.trial_id: r for r in results}
+    yield from zip(ordered, results, strict=True)
+
+
+def _without_frames(result: TrialResult, *, keep_obs: bool) -> TrialResult:
+    """A result whose frames were written: what the study file and the HMM fit still read."""
+    kept = {k: v for k, v in result.frames.items() if keep_obs and k.startswith("obs_")}
+    return replace(result, frames=kept)
 
 
 def fit_study_hmm(
@@ -393,6 +406,8 @@ def simulate(
     chunk_size: int | None = None,
     engine_overrides: dict[str, Any] | None = None,
     progress: Progress | None = None,
+    prepared: Prepared | None = None,
+    sink: Callable[[TrialSpec, TrialResult, GaussianHMM | None], None] | None = None,
 ) -> SynthRun:
     """Run a study's trials closed loop: training, HMM fit, test and comparison.
 
@@ -404,35 +419,43 @@ def simulate(
             phase split in 2 × workers batches).
         engine_overrides: ``EngineConfig`` fields to change (tests: absurd scaling factors).
         progress: called with the number of trials just finished.
+        prepared: the study's :func:`prepare` (default: made here).
+        sink: called with each trial, its result and the online model it ran with (None in
+            training) as soon as its batch ends; the run then keeps each result without its
+            frames (a training trial's observations until the fit), so memory stays that of
+            a batch whatever the study's size.
 
     Returns:
-        The run, in memory.
+        The run, in memory (results without frames where a ``sink`` took them).
 
     Raises:
         DatasetError: no start pose, or no training data.
     """
     t_begin = time.perf_counter()
-    prep = prepare(study, engine_overrides=engine_overrides)
+    prep = prepared if prepared is not None else prepare(study, engine_overrides=engine_overrides)
     specs, conf, cfg = prep.specs, prep.configurations, prep.engine_config
     opts: _ExecutorOptions = {"executor": executor, "workers": workers, "chunk_size": chunk_size}
     train_specs = [s for s in specs if s.phase == "train"]
-    results = _run_phase(
-        EngineFactory.from_parts(None, conf, cfg),
-        train_specs,
-        prep,
-        study,
-        progress=progress,
-        **opts,
-    )
+    results: dict[str, TrialResult] = {}
+    for spec, r in _run_phase(
+        EngineFactory.from_parts(None, conf, cfg), train_specs, prep, study,
+        progress=progress, **opts,
+    ):  # fmt: skip
+        if sink is not None:
+            sink(spec, r, None)
+            r = _without_frames(r, keep_obs=True)  # the fit reads the observations
+        results[spec.trial_id] = r
     hmm = fit_study_hmm(study, conf, results, train_specs)
-    results |= _run_phase(
-        EngineFactory.from_parts(hmm, conf, cfg),
-        [s for s in specs if s.phase != "train"],
-        prep,
-        study,
-        progress=progress,
-        **opts,
-    )
+    if sink is not None:
+        results = {k: _without_frames(r, keep_obs=False) for k, r in results.items()}
+    for spec, r in _run_phase(
+        EngineFactory.from_parts(hmm, conf, cfg), [s for s in specs if s.phase != "train"],
+        prep, study, progress=progress, **opts,
+    ):  # fmt: skip
+        if sink is not None:
+            sink(spec, r, hmm)
+            r = _without_frames(r, keep_obs=False)
+        results[spec.trial_id] = r
     return SynthRun(
         study=study,
         configurations=conf,
@@ -458,8 +481,9 @@ def onset_s(result: TrialResult) -> float | None:
     return next((float(e[0]) for e in result.events if e[1] == "movement_onset"), None)
 
 
-def _trial_metadata(run: SynthRun, spec: TrialSpec) -> dict[str, str]:
-    r = run.results[spec.trial_id]
+def _trial_metadata(
+    study: Study, spec: TrialSpec, r: TrialResult, start_error: float, start_error_other: float
+) -> dict[str, str]:
     onset = onset_s(r)
     change_t = next((e[0] for e in r.events if e[1] == "intention_change"), None)
     return {
@@ -473,12 +497,12 @@ def _trial_metadata(run: SynthRun, spec: TrialSpec) -> dict[str, str]:
         "change_time_s": "" if change_t is None else repr(float(change_t)),
         "task": spec.task,
         "start_kind": spec.start_kind,
-        "start_error_deg": repr(run.start_error_deg[spec.trial_id]),
-        "start_error_other_deg": repr(run.start_error_other_deg[spec.trial_id]),
+        "start_error_deg": repr(start_error),
+        "start_error_other_deg": repr(start_error_other),
         "pair_id": spec.pair_id or "",
         "stream_index": str(spec.streams),
         "onset_s": "" if onset is None else repr(onset),
-        "seed": str(run.study.seed),
+        "seed": str(study.seed),
         "status": r.status,
         "completed": str(bool(r.completed)).lower(),
         "duration_s": repr(float(r.duration_s)),
@@ -487,27 +511,118 @@ def _trial_metadata(run: SynthRun, spec: TrialSpec) -> dict[str, str]:
     }
 
 
-def _study_metadata(run: SynthRun) -> dict[str, str]:
+def _study_metadata(study: Study, engine_config: EngineConfig) -> dict[str, str]:
     return {
-        "name": run.study.name,
-        "seed": str(run.study.seed),
-        "scene": run.study.scene_name,
-        "json": json.dumps(run.study.to_dict(), sort_keys=True),
-        "engine_config": json.dumps(run.engine_config.to_dict(), sort_keys=True),
+        "name": study.name,
+        "seed": str(study.seed),
+        "scene": study.scene_name,
+        "json": json.dumps(study.to_dict(), sort_keys=True),
+        "engine_config": json.dumps(engine_config.to_dict(), sort_keys=True),
         "generator": f"preshape {preshape.__version__} (synthetic operators, not people)",
     }
 
 
-def _timeline(run: SynthRun) -> dict[str, TrialTimes]:
-    """Each trial's start on its subject's session clock (protocol order, fixed gaps)."""
+def _timeline(study: Study, specs: Sequence[TrialSpec]) -> dict[str, TrialTimes]:
+    """Each trial's start on its subject's session clock, known before any trial runs.
+
+    A subject's trials follow in protocol order, one slot each: the time-out (no trial runs
+    longer) plus a 10 s gap. With slots instead of each trial's own duration, a trial's log can
+    be written as soon as the trial has run, whatever order the lockstep batches end in, so a
+    study's results never have to be held in memory all at once.
+    """
+    slot_ns = math.ceil(study.max_duration_s * 1e9) + TRIAL_GAP_NS
     times: dict[str, TrialTimes] = {}
-    clock: dict[str, int] = {}
-    for s in run.specs:
-        t0 = clock.get(s.subject, SESSION_BASE_NS + s.subject_index * SESSION_STEP_NS)
-        times[s.trial_id] = TrialTimes(t0, run.study.control_hz)
-        r = run.results[s.trial_id]
-        clock[s.subject] = times[s.trial_id].at(r.n_frames / run.study.control_hz) + TRIAL_GAP_NS
+    count: dict[str, int] = {}
+    for s in specs:
+        k = count.get(s.subject, 0)
+        count[s.subject] = k + 1
+        t0 = SESSION_BASE_NS + s.subject_index * SESSION_STEP_NS + k * slot_ns
+        times[s.trial_id] = TrialTimes(t0, study.control_hz)
     return times
+
+
+class _TrialLogs:
+    """Writes a study's logs into ``out``: one file per trial, or one per subject's session.
+
+    The study-level facts (clock, metadata, object, arm) are fixed before any trial runs, so a
+    per-trial log is written the moment its trial has run (:meth:`write`), and a session's
+    log once all of its trials have.
+    """
+
+    def __init__(
+        self,
+        study: Study,
+        conf: GraspConfigurations,
+        engine_config: EngineConfig,
+        specs: Sequence[TrialSpec],
+        start_error_deg: dict[str, float],
+        start_error_other_deg: dict[str, float],
+        out: Path,
+        *,
+        fmt: str,
+    ) -> None:
+        self.study, self.conf = study, conf
+        self.start_error_deg, self.start_error_other_deg = start_error_deg, start_error_other_deg
+        self.out = Path(out).resolve()  # contained() resolves, so relative_to needs the same form
+        self.fmt, self.ext = fmt, extension(fmt)
+        self.wmra = WMRA(table=engine_config.wmra_table)
+        scene = study.scene()
+        self.object_name = (
+            scene.object_of(conf.names[0]).name if len(scene.objects) == 1 else scene.name
+        )
+        self.study_metadata = _study_metadata(study, engine_config)
+        self.times = _timeline(study, specs)
+        self.counts: dict[str, int] = {}
+        self.files: dict[str, str] = {}
+
+    def write(
+        self,
+        name: str,
+        members: Sequence[tuple[TrialSpec, TrialResult]],
+        hmm: GaussianHMM | None,
+        progress: Progress | None = None,
+    ) -> None:
+        """One log file ``<subject>/<name><ext>`` holding ``members`` in protocol order; the
+        model is attached where the online system used it (``hmm``: None for training)."""
+        from preshape.datasets.recording import LogWriter
+
+        path = contained(self.out, members[0][0].subject, f"{name}{self.ext}")
+        uses_model = any(m.phase != "train" for m, _ in members)
+        metadata = {"study": self.study_metadata}
+        metadata |= {
+            f"trial:{m.trial_id}": _trial_metadata(
+                self.study, m, r, self.start_error_deg[m.trial_id],
+                self.start_error_other_deg[m.trial_id],
+            )
+            for m, r in members
+        }  # fmt: skip
+        attachments = {}
+        if uses_model:
+            if hmm is None:
+                raise DatasetError(f"{path}: a trial that used the online model has none")
+            attachments = {"hmm.json": (hmm.to_json() + "\n").encode("utf-8")}
+        with LogWriter(path, self.fmt, metadata=metadata, attachments=attachments) as writer:
+            for m, r in members:
+                record_trial(
+                    writer,
+                    m,
+                    r,
+                    self.times[m.trial_id],
+                    study_name=self.study.name,
+                    seed=self.study.seed,
+                    object_name=self.object_name,
+                    configurations=self.conf,
+                    wmra=self.wmra,
+                    tf_hz=self.study.tf_hz,
+                    start_error_deg=self.start_error_deg[m.trial_id],
+                    start_error_other_deg=self.start_error_other_deg[m.trial_id],
+                    onset_s=onset_s(r),
+                )
+                self.files[m.trial_id] = path.relative_to(self.out).as_posix()
+                if progress is not None:
+                    progress(1)
+        for topic, c in writer.counts.items():
+            self.counts[topic] = self.counts.get(topic, 0) + c
 
 
 def record(
@@ -519,50 +634,18 @@ def record(
     progress: Progress | None = None,
 ) -> dict[str, int]:
     """Write every trial of ``run`` into ``out`` (which must exist); returns per-topic counts."""
-    from preshape.datasets.recording import LogWriter
-
-    out = Path(out).resolve()  # contained() resolves, so relative_to needs the same form
-    study, conf = run.study, run.configurations
-    wmra = WMRA(table=run.engine_config.wmra_table)
-    scene = study.scene()
-    obj = scene.object_of(conf.names[0]).name if len(scene.objects) == 1 else scene.name
-    hmm_blob = (run.hmm.to_json() + "\n").encode("utf-8")
-    times = _timeline(run)
-    counts: dict[str, int] = {}
+    logs = _TrialLogs(
+        run.study, run.configurations, run.engine_config, run.specs, run.start_error_deg,
+        run.start_error_other_deg, out, fmt=fmt,
+    )  # fmt: skip
     groups: dict[str, list[TrialSpec]] = {}
     for s in run.specs:
         key = s.trial_id if layout == "per-trial" else s.subject
         groups.setdefault(key, []).append(s)
-    ext = extension(fmt)
     for name, members in groups.items():
-        path = contained(out, members[0].subject, f"{name}{ext}")
-        uses_model = any(m.phase != "train" for m in members)
-        metadata = {"study": _study_metadata(run)}
-        metadata |= {f"trial:{m.trial_id}": _trial_metadata(run, m) for m in members}
-        attachments = {"hmm.json": hmm_blob} if uses_model else {}
-        with LogWriter(path, fmt, metadata=metadata, attachments=attachments) as writer:
-            for m in members:
-                record_trial(
-                    writer,
-                    m,
-                    run.results[m.trial_id],
-                    times[m.trial_id],
-                    study_name=study.name,
-                    seed=study.seed,
-                    object_name=obj,
-                    configurations=conf,
-                    wmra=wmra,
-                    tf_hz=study.tf_hz,
-                    start_error_deg=run.start_error_deg[m.trial_id],
-                    start_error_other_deg=run.start_error_other_deg[m.trial_id],
-                    onset_s=onset_s(run.results[m.trial_id]),
-                )
-                run.files[m.trial_id] = path.relative_to(out).as_posix()
-                if progress is not None:
-                    progress(1)
-        for topic, c in writer.counts.items():
-            counts[topic] = counts.get(topic, 0) + c
-    return counts
+        logs.write(name, [(m, run.results[m.trial_id]) for m in members], run.hmm, progress)
+    run.files.update(logs.files)
+    return logs.counts
 
 
 def _study_json(run: SynthRun, fmt: str, layout: str) -> dict[str, Any]:
@@ -693,21 +776,37 @@ def synthesize(
         raise DatasetError(f"{out}: cannot create its parent folder ({exc})") from None
     t0 = time.perf_counter()
     n = len(study.trials())
-    with tqdm(total=n, desc=f"synth {study.name}", unit="trial", disable=not progress_bar) as bar:
-        run = simulate(
-            study,
-            executor=executor,
-            workers=workers,
-            chunk_size=chunk_size,
-            engine_overrides=engine_overrides,
-            progress=bar.update,
-        )
+    run_options: dict[str, Any] = {
+        "executor": executor, "workers": workers, "chunk_size": chunk_size,
+        "engine_overrides": engine_overrides,
+    }  # fmt: skip
     try:
-        with (
-            atomic_dir(out, _SYNTH_LEGACY) as tmp,
-            tqdm(total=n, desc="record", unit="trial", disable=not progress_bar) as bar,
-        ):
-            counts = record(run, tmp, fmt=fmt, layout=layout, progress=bar.update)
+        with atomic_dir(out, _SYNTH_LEGACY) as tmp:
+            if layout == "per-trial":
+                # each trial's log is written as soon as its batch ends: the study is never
+                # held in memory whole
+                prep = prepare(study, engine_overrides=engine_overrides)
+                logs = _TrialLogs(
+                    study, prep.configurations, prep.engine_config, prep.specs,
+                    prep.start_error_deg, prep.start_error_other_deg, tmp, fmt=fmt,
+                )  # fmt: skip
+
+                def sink(spec: TrialSpec, result: TrialResult, hmm: GaussianHMM | None) -> None:
+                    logs.write(spec.trial_id, [(spec, result)], hmm)
+
+                with tqdm(total=n, desc=f"synth {study.name}", unit="trial",
+                          disable=not progress_bar) as bar:  # fmt: skip
+                    run = simulate(
+                        study, **run_options, progress=bar.update, prepared=prep, sink=sink
+                    )
+                run.files.update(logs.files)
+                counts = logs.counts
+            else:  # a session's log holds all of its subject's trials: record at the end
+                with tqdm(total=n, desc=f"synth {study.name}", unit="trial",
+                          disable=not progress_bar) as bar:  # fmt: skip
+                    run = simulate(study, **run_options, progress=bar.update)
+                with tqdm(total=n, desc="record", unit="trial", disable=not progress_bar) as bar:
+                    counts = record(run, tmp, fmt=fmt, layout=layout, progress=bar.update)
             atomic_write_text(tmp / "hmm.json", run.hmm.to_json() + "\n")
             atomic_write_json(tmp / "study.json", _study_json(run, fmt, layout))
     except OutputPathError as exc:  # refused or busy (checked again under the lock)

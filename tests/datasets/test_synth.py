@@ -305,12 +305,13 @@ def test_a_failure_leaves_the_previous_output_untouched(
     def broken(*args, **kwargs):
         raise DatasetError("disk full (simulated)")
 
-    monkeypatch.setattr(synth_mod, "simulate", lambda study, **kw: smoke_run)
-    monkeypatch.setattr(synth_mod, "record", broken)
-    with pytest.raises(DatasetError, match="disk full"):
-        synthesize(smoke_run.study, out, progress_bar=False)
-    assert sorted(p.name for p in out.iterdir()) == [MARKER, "old.txt"]
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".raw")]
+    # per-trial logs are written while the study runs; a session's at the end
+    monkeypatch.setattr(synth_mod._TrialLogs, "write", broken)
+    for layout in ("per-trial", "per-session"):
+        with pytest.raises(DatasetError, match="disk full"):
+            synthesize(smoke_run.study, out, layout=layout, progress_bar=False)
+        assert sorted(p.name for p in out.iterdir()) == [MARKER, "old.txt"]
+        assert not [p for p in tmp_path.iterdir() if p.name.startswith(".raw")]
 
 
 class _WatchedView:
@@ -478,3 +479,24 @@ def test_start_errors_are_distributed_alike_whichever_configuration_is_the_targe
         errors.append((e, o))
     for j in (0, 1):  # error to the target, and to the other configuration
         assert stats.ks_2samp(errors[0][j], errors[1][j]).pvalue > 0.01
+
+
+def test_per_trial_logs_are_written_as_trials_end_and_equal_logs_recorded_at_the_end(
+    smoke_run, tmp_path: Path
+) -> None:
+    """synth writes each per-trial log when its batch ends and keeps no frames (its memory is
+    a batch's, whatever the study's size); the files are those ``record`` writes from the
+    whole run in memory, byte for byte."""
+    streamed = tmp_path / "streamed"
+    run, summary = synthesize(smoke_run.study, streamed, progress_bar=False)
+    assert all(r.frames == {} for r in run.results.values())
+    assert summary.frames == sum(r.n_frames for r in smoke_run.results.values())
+    recorded = tmp_path / "recorded"
+    recorded.mkdir()
+    record(smoke_run, recorded, fmt="mcap", layout="per-trial")
+    files = sorted(p.relative_to(streamed) for p in streamed.rglob("*.mcap"))
+    assert len(files) == len(smoke_run.specs)
+    assert files == sorted(p.relative_to(recorded) for p in recorded.rglob("*.mcap"))
+    for rel in files:
+        assert (streamed / rel).read_bytes() == (recorded / rel).read_bytes(), rel
+    assert run.files == smoke_run.files
