@@ -3,6 +3,8 @@ of report is made once per test session and read by every test that only reads i
 
 from __future__ import annotations
 
+import fcntl
+import os
 import shutil
 from pathlib import Path
 
@@ -23,16 +25,39 @@ def build_report(root: Path, seed: int | None = 7) -> Path:
     return out
 
 
+def _built_once(tmp_path_factory: pytest.TempPathFactory, name: str, seed: int | None) -> Path:
+    """``build_report`` once per test run, shared by every pytest-xdist worker.
+
+    The workers share the parent of their base temporary folders: the first to ask builds
+    the report there under a file lock, and the others wait for it and read it (the recipe
+    of pytest-xdist's documentation). Without xdist the folder is the session's own.
+    """
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    root, done = shared / f"shared-{name}", shared / f"shared-{name}.done"
+    with open(shared / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not done.exists():
+                shutil.rmtree(root, ignore_errors=True)  # a build that failed half way
+                root.mkdir()
+                build_report(root, seed=seed)
+                done.touch()
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return root / "reports"
+
+
 @pytest.fixture(scope="session")
 def synthetic_report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The report of a simulated study (read only: copy it before changing anything)."""
-    return build_report(tmp_path_factory.mktemp("report"))
+    return _built_once(tmp_path_factory, "report", seed=7)
 
 
 @pytest.fixture(scope="session")
 def human_report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The report of the same design as recordings of people (no seeds; read only)."""
-    return build_report(tmp_path_factory.mktemp("report-human"), seed=None)
+    return _built_once(tmp_path_factory, "report-human", seed=None)
 
 
 def copy_report(report: Path, to: Path) -> Path:

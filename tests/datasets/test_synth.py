@@ -235,7 +235,7 @@ def test_mcap_messages_decode_through_mcap_ros2_in_log_time_order(
 
 def test_same_seed_gives_the_same_files_and_another_seed_does_not(tmp_path: Path) -> None:
     study = load_study(_tiny(tmp_path))
-    _, a = synthesize(study, tmp_path / "a", progress_bar=False)
+    run_a, a = synthesize(study, tmp_path / "a", progress_bar=False)
     _, b = synthesize(study, tmp_path / "b", progress_bar=False, chunk_size=1)
     _, c = synthesize(study.with_seed(8), tmp_path / "c", progress_bar=False)
 
@@ -254,6 +254,16 @@ def test_same_seed_gives_the_same_files_and_another_seed_does_not(tmp_path: Path
     assert logs
     assert all(ca[k] != cc[k] for k in logs)
     assert a.trials == c.trials
+    # the per-trial logs were written as their batches ended and the run kept no frames (its
+    # memory is a batch's, whatever the study's size), yet they are, byte for byte, the logs
+    # record() writes from the whole run held in memory
+    assert all(r.frames == {} for r in run_a.results.values())
+    whole = simulate(study)
+    recorded = tmp_path / "recorded"
+    recorded.mkdir()
+    record(whole, recorded, fmt="mcap", layout="per-trial")
+    assert content(recorded) == {k: ca[k] for k in logs}
+    assert run_a.files == whole.files
 
 
 def test_cli_writes_atomically_with_sidecars_and_a_summary(tmp_path: Path, capsys) -> None:
@@ -479,24 +489,3 @@ def test_start_errors_are_distributed_alike_whichever_configuration_is_the_targe
         errors.append((e, o))
     for j in (0, 1):  # error to the target, and to the other configuration
         assert stats.ks_2samp(errors[0][j], errors[1][j]).pvalue > 0.01
-
-
-def test_per_trial_logs_are_written_as_trials_end_and_equal_logs_recorded_at_the_end(
-    smoke_run, tmp_path: Path
-) -> None:
-    """synth writes each per-trial log when its batch ends and keeps no frames (its memory is
-    a batch's, whatever the study's size); the files are those ``record`` writes from the
-    whole run in memory, byte for byte."""
-    streamed = tmp_path / "streamed"
-    run, summary = synthesize(smoke_run.study, streamed, progress_bar=False)
-    assert all(r.frames == {} for r in run.results.values())
-    assert summary.frames == sum(r.n_frames for r in smoke_run.results.values())
-    recorded = tmp_path / "recorded"
-    recorded.mkdir()
-    record(smoke_run, recorded, fmt="mcap", layout="per-trial")
-    files = sorted(p.relative_to(streamed) for p in streamed.rglob("*.mcap"))
-    assert len(files) == len(smoke_run.specs)
-    assert files == sorted(p.relative_to(recorded) for p in recorded.rglob("*.mcap"))
-    for rel in files:
-        assert (streamed / rel).read_bytes() == (recorded / rel).read_bytes(), rel
-    assert run.files == smoke_run.files

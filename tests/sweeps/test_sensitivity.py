@@ -131,8 +131,16 @@ def sequential(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_a_tiny_run_is_bit_identical_sequentially_and_on_two_dask_workers(
     tmp_path: Path, sequential: Path
 ) -> None:
+    """Run on two Dask workers, interrupted after 3 samples and resumed: the same bytes as
+    the sequential run (so resuming and the executor both change nothing)."""
     seq = sequential
-    dask = _run(tmp_path, "dask", "--executor", "dask", "--workers", "2")
+    out = tmp_path / "dask"
+    argv = ["sensitivity", str(SMOKE), "--runs", str(out / "runs"), "--out", str(out / "rep")]
+    argv += ["--no-progress", "--executor", "dask", "--workers", "2"]
+    assert main([*argv, "--stop-after", "3"]) == 1
+    assert not (out / "rep" / "samples.parquet").exists()
+    assert main(argv) == 0
+    dask = out / "rep"
     for name in ("samples.parquet", "indices.csv", "summary.json", "report.md"):
         assert (seq / name).read_bytes() == (dask / name).read_bytes(), name
     samples = pd.read_parquet(seq / "samples.parquet")
@@ -151,17 +159,6 @@ def test_a_tiny_run_is_bit_identical_sequentially_and_on_two_dask_workers(
     assert summary["outputs"]["detection_median_knob"]["paper"] is None  # not reported
     assert 0.0 <= summary["conclusions"]["plate_detected_faster_than_knob"]["probability"] <= 1
     assert "data:image/png;base64," in (seq / "report.html").read_text()  # self-contained
-
-
-def test_an_interrupted_run_resumes_to_the_same_samples(tmp_path: Path, sequential: Path) -> None:
-    full = sequential
-    out = tmp_path / "part"
-    argv = ["sensitivity", str(SMOKE), "--runs", str(out / "runs"), "--out", str(out / "rep")]
-    argv += ["--no-progress", "--executor", "sequential"]
-    assert main([*argv, "--stop-after", "3"]) == 1
-    assert not (out / "rep" / "samples.parquet").exists()
-    assert main(argv) == 0
-    assert (out / "rep" / "samples.parquet").read_bytes() == (full / "samples.parquet").read_bytes()
 
 
 def test_only_the_report_module_reads_the_papers_numbers() -> None:
