@@ -236,7 +236,11 @@ def test_mcap_messages_decode_through_mcap_ros2_in_log_time_order(
 def test_same_seed_gives_the_same_files_and_another_seed_does_not(tmp_path: Path) -> None:
     study = load_study(_tiny(tmp_path))
     run_a, a = synthesize(study, tmp_path / "a", progress_bar=False)
-    _, b = synthesize(study, tmp_path / "b", progress_bar=False, chunk_size=1)
+    # every trial alone, in two worker processes: the executor, the worker count and the
+    # lockstep batches change nothing
+    _, b = synthesize(
+        study, tmp_path / "b", progress_bar=False, chunk_size=1, executor="processes", workers=2
+    )
     _, c = synthesize(study.with_seed(8), tmp_path / "c", progress_bar=False)
 
     def content(root: Path) -> dict[str, bytes]:
@@ -247,7 +251,7 @@ def test_same_seed_gives_the_same_files_and_another_seed_does_not(tmp_path: Path
         }
 
     ca, cb, cc = content(tmp_path / "a"), content(tmp_path / "b"), content(tmp_path / "c")
-    assert ca == cb  # bit-identical, though b ran every trial alone (no lockstep)
+    assert ca == cb  # bit-identical, though b ran every trial alone in another process
     assert (a.frames, a.messages) == (b.frames, b.messages)
     assert set(ca) == set(cc)
     logs = [k for k in ca if k.endswith(".mcap")]
