@@ -23,8 +23,9 @@ RUN ?= main
 EXECUTOR ?= sequential
 WORKERS ?= 2
 HOLDOUT ?=
-# pytest-xdist workers for `make test` (auto: one per CPU); a test file runs on one worker, so its
-# module fixtures (a synthetic study, a report) are made once
+# pytest-xdist workers for `make test` (auto: one per CPU). A test file runs on one worker, so its
+# module fixtures (a synthetic study, a report) are made once; the files using the shared Dask
+# cluster are one group, and tests/conftest.py orders the groups (--no-loadscope-reorder)
 TEST_WORKERS ?= auto
 
 .PHONY: help setup browser test lint typecheck format bench clean analysis data tables model replay stats figures report replay-trial sensitivity
@@ -54,7 +55,7 @@ test: $(STAMP) browser ## run ruff, mypy and the test suite
 	$(BIN)/ruff check --quiet .
 	$(BIN)/ruff format --check --quiet .
 	@$(MAKE) --no-print-directory typecheck
-	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadfile --durations=15
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=15
 
 lint: $(STAMP) ## ruff check and format check, then mypy
 	$(BIN)/ruff check .

@@ -75,11 +75,10 @@ def test_second_parallel_run_reads_nothing_again(tmp_path: Path) -> None:
     assert statuses == {"skipped"}
 
 
-def test_dask_local_cluster_gives_the_same_tables(tmp_path: Path) -> None:
-    pytest.importorskip("dask.distributed")
+def test_dask_gives_the_same_tables(tmp_path: Path, dask_scheduler: str) -> None:
     logs = _study(tmp_path)
     _ingest(logs, tmp_path / "seq")
-    _ingest(logs, tmp_path / "dask", executor="dask", workers=2)
+    _ingest(logs, tmp_path / "dask", executor="dask", scheduler=dask_scheduler)
     assert _digests(tmp_path / "seq") == _digests(tmp_path / "dask")
 
 

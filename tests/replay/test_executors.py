@@ -85,9 +85,12 @@ def test_processes_executor_gives_the_same_bits(sequential, factory, trials):
     assert sum(seen) == len(trials)
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_dask_executor_gives_the_same_bits(sequential, factory, trials, workers):
-    res = run_trials(factory, trials, executor="dask", workers=workers, chunk_size=2)
+@pytest.mark.parametrize("chunk_size", [1, 3])
+def test_dask_executor_gives_the_same_bits(sequential, factory, trials, dask_scheduler, chunk_size):
+    """On two Dask workers, whichever trials each chunk holds and whichever worker runs it."""
+    res = run_trials(
+        factory, trials, executor="dask", scheduler=dask_scheduler, chunk_size=chunk_size
+    )
     _same(res, sequential)
 
 

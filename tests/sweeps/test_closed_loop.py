@@ -68,11 +68,13 @@ def test_rows_are_the_assisted_and_unassisted_twins(plan: SweepPlan, sequential:
     assert (sequential["duration_assisted_s"] <= 1.5 + 1e-9).all()
 
 
-@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("batch", [1, 3])
 def test_dask_and_other_batches_are_bit_identical(
-    plan: SweepPlan, sequential: pd.DataFrame, tmp_path: Path, workers: int
+    plan: SweepPlan, sequential: pd.DataFrame, tmp_path: Path, dask_scheduler: str, batch: int
 ):
-    run_sweep(_with_batch(plan, 1), tmp_path, executor="dask", workers=workers, progress=False)
+    """On two Dask workers, in batches other than the sequential run's."""
+    small = _with_batch(plan, batch)
+    run_sweep(small, tmp_path, executor="dask", scheduler=dask_scheduler, progress=False)
     pd.testing.assert_frame_equal(load_results(tmp_path), sequential)
 
 

@@ -146,22 +146,11 @@ def test_duplicate_keys_are_refused(tmp_path: Path):
         load_results(tmp_path)
 
 
-def test_dask_local_cluster_records_the_failing_point_the_same(
-    tmp_path: Path, sequential: pd.DataFrame
+def test_dask_records_the_failing_point_the_same(
+    tmp_path: Path, sequential: pd.DataFrame, dask_scheduler: str
 ):
-    got = _run(tmp_path, executor="dask", workers=2)
+    got = _run(tmp_path, executor="dask", scheduler=dask_scheduler)
     pd.testing.assert_frame_equal(got, sequential)  # failed rows and error texts included
-
-
-@pytest.mark.filterwarnings("ignore:Port .* is already in use")
-def test_existing_scheduler_by_address(tmp_path: Path, sequential: pd.DataFrame):
-    from dask.distributed import LocalCluster
-
-    with LocalCluster(
-        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
-    ) as cluster:
-        got = _run(tmp_path, executor="dask", scheduler=cluster.scheduler_address)
-    pd.testing.assert_frame_equal(got, sequential)
 
 
 def test_a_scheduler_that_is_not_one_is_a_sweep_error_naming_it(tmp_path: Path):

@@ -129,21 +129,18 @@ def sequential(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_a_tiny_run_is_bit_identical_sequentially_and_on_two_dask_workers(
-    tmp_path: Path, sequential: Path
+    tmp_path: Path, sequential: Path, dask_scheduler: str
 ) -> None:
     """Run on a cluster of two Dask workers (``--scheduler``), interrupted after 3 samples and
     resumed: the same bytes as the sequential run (resuming, the executor and the cluster's
     workers, reused between the two runs, change nothing)."""
-    from preshape.dask_client import dask_client
-
     seq = sequential
     out = tmp_path / "dask"
     argv = ["sensitivity", str(SMOKE), "--runs", str(out / "runs"), "--out", str(out / "rep")]
-    with dask_client(workers=2, scheduler=None, error=RuntimeError) as client:
-        argv += ["--no-progress", "--executor", "dask", "--scheduler", client.scheduler.address]
-        assert main([*argv, "--stop-after", "3"]) == 1
-        assert not (out / "rep" / "samples.parquet").exists()
-        assert main(argv) == 0
+    argv += ["--no-progress", "--executor", "dask", "--scheduler", dask_scheduler]
+    assert main([*argv, "--stop-after", "3"]) == 1
+    assert not (out / "rep" / "samples.parquet").exists()
+    assert main(argv) == 0
     dask = out / "rep"
     for name in ("samples.parquet", "indices.csv", "summary.json", "report.md"):
         assert (seq / name).read_bytes() == (dask / name).read_bytes(), name
