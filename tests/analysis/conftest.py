@@ -14,18 +14,21 @@ from preshape.cli import main
 from tests.analysis.fixtures import random_study_specs, write_study
 
 
-def build_report(root: Path, seed: int | None = 7) -> Path:
-    """analyze + figures + report on a small written study (``seed=None``: recordings of people)."""
+def build_report(root: Path, seed: int | None = 7, trials: str = "default") -> Path:
+    """analyze + figures + report on a small written study (``seed=None``: recordings of people;
+    ``trials``: the single-trial figures, as ``preshape report --trials``)."""
     w = write_study(root, random_study_specs(n_subjects=3, n_compare=2), seed=seed)
     out = root / "reports"
     common = ["--tables", str(w.tables), "--replay", str(w.replay), "--out", str(out)]
     assert main(["analyze", *common, "--no-progress"]) == 0
-    assert main(["report", "--figures-only", *common]) == 0
+    assert main(["report", "--figures-only", "--trials", trials, *common]) == 0
     assert main(["report", "--no-figures", *common]) == 0
     return out
 
 
-def _built_once(tmp_path_factory: pytest.TempPathFactory, name: str, seed: int | None) -> Path:
+def _built_once(
+    tmp_path_factory: pytest.TempPathFactory, name: str, seed: int | None, trials: str = "default"
+) -> Path:
     """``build_report`` once per test run, shared by every pytest-xdist worker.
 
     The workers share the parent of their base temporary folders: the first to ask builds
@@ -41,7 +44,7 @@ def _built_once(tmp_path_factory: pytest.TempPathFactory, name: str, seed: int |
             if not done.exists():
                 shutil.rmtree(root, ignore_errors=True)  # a build that failed half way
                 root.mkdir()
-                build_report(root, seed=seed)
+                build_report(root, seed=seed, trials=trials)
                 done.touch()
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
@@ -56,8 +59,9 @@ def synthetic_report(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def human_report(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The report of the same design as recordings of people (no seeds; read only)."""
-    return _built_once(tmp_path_factory, "report-human", seed=None)
+    """The report of the same design as recordings of people (no seeds; read only), without
+    single-trial figures: its tests read the page and the study figures."""
+    return _built_once(tmp_path_factory, "report-human", seed=None, trials="none")
 
 
 def copy_report(report: Path, to: Path) -> Path:

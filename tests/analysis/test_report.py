@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from preshape.analysis.figures import select_trials, trial_figure_name
 from preshape.analysis.report import fmt_p, fmt_t
 from preshape.cli import main
 from tests.analysis.fixtures import random_study_specs, write_study
@@ -56,18 +57,28 @@ def test_within_subject_figures_say_cousineau_morey(report: Path) -> None:
 
 
 def test_figures_are_byte_identical_on_a_second_run(report: Path, tmp_path: Path) -> None:
+    """Every study figure and two of the single-trial figures (one code path drawing each of
+    them; the first run drew them all), drawn again from the same inputs."""
     again = tmp_path / "again"
     shutil.copytree(report, again)
     shutil.rmtree(again / "figures")
     replay = report.parent / "replay"
     tables = report.parent / "tables"
+    stats = json.loads((report / "stats.json").read_text())
+    ids = select_trials(stats, report, "default")[:2]
+    assert len(ids) == 2
     argv = ["report", "--tables", str(tables), "--replay", str(replay), "--out", str(again)]
-    assert main(argv) == 0
+    assert main([*argv, "--trials", ",".join(ids)]) == 0
     files = sorted(f for f in (report / "figures").rglob("*") if f.is_file())
-    assert any(f.parent.name == "trials" for f in files)
+    files = [f for f in files if f.parent.name != "trials" or f.name in map(trial_figure_name, ids)]
+    assert sum(f.parent.name == "trials" for f in files) == 2
     for f in files:
         rel = f.relative_to(report)
         assert (again / rel).read_bytes() == f.read_bytes(), rel
+    # the page, from the same figures (the first run's trial figures put back), is the same too
+    shutil.rmtree(again / "figures" / "trials")
+    shutil.copytree(report / "figures" / "trials", again / "figures" / "trials")
+    assert main([*argv, "--no-figures"]) == 0
     assert (again / "report.html").read_bytes() == (report / "report.html").read_bytes()
 
 
