@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--chunk-size",
         type=int,
         default=None,
-        help="trials per lockstep batch (default: a whole phase sequentially, else 2 per worker)",
+        help="trials per lockstep batch (default: 64 sequentially, else 2 batches per worker)",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 

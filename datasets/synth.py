@@ -207,6 +207,13 @@ class _ExecutorOptions(TypedDict):
 #: runs in batches of bounded memory (a trial's numbers do not depend on its batch)
 _MAX_BATCH = 256
 
+#: trials per lockstep batch when sequential. A batch steps until its slowest trial ends, and a
+#: step costs ~120 µs of Python (operator and engine) plus ~0.75 µs per trial, so a batch with
+#: one time-out (60 s, 27,000 frames) costs ~3 s whatever else it holds, plus the rows that have
+#: ended long before. Measured on the paper study (320 trials): whole phases (100 and 220
+#: trials) 13.5 s of closed loop, batches of 32: 12.8 s, of 48 or 64: 11.1 s.
+_SEQUENTIAL_BATCH = 64
+
 
 def _run_phase(
     factory: EngineFactory,
@@ -231,7 +238,7 @@ def _run_phase(
     if chunk_size:
         size = chunk_size
     elif executor == "sequential":
-        size = len(trials)
+        size = _SEQUENTIAL_BATCH
     else:
         size = -(-len(trials) // (2 * (workers or os.cpu_count() or 1)))
     results = iter_trials(
@@ -415,8 +422,8 @@ def simulate(
         study: the protocol.
         executor: ``sequential`` | ``processes`` | ``dask`` (``replay.run_trials``).
         workers: worker count for the parallel executors.
-        chunk_size: trials per lockstep batch (default: a whole phase when sequential, else a
-            phase split in 2 × workers batches).
+        chunk_size: trials per lockstep batch (default: batches of 64 when sequential, else a
+            phase split in 2 × workers batches; at most 256).
         engine_overrides: ``EngineConfig`` fields to change (tests: absurd scaling factors).
         progress: called with the number of trials just finished.
         prepared: the study's :func:`prepare` (default: made here).
