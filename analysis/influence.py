@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 from preshape.analysis import completion as comp
-from preshape.analysis.style import task_label
+from preshape.analysis.labels import task_label
 
 __all__ = [
     "ESTIMANDS",

@@ -38,13 +38,13 @@ from preshape.analysis.document import (
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.figures import FigureInfo, read_manifest, trial_figure_name
 from preshape.analysis.influence import ESTIMANDS, influence_move, influence_sentence
+from preshape.analysis.labels import task_label
 from preshape.analysis.paper_reported import (
     PAPER_REPORTED_OVERALL_SAVING_PCT,
     PAPER_REPORTED_SAVING_PCT,
     PAPER_SOURCE,
 )
 from preshape.analysis.sensitivity_summary import sensitivity_blocks
-from preshape.analysis.style import task_label
 from preshape.io import OutputPathError, atomic_write_text, contained, safe_name
 
 __all__ = [

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from preshape.analysis.document import Block, Heading, Link, Paragraph, Table
-from preshape.analysis.style import task_label
+from preshape.analysis.labels import task_label
 
 __all__ = ["SensitivityView", "design_blocks", "find_sensitivity", "sensitivity_blocks"]
 

@@ -21,6 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 from matplotlib.rcsetup import cycler
 
+from preshape.analysis.labels import task_label
 from preshape.io import atomic_write_bytes
 
 if TYPE_CHECKING:
@@ -73,12 +74,6 @@ RC: dict[RcKeyType, Any] = {
     "path.simplify": False,
     "axes.prop_cycle": cycler(color=list(COLORS)),
 }
-
-
-def task_label(task: str) -> str:
-    """A task id as a reader says it: ``plate_to_knob`` -> ``plate → knob``."""
-    start, sep, final = task.partition("_to_")
-    return f"{start} → {final}" if sep and start and final else task
 
 
 @contextmanager

@@ -1,8 +1,10 @@
 """The ``preshape`` console command.
 
 Each subcommand lives in the package that owns it and exposes two functions,
-``add_arguments(parser)`` and ``run(args) -> int``. They are imported lazily, so that
-``preshape --help`` is fast and one package's import error cannot break the others' commands.
+``add_arguments(parser)`` and ``run(args) -> int``. Only the module of the command being run is
+imported (``preshape --help`` imports none), so that a command starts without importing every
+stage (scipy, statsmodels, matplotlib, Dask: most of a second, paid by each of ``make
+analysis``'s seven commands) and one package's import error cannot break the others' commands.
 
 What every subcommand shares, set up here once:
 
@@ -101,8 +103,9 @@ class _Parser(argparse.ArgumentParser):
         target.exit(2, f"{target.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Build the top-level parser with every subcommand's arguments."""
+def build_parser(commands: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """Build the top-level parser with the arguments of ``commands`` (default: every
+    subcommand); the other subcommands are listed with their help line only."""
     parser = _Parser(
         prog="preshape",
         description="Intention-based scaled teleoperation: synthesis, ingest, replay, analysis.",
@@ -113,6 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module_name, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         subparsers[name] = p
+        if commands is not None and name not in commands:
+            continue
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
@@ -146,8 +151,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from preshape.pages import tune_memory
 
     tune_memory()  # before any large array (preshape.pages)
-    parser = build_parser()
-    _Parser.argv = list(sys.argv[1:] if argv is None else argv)
+    tokens = list(sys.argv[1:] if argv is None else argv)
+    # the command is the first token that is not an option (the top level has no valued ones)
+    command = next((t for t in tokens if not t.startswith("-")), None)
+    parser = build_parser([command] if command is not None else [])
+    _Parser.argv = tokens
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
