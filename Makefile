@@ -161,7 +161,7 @@ endif
 
 $(REPORT)/figures/.complete: $(REPORT)/stats.json $(REPLAY)/.complete $(FIGURES_SETTINGS) $(call code,analysis) | $(STAMP)
 	@rm -f $@
-	$(PRESHAPE) report --figures-only --tables $(TABLES) --replay $(REPLAY) --out $(REPORT) --trials $(TRIALS)
+	$(PRESHAPE) report --figures-only --tables $(TABLES) --replay $(REPLAY) --out $(REPORT) --trials $(TRIALS) --workers $(WORKERS)
 	@touch $@
 
 figures: $(REPORT)/figures/.complete ## draw the report figures (TRIALS=all: every trial's too)

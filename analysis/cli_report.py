@@ -30,23 +30,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="WHICH",
         help="single-trial figures to draw: default (a chosen few), all, none, or ID,ID,...",
     )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="processes drawing the figures (this one and N-1 more; the files do not depend on N)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Draw the figures and/or write the report; print a one-line summary."""
-    from preshape.analysis.figures import draw_figures, draw_trial_figures
-    from preshape.analysis.report import write_report
+    from preshape.analysis.figures import draw_all_figures
 
     try:
         if not (args.tables / "trials.parquet").is_file():
             raise AnalysisError(f"{args.tables / 'trials.parquet'}: not found")
         # the folder analyze wrote (stats.json); one run at a time
         with output_dir(args.out, legacy=("stats.json",)):
-            drawn = [] if args.no_figures else draw_figures(args.out, args.replay)
-            trials = (
-                []
+            drawn, trials = (
+                ([], [])
                 if args.no_figures
-                else draw_trial_figures(args.out, args.replay, args.tables, args.trials)
+                else draw_all_figures(args.out, args.replay, args.tables, args.trials, args.workers)
             )
             if args.figures_only:
                 print(
@@ -54,6 +59,9 @@ def run(args: argparse.Namespace) -> int:
                     f"{args.out / 'figures'}"
                 )
                 return 0
+            # the page's module (scipy.stats through the tables it shows) only when it is written
+            from preshape.analysis.report import write_report
+
             md, page = write_report(args.out, args.tables)
     except (AnalysisError, OutputPathError) as exc:
         print(f"preshape report: {exc}", file=sys.stderr)

@@ -19,7 +19,7 @@ import re
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -44,8 +44,12 @@ from preshape.analysis.within import cousineau_morey_se
 from preshape.io import atomic_path, atomic_write_json, contained, safe_component
 from preshape.tables import obs_columns
 
+if TYPE_CHECKING:
+    from preshape.model import GraspConfigurations
+
 __all__ = [
     "FigureInfo",
+    "draw_all_figures",
     "draw_figures",
     "draw_trial_figures",
     "read_manifest",
@@ -443,6 +447,92 @@ def _study_tolerance(stats: dict[str, Any]) -> float | None:
         return None
 
 
+@dataclass(frozen=True)
+class _TrialFigure:
+    """What drawing one trial's figure reads: everything but its frames, which the drawing
+    process reads itself (a worker process is sent this, not the frames)."""
+
+    trial_id: str
+    frames_path: Path
+    columns: tuple[str, ...]
+    configurations: GraspConfigurations
+    info: dict[str, Any]
+    replay_mode: str
+    rate_hz: float
+    mark: str | None
+    tolerance_deg: float | None
+    path: Path
+
+
+def _draw_trial_figure(job: _TrialFigure) -> bool:
+    """Draw one trial's figure (atomically); False when the run holds no frames of it."""
+    from preshape.replay.figure import trial_figure
+    from preshape.replay.types import TrialResult
+    from preshape.replay.wmra import W0
+
+    f = read_frames(job.frames_path, list(job.columns), [job.trial_id])
+    if f.empty:
+        return False
+    frames = {c: f[c].to_numpy() for c in f.columns if c != "trial_id"}
+    duration = float(len(f)) / job.rate_hz
+    res = TrialResult(job.trial_id, "ok", None, job.replay_mode, None, duration, len(f), frames)
+    with atomic_path(job.path, suffix=".png") as tmp:
+        trial_figure(
+            res, job.configurations, job.info, tmp, w0=W0, mark=job.mark,
+            tolerance_deg=job.tolerance_deg,
+        )  # fmt: skip
+    return True
+
+
+def _trial_figure_jobs(
+    out_dir: Path, replay_dir: Path, tables_dir: Path, which: str
+) -> tuple[list[str], list[_TrialFigure]]:
+    """The trials selected (:func:`select_trials`) and the figures to draw of them, in order.
+
+    Figures of trials not selected are removed, so the report links exactly those drawn.
+    """
+    from preshape.replay.errors import ReplayError
+    from preshape.replay.tables_io import load_configurations
+
+    stats = json.loads((out_dir / "stats.json").read_text(encoding="utf-8"))
+    ids = select_trials(stats, out_dir, which)
+    folder = contained(out_dir, "figures", "trials")
+    folder.mkdir(parents=True, exist_ok=True)
+    keep = {trial_figure_name(t) for t in ids}
+    for old in sorted(folder.glob("*.png")):
+        if old.name not in keep:
+            old.unlink()
+    if not ids:
+        return ids, []
+    trials = pd.read_parquet(tables_dir / "trials.parquet")
+    trials = trials[trials["trial_id"].isin(ids)]
+    info = {str(r["trial_id"]): r for r in trials.to_dict("records")}
+    try:
+        confs = load_configurations(tables_dir, ids)
+    except ReplayError as exc:
+        raise AnalysisError(str(exc)) from None
+    run = pd.read_parquet(replay_dir / "trials.parquet", columns=["trial_id", "replay_mode"])
+    modes = dict(zip(run["trial_id"].astype(str), run["replay_mode"].astype(str), strict=True))
+    mark = SIMULATED_MARK if stats["study"]["synthetic"] else None
+    tolerance = _study_tolerance(stats)
+    frames_path = replay_dir / "frames.parquet"
+    if not frames_path.is_file():
+        raise AnalysisError(f"{frames_path}: file not found (run the replay first)")
+    columns = tuple(c for c in pq.read_schema(frames_path).names if c not in {"trial_id", "frame"})
+    rate_hz = float(stats["study"]["rate_hz"])
+    jobs = []
+    for tid in ids:
+        if tid in confs and tid in info:
+            mode = modes.get(tid, "fidelity")
+            path = folder / trial_figure_name(tid)
+            job = _TrialFigure(
+                tid, frames_path, columns, confs[tid], info[tid], mode, rate_hz, mark,
+                tolerance, path,
+            )  # fmt: skip
+            jobs.append(job)
+    return ids, jobs
+
+
 def draw_trial_figures(
     out_dir: str | Path,
     replay_dir: str | Path,
@@ -457,52 +547,63 @@ def draw_trial_figures(
     Raises:
         AnalysisError: missing inputs or an unknown trial id.
     """
-    from preshape.replay.errors import ReplayError
-    from preshape.replay.figure import trial_figure
-    from preshape.replay.tables_io import load_configurations
-    from preshape.replay.types import TrialResult
-    from preshape.replay.wmra import W0
+    _, jobs = _trial_figure_jobs(Path(out_dir), Path(replay_dir), Path(tables_dir), which)
+    return [job.trial_id for job in jobs if _draw_trial_figure(job)]
 
+
+def draw_all_figures(
+    out_dir: str | Path,
+    replay_dir: str | Path,
+    tables_dir: str | Path,
+    which: str = "default",
+    workers: int = 1,
+) -> tuple[list[FigureInfo], list[str]]:
+    """The study figures (:func:`draw_figures`) and the single-trial figures
+    (:func:`draw_trial_figures`), drawn by ``workers`` processes: this one and ``workers − 1``
+    worker processes.
+
+    With workers, the trial figures are handed to the worker processes first (which take them
+    from the first) and this process draws the study figures meanwhile, then draws itself,
+    from the last, each trial figure no worker has started. Each figure is drawn by the same
+    function from the same inputs in whichever process, so the files are the same bytes
+    whatever ``workers`` is.
+
+    Returns:
+        The study figures' manifest entries and the trial ids whose figures were drawn.
+
+    Raises:
+        AnalysisError: missing inputs, an unknown trial id, or ``workers`` < 1.
+    """
+    if workers < 1:
+        raise AnalysisError(f"--workers: expected at least 1, got {workers}")
     out_dir, replay_dir, tables_dir = Path(out_dir), Path(replay_dir), Path(tables_dir)
-    stats = json.loads((out_dir / "stats.json").read_text(encoding="utf-8"))
-    ids = select_trials(stats, out_dir, which)
-    folder = contained(out_dir, "figures", "trials")
-    folder.mkdir(parents=True, exist_ok=True)
-    keep = {trial_figure_name(t) for t in ids}
-    for old in sorted(folder.glob("*.png")):
-        if old.name not in keep:
-            old.unlink()
-    if not ids:
-        return []
-    trials = pd.read_parquet(tables_dir / "trials.parquet")
-    trials = trials[trials["trial_id"].isin(ids)]
-    info = {str(r["trial_id"]): r for r in trials.to_dict("records")}
-    try:
-        confs = load_configurations(tables_dir, ids)
-    except ReplayError as exc:
-        raise AnalysisError(str(exc)) from None
-    run = pd.read_parquet(replay_dir / "trials.parquet", columns=["trial_id", "replay_mode"])
-    modes = dict(zip(run["trial_id"].astype(str), run["replay_mode"].astype(str), strict=True))
-    mark = SIMULATED_MARK if stats["study"]["synthetic"] else None
-    tolerance = _study_tolerance(stats)
-    drawn = []
-    frames_path = replay_dir / "frames.parquet"
-    if not frames_path.is_file():
-        raise AnalysisError(f"{frames_path}: file not found (run the replay first)")
-    columns = [c for c in pq.read_schema(frames_path).names if c not in {"trial_id", "frame"}]
-    for tid in ids:
-        f = read_frames(frames_path, columns, [tid])
-        if f.empty or tid not in confs or tid not in info:
-            continue
-        frames = {c: f[c].to_numpy() for c in f.columns if c != "trial_id"}
-        duration = float(len(f)) / float(stats["study"]["rate_hz"])
-        res = TrialResult(
-            tid, "ok", None, modes.get(tid, "fidelity"), None, duration, len(f), frames
-        )
-        with atomic_path(folder / trial_figure_name(tid), suffix=".png") as tmp:
-            trial_figure(res, confs[tid], info[tid], tmp, w0=W0, mark=mark, tolerance_deg=tolerance)
-        drawn.append(tid)
-    return drawn
+    if not (out_dir / "stats.json").is_file():
+        raise AnalysisError(f"{out_dir / 'stats.json'}: not found (run `preshape analyze` first)")
+    _, jobs = _trial_figure_jobs(out_dir, replay_dir, tables_dir, which)
+    if workers == 1 or len(jobs) < 2:
+        infos = draw_figures(out_dir, replay_dir)
+        return infos, [job.trial_id for job in jobs if _draw_trial_figure(job)]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawned, not forked: this process holds Arrow's thread pools
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers - 1, mp_context=context) as pool:
+        futures = [pool.submit(_draw_trial_figure, job) for job in jobs]
+        try:
+            infos = draw_figures(out_dir, replay_dir)
+            done: dict[int, bool] = {}
+            for k in reversed(range(len(jobs))):
+                if futures[k].cancel():  # not started by a worker: drawn here
+                    done[k] = _draw_trial_figure(jobs[k])
+            for k, fut in enumerate(futures):
+                if k not in done:
+                    done[k] = fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+    return infos, [job.trial_id for k, job in enumerate(jobs) if done[k]]
 
 
 def draw_figures(out_dir: str | Path, replay_dir: str | Path) -> list[FigureInfo]:

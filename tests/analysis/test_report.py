@@ -15,6 +15,7 @@ import pytest
 from preshape.analysis.figures import select_trials, trial_figure_name
 from preshape.analysis.report import fmt_p, fmt_t
 from preshape.cli import main
+from tests.analysis.conftest import copy_report
 from tests.analysis.fixtures import random_study_specs, write_study
 
 REPO = Path(__file__).resolve().parents[2]
@@ -58,7 +59,8 @@ def test_within_subject_figures_say_cousineau_morey(report: Path) -> None:
 
 def test_figures_are_byte_identical_on_a_second_run(report: Path, tmp_path: Path) -> None:
     """Every study figure and two of the single-trial figures (one code path drawing each of
-    them; the first run drew them all), drawn again from the same inputs."""
+    them; the first run drew them all), drawn again from the same inputs, now by two
+    processes (the trial figures handed to a worker process, ``--workers 2``)."""
     again = tmp_path / "again"
     shutil.copytree(report, again)
     shutil.rmtree(again / "figures")
@@ -68,7 +70,7 @@ def test_figures_are_byte_identical_on_a_second_run(report: Path, tmp_path: Path
     ids = select_trials(stats, report, "default")[:2]
     assert len(ids) == 2
     argv = ["report", "--tables", str(tables), "--replay", str(replay), "--out", str(again)]
-    assert main([*argv, "--trials", ",".join(ids)]) == 0
+    assert main([*argv, "--trials", ",".join(ids), "--workers", "2"]) == 0
     files = sorted(f for f in (report / "figures").rglob("*") if f.is_file())
     files = [f for f in files if f.parent.name != "trials" or f.name in map(trial_figure_name, ids)]
     assert sum(f.parent.name == "trials" for f in files) == 2
@@ -266,3 +268,15 @@ def test_outputs_get_the_users_permissions(report: Path) -> None:
     os.umask(mask)
     for name in ("report.html", "report.md", "stats.json", "tables/completion_times.csv"):
         assert stat.S_IMODE((report / name).stat().st_mode) == 0o666 & ~mask, name
+
+
+def test_fewer_than_one_figure_worker_is_refused_naming_the_option(
+    report: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    mine = copy_report(report, tmp_path / "study")
+    before = sorted(p.name for p in (mine / "figures").iterdir())
+    tables, replay = mine.parent / "tables", mine.parent / "replay"
+    argv = ["report", "--tables", str(tables), "--replay", str(replay), "--out", str(mine)]
+    assert main([*argv, "--figures-only", "--workers", "0"]) == 1
+    assert "--workers: expected at least 1, got 0" in capsys.readouterr().err
+    assert sorted(p.name for p in (mine / "figures").iterdir()) == before
