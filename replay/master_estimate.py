@@ -48,7 +48,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import ArrayLike, NDArray
 
 from preshape.model.rotations import exp_map, matrix_to_quat, quat_to_matrix, rotation_vector
@@ -57,6 +56,8 @@ from preshape.replay.errors import ReplayError
 from preshape.replay.resample import MASTER_ESTIMATORS, control_clock, resample_slerp
 
 if TYPE_CHECKING:
+    from filterpy.kalman import KalmanFilter
+
     from preshape.replay.tables_io import TableTrial
 
 __all__ = [
@@ -244,6 +245,9 @@ def _steps(t: Array, order: int, q: float) -> tuple[Array, Array]:
 
 def _kalman(order: int, r2: float) -> KalmanFilter:
     """filterpy's filter for Θ measurements: x = 0 with a diffuse prior scaled by r²."""
+    # filterpy (and the scipy.stats it imports) only when a filter runs: not for slerp
+    from filterpy.kalman import KalmanFilter
+
     n = 3 * order
     kf = KalmanFilter(dim_x=n, dim_z=3)
     kf.x = np.zeros(n)

@@ -151,7 +151,12 @@ def write_run(
     rows: list[TrialResult] = []
     n_frames = 0
     with atomic_dir(out_dir) as tmp:
-        with pq.ParquetWriter(tmp / "frames.parquet", schema, compression="zstd") as writer:
+        # dictionary encoding only where values repeat (ids, states, flags): on the float
+        # columns it costs as much as the rest of the write and gives larger files
+        repeat = [f.name for f in schema if not pa.types.is_floating(f.type)]
+        with pq.ParquetWriter(
+            tmp / "frames.parquet", schema, compression="zstd", use_dictionary=repeat
+        ) as writer:
             for res in results:
                 if res.status == "ok" and res.n_frames > 0:
                     writer.write_table(frames_table(res, n_configurations))
