@@ -33,7 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="sequential",
         help="how the lockstep batches run (results are identical)",
     )
-    parser.add_argument("--workers", type=int, default=None, help="workers of processes / dask")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="workers of processes / dask; sequentially, 2+ writes the logs in a second process",
+    )
     parser.add_argument(
         "--chunk-size",
         type=int,

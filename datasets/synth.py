@@ -22,6 +22,7 @@ and the attachment ``hmm.json`` where the online system used the model; ``out/hm
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -47,6 +48,7 @@ from preshape.datasets.operator.params import (
 from preshape.datasets.startposes import sample_design_start_poses
 from preshape.datasets.study import Study, TrialSpec
 from preshape.datasets.trial_log import TOPICS, TrialTimes, record_trial
+from preshape.datasets.write_behind import WriteBehind
 from preshape.io import (
     OutputPathError,
     atomic_dir,
@@ -586,11 +588,16 @@ class _TrialLogs:
         self,
         name: str,
         members: Sequence[tuple[TrialSpec, TrialResult]],
-        hmm: GaussianHMM | None,
+        hmm_json: str | None,
         progress: Progress | None = None,
-    ) -> None:
+    ) -> tuple[dict[str, str], dict[str, int]]:
         """One log file ``<subject>/<name><ext>`` holding ``members`` in protocol order; the
-        model is attached where the online system used it (``hmm``: None for training)."""
+        model (``GaussianHMM.to_json()``; None for training) is attached where the online
+        system used it.
+
+        Returns the file's trials (trial id → path under ``out``) and per-topic message
+        counts, which are also added to :attr:`files` and :attr:`counts`.
+        """
         from preshape.datasets.recording import LogWriter
 
         path = contained(self.out, members[0][0].subject, f"{name}{self.ext}")
@@ -605,9 +612,10 @@ class _TrialLogs:
         }  # fmt: skip
         attachments = {}
         if uses_model:
-            if hmm is None:
+            if hmm_json is None:
                 raise DatasetError(f"{path}: a trial that used the online model has none")
-            attachments = {"hmm.json": (hmm.to_json() + "\n").encode("utf-8")}
+            attachments = {"hmm.json": (hmm_json + "\n").encode("utf-8")}
+        files: dict[str, str] = {}
         with LogWriter(path, self.fmt, metadata=metadata, attachments=attachments) as writer:
             for m, r in members:
                 record_trial(
@@ -625,11 +633,24 @@ class _TrialLogs:
                     start_error_other_deg=self.start_error_other_deg[m.trial_id],
                     onset_s=onset_s(r),
                 )
-                self.files[m.trial_id] = path.relative_to(self.out).as_posix()
+                files[m.trial_id] = path.relative_to(self.out).as_posix()
                 if progress is not None:
                     progress(1)
-        for topic, c in writer.counts.items():
+        self.merge(files, writer.counts)
+        return files, dict(writer.counts)
+
+    def merge(self, files: dict[str, str], counts: dict[str, int]) -> None:
+        """Add one written file's trials and per-topic message counts (:meth:`write`'s return,
+        also when it ran in a worker process)."""
+        self.files.update(files)
+        for topic, c in counts.items():
             self.counts[topic] = self.counts.get(topic, 0) + c
+
+    def write_trial(
+        self, spec: TrialSpec, result: TrialResult, hmm_json: str | None
+    ) -> tuple[dict[str, str], dict[str, int]]:
+        """The log of one trial (the per-trial layout); returns what :meth:`merge` takes."""
+        return self.write(spec.trial_id, [(spec, result)], hmm_json)
 
 
 def record(
@@ -650,7 +671,8 @@ def record(
         key = s.trial_id if layout == "per-trial" else s.subject
         groups.setdefault(key, []).append(s)
     for name, members in groups.items():
-        logs.write(name, [(m, run.results[m.trial_id]) for m in members], run.hmm, progress)
+        members_run = [(m, run.results[m.trial_id]) for m in members]
+        logs.write(name, members_run, run.hmm.to_json(), progress)
     run.files.update(logs.files)
     return logs.counts
 
@@ -747,7 +769,9 @@ def synthesize(
         fmt: log format (default: the study's).
         layout: ``per-trial`` or ``per-session`` (default: the study's).
         executor: see :func:`simulate`.
-        workers: see :func:`simulate`.
+        workers: see :func:`simulate`; with the sequential executor, 2 or more has the
+            per-trial logs written by a worker process while the study runs
+            (:mod:`preshape.datasets.write_behind`; the same bytes).
         chunk_size: see :func:`simulate`.
         engine_overrides: see :func:`simulate`.
         progress_bar: show tqdm bars.
@@ -798,14 +822,26 @@ def synthesize(
                     prep.start_error_deg, prep.start_error_other_deg, tmp, fmt=fmt,
                 )  # fmt: skip
 
-                def sink(spec: TrialSpec, result: TrialResult, hmm: GaussianHMM | None) -> None:
-                    logs.write(spec.trial_id, [(spec, result)], hmm)
+                with contextlib.ExitStack() as stack:
+                    behind: WriteBehind[tuple[dict[str, str], dict[str, int]]] | None = None
+                    if executor == "sequential" and (workers or 1) > 1:
+                        behind = stack.enter_context(WriteBehind(logs, "write_trial"))
 
-                with tqdm(total=n, desc=f"synth {study.name}", unit="trial",
-                          disable=not progress_bar) as bar:  # fmt: skip
-                    run = simulate(
-                        study, **run_options, progress=bar.update, prepared=prep, sink=sink
-                    )
+                    def sink(spec: TrialSpec, result: TrialResult, hmm: GaussianHMM | None) -> None:
+                        model = None if hmm is None else hmm.to_json()
+                        if behind is None:
+                            logs.write_trial(spec, result, model)
+                        else:  # written by the worker process while the next batch runs
+                            for written in behind.submit(spec, result, model):
+                                logs.merge(*written)
+
+                    with tqdm(total=n, desc=f"synth {study.name}", unit="trial",
+                              disable=not progress_bar) as bar:  # fmt: skip
+                        run = simulate(
+                            study, **run_options, progress=bar.update, prepared=prep, sink=sink
+                        )
+                    for written in behind.drain() if behind is not None else ():
+                        logs.merge(*written)
                 run.files.update(logs.files)
                 counts = logs.counts
             else:  # a session's log holds all of its subject's trials: record at the end

@@ -235,7 +235,8 @@ def test_mcap_messages_decode_through_mcap_ros2_in_log_time_order(
 
 def test_same_seed_gives_the_same_files_and_another_seed_does_not(tmp_path: Path) -> None:
     study = load_study(_tiny(tmp_path))
-    run_a, a = synthesize(study, tmp_path / "a", progress_bar=False)
+    # sequential, the logs written by a worker process as the batches end (write-behind)
+    run_a, a = synthesize(study, tmp_path / "a", progress_bar=False, workers=2)
     # every trial alone, in two worker processes: the executor, the worker count and the
     # lockstep batches change nothing
     _, b = synthesize(
@@ -258,9 +259,9 @@ def test_same_seed_gives_the_same_files_and_another_seed_does_not(tmp_path: Path
     assert logs
     assert all(ca[k] != cc[k] for k in logs)
     assert a.trials == c.trials
-    # the per-trial logs were written as their batches ended and the run kept no frames (its
-    # memory is a batch's, whatever the study's size), yet they are, byte for byte, the logs
-    # record() writes from the whole run held in memory
+    # the per-trial logs were written as their batches ended (in another process) and the run
+    # kept no frames (its memory is a batch's, whatever the study's size), yet they are, byte
+    # for byte, the logs record() writes here from the whole run held in memory
     assert all(r.frames == {} for r in run_a.results.values())
     whole = simulate(study)
     recorded = tmp_path / "recorded"
