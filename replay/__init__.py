@@ -15,7 +15,7 @@ from preshape.replay.errors import ReplayError
 
 if TYPE_CHECKING:
     from preshape.replay.engine import Engine
-    from preshape.replay.executors import EngineFactory, iter_trials, run_trials
+    from preshape.replay.executors import EngineFactory, iter_trial_batches, iter_trials, run_trials
     from preshape.replay.omni import MASTER_TO_WMRA, Omni
     from preshape.replay.seeds import trial_rng, trial_seed_sequence
     from preshape.replay.types import (
@@ -34,6 +34,7 @@ if TYPE_CHECKING:
 _EXPORTS: dict[str, str] = {
     "Engine": "preshape.replay.engine",
     "EngineFactory": "preshape.replay.executors",
+    "iter_trial_batches": "preshape.replay.executors",
     "iter_trials": "preshape.replay.executors",
     "run_trials": "preshape.replay.executors",
     "MASTER_TO_WMRA": "preshape.replay.omni",
@@ -68,6 +69,7 @@ __all__ = [
     "ReplayError",
     "StepInfo",
     "TrialResult",
+    "iter_trial_batches",
     "iter_trials",
     "run_trials",
     "trial_rng",

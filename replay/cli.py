@@ -34,13 +34,14 @@ from preshape.io import (
     safe_component,
 )
 from preshape.replay.errors import ReplayError
-from preshape.replay.executors import EXECUTORS, EngineFactory, iter_trials
+from preshape.replay.executors import EXECUTORS, EngineFactory
 from preshape.replay.resample import MASTER_ESTIMATORS
 from preshape.replay.types import DECODERS, MAX_SCALE, SCALING_MODES, EngineConfig, TrialResult
 
 if TYPE_CHECKING:
     from preshape.model import GaussianHMM, GraspConfigurations
     from preshape.replay.tables_io import TableTrial
+    from preshape.replay.types import OpenLoopTrial
 
 __all__ = ["add_arguments", "detection_summary", "run"]
 
@@ -395,11 +396,11 @@ def _meta(
     hmm: GaussianHMM,
     config: EngineConfig,
     mode: str,
-    trials: list[TableTrial],
+    infos: list[dict[str, Any]],
 ) -> dict[str, Any]:
     from preshape.io import relative_to
 
-    studies = sorted({str(tt.info.get("study")) for tt in trials if tt.info.get("study")})
+    studies = sorted({str(i.get("study")) for i in infos if i.get("study")})
     return {
         "replay_mode": mode,
         "executor": "dask" if args.scheduler else args.executor,
@@ -421,7 +422,6 @@ def _meta(
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
 
     from preshape.replay.figure import trial_figure
     from preshape.replay.master_estimate import estimate_trials
@@ -451,6 +451,8 @@ def _replay(args: argparse.Namespace) -> int:
     if args.mode == "closed-loop":
         mode = "closed-loop"
     phases = [p.strip() for p in args.phase.split(",")] if args.phase else None
+    if args.all:
+        return _replay_all(args, hmm, overrides, mode, phases)
     trials = load_trials(
         args.tables,
         [args.trial_id] if args.trial_id else None,
@@ -490,43 +492,135 @@ def _replay(args: argparse.Namespace) -> int:
     for conf, rate, members in groups:
         _check_names(hmm, conf, f"{args.model} vs trial {members[0].trial.trial_id!r}")
         configs.append(dataclasses.replace(base, **overrides, rate_hz=rate))
-    meta = _meta(args, hmm, configs[0], mode, trials)
+    meta = _meta(args, hmm, configs[0], mode, [tt.info for tt in trials])
     meta["master_estimator"] = estimation
     if len(configs) > 1:
         meta["configs"] = [c.to_dict() for c in configs]
 
-    if args.trial_id:
-        tt = trials[0]
-        config = configs[0]
-        if args.mode == "closed-loop":  # issue 13: re-simulate the trial's operator
-            from preshape.replay.cli_whatif import closed_loop_replay
+    # one trial (--all is _replay_all)
+    tt = trials[0]
+    config = configs[0]
+    if args.mode == "closed-loop":  # issue 13: re-simulate the trial's operator
+        from preshape.replay.cli_whatif import closed_loop_replay
 
-            return closed_loop_replay(args, hmm, tt, config, overrides, meta)
-        res = EngineFactory.from_parts(hmm, tt.configurations, config)().run_open_loop(
-            [tt.trial], mode
-        )[0]
+        return closed_loop_replay(args, hmm, tt, config, overrides, meta)
+    res = EngineFactory.from_parts(hmm, tt.configurations, config)().run_open_loop(
+        [tt.trial], mode
+    )[0]
 
-        def extra(tmp: Path, _rows: list[TrialResult]) -> None:
-            if res.status == "ok":
-                from preshape.replay.wmra import W0
+    def extra(tmp: Path, _rows: list[TrialResult]) -> None:
+        if res.status == "ok":
+            from preshape.replay.wmra import W0
 
-                figure = contained(tmp, f"{safe_component(res.trial_id)}.png")
-                from preshape.replay.cli_whatif import figure_options
+            figure = contained(tmp, f"{safe_component(res.trial_id)}.png")
+            from preshape.replay.cli_whatif import figure_options
 
-                opts = figure_options(tt, args)
-                trial_figure(res, tt.configurations, tt.info, figure, w0=W0, **opts)
-                if tt.info.get("recorded_rate_hz") is not None or estimation["trials"]:
-                    master_png = figure.with_name(f"{figure.stem}_master.png")
-                    _master_figure(master_png, loaded[0], tt, config.rate_hz, estimation)
+            opts = figure_options(tt, args)
+            trial_figure(res, tt.configurations, tt.info, figure, w0=W0, **opts)
+            if tt.info.get("recorded_rate_hz") is not None or estimation["trials"]:
+                master_png = figure.with_name(f"{figure.stem}_master.png")
+                _master_figure(master_png, loaded[0], tt, config.rate_hz, estimation)
 
-        write_run(args.out, [res], n_configurations=tt.configurations.n, meta=meta, extra=extra)
-        if args.out_mcap is not None and res.status == "ok":
-            _write_mcap(args.out_mcap, res, tt, hmm, config)
-        _print_summary(res, tt, args.out, args.out_mcap, config.rate_hz)
-        return 0 if res.status == "ok" else 1
+    write_run(args.out, [res], n_configurations=tt.configurations.n, meta=meta, extra=extra)
+    if args.out_mcap is not None and res.status == "ok":
+        _write_mcap(args.out_mcap, res, tt, hmm, config)
+    _print_summary(res, tt, args.out, args.out_mcap, config.rate_hz)
+    return 0 if res.status == "ok" else 1
+
+
+#: trials read from the tables at a time by ``replay --all`` (rounded up to whole chunks): the
+#: replay holds a part of this size and the chunks in flight, whatever the study's size
+_LOAD_TRIALS = 256
+
+
+def _replay_all(
+    args: argparse.Namespace,
+    hmm: GaussianHMM,
+    overrides: dict[str, Any],
+    mode: str,
+    phases: list[str] | None,
+) -> int:
+    """``replay --all``: every trial, read from the tables a part at a time.
+
+    What the run is (its mode, engines, ``run.json``) is decided from the trials table and the
+    configurations before any frames are read; the trials are then read, their master streams
+    estimated, replayed and written :data:`_LOAD_TRIALS` at a time, one engine per
+    (configurations, rate) group in the order the groups first appear, each group's trials in
+    the table's order.
+    """
+    from tqdm import tqdm
+
+    from preshape.replay.executors import iter_trial_batches
+    from preshape.replay.master_estimate import estimate_trials
+    from preshape.replay.runs import write_run
+    from preshape.replay.tables_io import load_trials, plan_trials, replay_rate
+
+    scene = _scene_configurations(args.scene)
+    planned = plan_trials(args.tables, None, phases=phases, configurations=scene)
+    if not planned:
+        raise ReplayError(f"{args.tables}: no trials to replay (phases {phases})")
+    control_rate = overrides.get("rate_hz", EngineConfig().rate_hz)
+    infos = [p.info for p in planned]
+    # estimate_trial's rule, known from the table: trials with a logged arm get slerp (their
+    # logged input, unchanged) unless another estimator is asked for by name
+    if args.master_estimator not in (None, "slerp") and any(
+        bool(i.get("has_arm", True)) for i in infos
+    ):
+        if args.mode == "fidelity":
+            raise ReplayError(
+                f"--master-estimator {args.master_estimator} changes the logged master input of "
+                "trials with a logged arm, which makes the replay counterfactual; drop --mode "
+                "fidelity"
+            )
+        mode = "counterfactual"
+    if args.assist_toggle is not None:
+        if args.mode == "fidelity":
+            raise ReplayError("--assist-toggle changes the logged input; drop --mode fidelity")
+        mode = "counterfactual"
+    groups: dict[tuple[str, float], tuple[GraspConfigurations, float, list[str]]] = {}
+    for p in planned:
+        rate = replay_rate(p.info, control_rate)
+        key = (json.dumps(p.configurations.to_dict(), sort_keys=True), rate)
+        groups.setdefault(key, (p.configurations, rate, []))[2].append(p.trial_id)
+    n_conf = {conf.n for conf, _, _ in groups.values()}
+    if len(n_conf) != 1:
+        raise ReplayError(
+            f"{args.tables}: trials have different numbers of configurations {n_conf}"
+        )
+    base = EngineConfig()
+    configs = []
+    for conf, rate, ids in groups.values():
+        _check_names(hmm, conf, f"{args.model} vs trial {ids[0]!r}")
+        configs.append(dataclasses.replace(base, **overrides, rate_hz=rate))
+    meta = _meta(args, hmm, configs[0], mode, infos)
+    if len(configs) > 1:
+        meta["configs"] = [c.to_dict() for c in configs]
+    # filled in as the parts are read; run.json is written after the last
+    used: dict[str, int] = {}
+    estimation: dict[str, Any] = {
+        "requested": args.master_estimator or "auto", "used": {}, "trials": {},
+    }  # fmt: skip
+    meta["master_estimator"] = estimation
+    load = -(-_LOAD_TRIALS // args.chunk_size) * args.chunk_size
+
+    def parts(ids: list[str]) -> Iterator[list[OpenLoopTrial]]:
+        for k in range(0, len(ids), load):
+            loaded = load_trials(args.tables, ids[k : k + load], configurations=scene)
+            trials, record, changed = estimate_trials(loaded, control_rate, args.master_estimator)
+            if changed and mode == "fidelity":  # the rule above is estimate_trial's
+                raise ReplayError("a master estimate changed a logged input in a fidelity replay")
+            for name, n in record["used"].items():
+                used[name] = used.get(name, 0) + n
+            estimation["used"] = dict(sorted(used.items()))
+            estimation["trials"].update(record["trials"])
+            if args.assist_toggle is not None:  # issue 13: the toggle set for every trial
+                from preshape.replay.cli_whatif import with_assist_toggle
+
+                trials = [with_assist_toggle(tt, args.assist_toggle) for tt in trials]
+            yield [tt.trial for tt in trials]
 
     bar = tqdm(
-        total=len(trials),
+        total=len(planned),
         desc="replay",
         unit="trial",
         file=sys.stderr,
@@ -534,10 +628,10 @@ def _replay(args: argparse.Namespace) -> int:
     )
 
     def results() -> Iterator[TrialResult]:
-        for (conf, _, members), config in zip(groups, configs, strict=True):
-            yield from iter_trials(
+        for (conf, _, ids), config in zip(groups.values(), configs, strict=True):
+            yield from iter_trial_batches(
                 EngineFactory.from_parts(hmm, conf, config),
-                [m.trial for m in members],
+                parts(ids),
                 executor=args.executor,
                 workers=args.workers,
                 scheduler=args.scheduler,

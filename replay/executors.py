@@ -13,10 +13,11 @@ dicts), and closed-loop operators are built inside the task by ``operator_factor
 
 from __future__ import annotations
 
+import itertools
 import multiprocessing
 import os
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -35,7 +36,14 @@ if TYPE_CHECKING:
     from preshape.model import GaussianHMM, GraspConfigurations
     from preshape.replay.engine import Engine
 
-__all__ = ["EXECUTORS", "EngineFactory", "iter_trials", "run_chunk", "run_trials"]
+__all__ = [
+    "EXECUTORS",
+    "EngineFactory",
+    "iter_trial_batches",
+    "iter_trials",
+    "run_chunk",
+    "run_trials",
+]
 
 EXECUTORS = ("sequential", "processes", "dask")
 
@@ -141,6 +149,32 @@ def _chunks(trials: Sequence[Trial], chunk_size: int) -> list[list[Trial]]:
     return [list(trials[i : i + chunk_size]) for i in range(0, len(trials), chunk_size)]
 
 
+class _Checked:
+    """The trials of every batch checked as a batch is drawn (:func:`_check`), and across
+    batches: one kind of trial, and no trial id twice."""
+
+    def __init__(
+        self, executor: str, chunk_size: int, replay_mode: str, operator_factory: Any
+    ) -> None:
+        self.args = (executor, chunk_size, replay_mode, operator_factory)
+        self.kind: type | None = None
+        self.seen: set[str] = set()
+
+    def chunks(self, batches: Iterable[Sequence[Trial]]) -> Iterator[list[Trial]]:
+        """The chunks of every batch, in order (a batch's last chunk may be short)."""
+        for batch in batches:
+            _check(batch, *self.args)
+            for t in batch:
+                if self.kind is None:
+                    self.kind = type(t)
+                elif type(t) is not self.kind:
+                    raise ReplayError("trials: a run is either all open-loop or all closed-loop")
+                if t.trial_id in self.seen:
+                    raise ReplayError(f"trials: duplicate trial ids {[t.trial_id]}")
+                self.seen.add(t.trial_id)
+            yield from _chunks(batch, int(self.args[1]))
+
+
 def _check(
     trials: Sequence[Trial],
     executor: str,
@@ -204,12 +238,43 @@ def iter_trials(
     Raises:
         ReplayError: invalid arguments, or the executor itself failed (pool or cluster).
     """
+    yield from iter_trial_batches(
+        engine_factory,
+        [trials],
+        executor=executor,
+        workers=workers,
+        scheduler=scheduler,
+        chunk_size=chunk_size,
+        operator_factory=operator_factory,
+        replay_mode=replay_mode,
+        progress=progress,
+    )
+
+
+def iter_trial_batches(
+    engine_factory: Callable[[], Engine],
+    batches: Iterable[Sequence[Trial]],
+    *,
+    executor: str = "sequential",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    chunk_size: int = 32,
+    operator_factory: OperatorFactory | None = None,
+    replay_mode: str = "fidelity",
+    progress: Callable[[int], None] | None = None,
+) -> Iterator[TrialResult]:
+    """:func:`iter_trials` over trials that come in batches, drawn only as the run needs them.
+
+    ``batches`` may be a generator that loads each batch from disk: a batch is drawn when its
+    first chunk is about to be submitted, so the trials in memory are a batch and the chunks
+    in flight, whatever the study's size; the pool or cluster stays up for the whole run. Each
+    batch is cut into chunks of ``chunk_size`` on its own (the results do not depend on the
+    chunks). Arguments and errors as :func:`iter_trials`.
+    """
     if scheduler is not None:
         executor = "dask"
-    _check(trials, executor, chunk_size, replay_mode, operator_factory)
-    chunks = _chunks(trials, int(chunk_size))
-    if not chunks:
-        return
+    checked = _Checked(executor, chunk_size, replay_mode, operator_factory)
+    chunks = checked.chunks(batches)
     n_workers = int(workers) if workers else (os.cpu_count() or 1)
     if n_workers < 1:
         raise ReplayError(f"workers: expected ≥ 1, got {workers!r}")
@@ -221,16 +286,21 @@ def iter_trials(
                 progress(len(results))
             yield from results
         return
-    if executor == "processes":
-        yield from _iter_processes(engine_factory, chunks, args, n_workers, progress)
+    # a pool or cluster no larger than the work: the first chunks tell whether it is smaller
+    first = list(itertools.islice(chunks, n_workers))
+    if not first:
         return
-    yield from _iter_dask(engine_factory, chunks, args, n_workers, scheduler, progress)
+    todo = itertools.chain(first, chunks)
+    if executor == "processes":
+        yield from _iter_processes(engine_factory, todo, args, min(n_workers, len(first)), progress)
+        return
+    yield from _iter_dask(engine_factory, todo, args, n_workers, scheduler, progress)
 
 
 def _iter_in_order(
     submit: Callable[[list[Trial]], Any],
     result: Callable[[Any], list[TrialResult]],
-    chunks: list[list[Trial]],
+    chunks: Iterable[list[Trial]],
     in_flight: int,
     progress: Callable[[int], None] | None,
 ) -> Iterator[TrialResult]:
@@ -253,7 +323,7 @@ def _iter_in_order(
 
 def _iter_processes(
     engine_factory: Callable[[], Engine],
-    chunks: list[list[Trial]],
+    chunks: Iterable[list[Trial]],
     args: tuple[str, OperatorFactory | None],
     n_workers: int,
     progress: Callable[[int], None] | None,
@@ -261,7 +331,7 @@ def _iter_processes(
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
     ctx = multiprocessing.get_context(method)
     try:
-        pool = ProcessPoolExecutor(max_workers=min(n_workers, len(chunks)), mp_context=ctx)
+        pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
     except (OSError, ValueError) as exc:
         raise ReplayError(f"processes executor: could not start the pool ({exc})") from exc
 
@@ -283,7 +353,7 @@ def _iter_processes(
 
 def _iter_dask(
     engine_factory: Callable[[], Engine],
-    chunks: list[list[Trial]],
+    chunks: Iterable[list[Trial]],
     args: tuple[str, OperatorFactory | None],
     n_workers: int,
     scheduler: str | None,

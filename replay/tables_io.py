@@ -32,10 +32,13 @@ if TYPE_CHECKING:
     from preshape.replay.omni import Omni
 
 __all__ = [
+    "PlannedTrial",
     "TableTrial",
     "load_configurations",
     "load_trials",
+    "plan_trials",
     "read_trials_table",
+    "replay_rate",
     "to_control_rate",
     "unknown_trial",
 ]
@@ -181,6 +184,68 @@ def _stylus_from_joints(
     return np.asarray(omni.stylus_rotation(joints), dtype=np.float64)
 
 
+@dataclass(frozen=True, eq=False)
+class PlannedTrial:
+    """A trial chosen for replay, before its frames are read: its row of ``trials.parquet``
+    and its grasp configurations."""
+
+    info: dict[str, Any]
+    configurations: GraspConfigurations
+
+    @property
+    def trial_id(self) -> str:
+        return str(self.info["trial_id"])
+
+
+def plan_trials(
+    tables_dir: str | os.PathLike[str],
+    trial_ids: Sequence[str] | None = None,
+    *,
+    phases: Sequence[str] | None = None,
+    configurations: GraspConfigurations | None = None,
+) -> list[PlannedTrial]:
+    """The trials :func:`load_trials` would read, without their frames (arguments as there):
+    what a replay of a whole study decides before it reads the study a part at a time.
+
+    Raises:
+        ReplayError: unknown trial ids (with near matches), missing tables, or no
+            configurations for a trial.
+    """
+    trials_tab = read_trials_table(tables_dir)
+    info_rows = trials_tab.to_pylist()
+    by_id = {row["trial_id"]: row for row in info_rows}
+    if trial_ids is None:
+        selected = [row["trial_id"] for row in info_rows]
+    else:
+        selected = list(trial_ids)
+        for tid in selected:
+            if tid not in by_id:
+                raise ReplayError(unknown_trial(tid, list(by_id), tables_dir))
+    if phases is not None:
+        allowed = set(phases)
+        selected = [tid for tid in selected if by_id[tid]["phase"] in allowed]
+    if not selected:
+        return []
+    confs = {} if configurations is not None else load_configurations(tables_dir, selected)
+    out = []
+    for tid in selected:
+        conf = configurations if configurations is not None else confs.get(tid)
+        if conf is None:
+            raise ReplayError(
+                f"{Path(tables_dir) / 'configurations.parquet'}: no grasp configurations for "
+                f"trial {tid!r}; give a scene (--scene NAME)"
+            )
+        out.append(PlannedTrial(by_id[tid], conf))
+    return out
+
+
+def replay_rate(info: dict[str, Any], control_rate_hz: float) -> float:
+    """The rate a trial is replayed at (:func:`to_control_rate`): a logged arm's own, else the
+    control rate."""
+    rate = float(info["rate_hz"])
+    return rate if bool(info.get("has_arm", True)) else float(control_rate_hz)
+
+
 def load_trials(
     tables_dir: str | os.PathLike[str],
     trial_ids: Sequence[str] | None = None,
@@ -209,22 +274,10 @@ def load_trials(
         ReplayError: unknown trial ids (with near matches), missing tables or columns, nulls
             where the replay needs values, or no configurations for a trial.
     """
-    trials_tab = read_trials_table(tables_dir)
-    info_rows = trials_tab.to_pylist()
-    by_id = {row["trial_id"]: row for row in info_rows}
-    if trial_ids is None:
-        selected = [row["trial_id"] for row in info_rows]
-    else:
-        selected = list(trial_ids)
-        for tid in selected:
-            if tid not in by_id:
-                raise ReplayError(unknown_trial(tid, list(by_id), tables_dir))
-    if phases is not None:
-        allowed = set(phases)
-        selected = [tid for tid in selected if by_id[tid]["phase"] in allowed]
-    if not selected:
+    planned = plan_trials(tables_dir, trial_ids, phases=phases, configurations=configurations)
+    if not planned:
         return []
-    confs = {} if configurations is not None else load_configurations(tables_dir, selected)
+    selected = [p.trial_id for p in planned]
     path = _table_path(tables_dir, "frames.parquet")
     available = set(pq.read_schema(path).names)
     missing = [c for c in _FRAME_COLUMNS if c not in available]
@@ -246,14 +299,8 @@ def load_trials(
 
         ready_pose = WMRA().ready_pose
     out = []
-    for tid in selected:
-        info = by_id[tid]
-        conf = configurations if configurations is not None else confs.get(tid)
-        if conf is None:
-            raise ReplayError(
-                f"{Path(tables_dir) / 'configurations.parquet'}: no grasp configurations for "
-                f"trial {tid!r}; give a scene (--scene NAME)"
-            )
+    for planned_trial in planned:
+        tid, info = planned_trial.trial_id, planned_trial.info
         sel = bounds.get(tid)
         if sel is None:
             raise ReplayError(f"{path}: no frames for trial {tid!r}")
@@ -261,7 +308,7 @@ def load_trials(
             TableTrial(
                 _open_loop(cols, sel, info, tid, path, ready_pose, omni),
                 info,
-                conf,
+                planned_trial.configurations,
                 float(info["rate_hz"]),
             )
         )

@@ -251,6 +251,37 @@ def test_replay_all_reproduces_the_recorded_runs(study, tmp_path, capsys):
         assert (out / name).read_bytes() == (again / name).read_bytes()
 
 
+def test_replay_all_reads_the_tables_a_part_at_a_time_and_writes_the_same_run(
+    study, tmp_path, monkeypatch
+):
+    """A whole study is read ``_LOAD_TRIALS`` trials at a time (its memory is a part's, whatever
+    its size): parts of one trial give the bytes of the one-part run, and each part is read
+    only when the replay reaches it."""
+    import preshape.replay.cli as replay_cli
+    import preshape.replay.tables_io as tables_io
+
+    whole = tmp_path / "whole"
+    assert _replay_all(study, whole) == 0
+    reads: list[list[str]] = []
+    load = tables_io.load_trials
+
+    def counted(tables, trial_ids=None, **kwargs):
+        reads.append(list(trial_ids))
+        return load(tables, trial_ids, **kwargs)
+
+    monkeypatch.setattr(replay_cli, "_LOAD_TRIALS", 1)
+    monkeypatch.setattr(tables_io, "load_trials", counted)
+    parts = tmp_path / "parts"
+    assert _replay_all(study, parts, "--chunk-size", "1") == 0
+    assert reads == [[r.trial_id] for r in study["recorded"]]
+    for name in ("trials.parquet", "frames.parquet"):
+        assert (whole / name).read_bytes() == (parts / name).read_bytes()
+    meta_whole = json.loads((whole / "run.json").read_text())
+    meta_parts = json.loads((parts / "run.json").read_text())
+    assert meta_parts["master_estimator"] == meta_whole["master_estimator"]
+    assert meta_parts["master_estimator"]["used"] == {"slerp": 3}
+
+
 def test_replay_one_trial_writes_figure_summary_and_mcap(study, tmp_path, capsys):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory

@@ -11,6 +11,7 @@ from preshape.replay import (
     EngineConfig,
     EngineFactory,
     ReplayError,
+    iter_trial_batches,
     iter_trials,
     run_trials,
     trial_rng,
@@ -138,3 +139,34 @@ def test_trial_seeds_are_spawned_from_the_study_seed():
     assert not np.array_equal(trial_rng(2026, 18).normal(size=4), ref)
     with pytest.raises(ReplayError, match="trial_index"):
         trial_seed_sequence(1, -1)
+
+
+def test_batches_are_drawn_only_as_the_run_needs_them(sequential, factory, trials):
+    """A generator of batches (a study read from disk a part at a time) is advanced only when
+    its next chunk is due; the results are those of one batch."""
+    drawn: list[int] = []
+
+    def batches():
+        for k in range(0, len(trials), 3):
+            drawn.append(k)
+            yield trials[k : k + 3]
+
+    it = iter_trial_batches(factory, batches(), chunk_size=2)
+    first = [next(it) for _ in range(3)]
+    assert drawn == [0]  # three results: the first batch only
+    _same(first + list(it), sequential)
+    assert drawn == list(range(0, len(trials), 3))
+    par = list(iter_trial_batches(factory, batches(), executor="processes", workers=2))
+    _same(par, sequential)
+
+
+def test_batches_are_checked_across_batches(factory, trials):
+    with pytest.raises(ReplayError, match="duplicate trial ids"):
+        list(iter_trial_batches(factory, [trials[:2], trials[1:3]]))
+    closed = kit.closed_loop_trials(1, max_duration_s=0.5)
+    with pytest.raises(ReplayError, match="either all open-loop or all closed-loop"):
+        list(
+            iter_trial_batches(
+                factory, [trials[:1], closed], operator_factory=kit.proportional_operator_factory
+            )
+        )
