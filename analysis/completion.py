@@ -113,8 +113,16 @@ def damped_seconds(frames: pd.DataFrame, rate_hz: float) -> pd.Series:
     if not (np.isfinite(rate_hz) and rate_hz > 0):
         raise AnalysisError(f"replay frames: damped time needs a positive rate_hz, got {rate_hz}")
     damped = pd.to_numeric(frames["damping"], errors="coerce").to_numpy(float) > 0
-    counts = pd.Series(damped.astype(np.int64), index=frames["trial_id"].astype(str).to_numpy())
-    per_trial = counts.groupby(level=0, sort=True).sum()
+    ids = frames["trial_id"]
+    if isinstance(ids.dtype, pd.CategoricalDtype):  # read_frames: sorted categories, no strings
+        present = ids.cat.remove_unused_categories()
+        names = present.cat.categories.astype(str)
+        codes = present.cat.codes.to_numpy()
+        n = np.bincount(codes[damped], minlength=len(names)).astype(np.int64)
+        per_trial = pd.Series(n, index=pd.Index(names))
+    else:
+        counts = pd.Series(damped.astype(np.int64), index=ids.astype(str).to_numpy())
+        per_trial = counts.groupby(level=0, sort=True).sum()
     return (per_trial / float(rate_hz)).rename("damped_s").rename_axis("trial_id")
 
 

@@ -123,14 +123,20 @@ def iter_trials(frames: pd.DataFrame, column: str) -> Iterator[tuple[str, NDArra
     The values keep the column's dtype (integer ``intention``, float ``t_s``), which depends on
     ``column`` and so is not known to the type checker.
     """
-    ids = frames["trial_id"].to_numpy()
+    trial_ids = frames["trial_id"]
     values = frames[column].to_numpy()
+    if isinstance(trial_ids.dtype, pd.CategoricalDtype):  # read_frames: codes, not strings
+        ids = trial_ids.cat.codes.to_numpy()
+        names = trial_ids.cat.categories
+    else:
+        ids = trial_ids.to_numpy()
+        names = None
     if ids.size == 0:
         return
     starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
     ends = np.r_[starts[1:], ids.size]
     for s, e in zip(starts, ends, strict=True):
-        yield str(ids[s]), values[s:e]
+        yield str(ids[s] if names is None else names[ids[s]]), values[s:e]
 
 
 def _index_of(names: Sequence[str], name: object, trial_id: str, field: str) -> int:

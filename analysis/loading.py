@@ -174,6 +174,10 @@ def read_frames(
 ) -> pd.DataFrame:
     """Read ``columns`` of a frames table (only ``trial_ids`` when given), sorted by trial, frame.
 
+    ``trial_id`` is a categorical column whose categories are the trials read, in sorted order
+    (so it sorts as the strings do): a study's frames are millions of rows, and one Python
+    string per row was most of the analysis's memory (2.1 GB for 11 M frames).
+
     Raises:
         AnalysisError: the file or a column is missing.
     """
@@ -188,8 +192,10 @@ def read_frames(
     filters = None
     if trial_ids is not None:
         filters = pc.field("trial_id").isin(pa.array(list(trial_ids), pa.string()))
-    table = pq.read_table(path, columns=wanted, filters=filters)
+    table = pq.read_table(path, columns=wanted, filters=filters, read_dictionary=["trial_id"])
     df = table.to_pandas()
+    ids = df["trial_id"].cat.remove_unused_categories()
+    df["trial_id"] = ids.cat.reorder_categories(sorted(ids.cat.categories))
     return df.sort_values(["trial_id", "frame"], kind="stable").reset_index(drop=True)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from preshape.analysis.detection import (
@@ -200,3 +200,36 @@ def test_state_and_onset_counts_by_hand() -> None:
     assert summary["knob"]["state_first"]["median_frames"] == 2
     assert summary["knob"]["first_from_onset"]["median_frames"] == 2
     assert "first_from_onset" not in summary["plate"]  # no onset: no from-onset count
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    lengths=st.lists(st.integers(1, 6), min_size=1, max_size=6),
+    damping=st.lists(st.sampled_from([0.0, 0.5, np.nan]), min_size=36, max_size=36),
+)
+def test_frames_read_with_categorical_ids_give_what_string_ids_give(
+    tmp_path_factory, lengths, damping
+):
+    """read_frames keeps trial_id categorical (memory); per-trial values and damped time are
+    those of the same frames with string ids, and the trials sort as their ids do."""
+    from preshape.analysis.completion import damped_seconds
+    from preshape.analysis.detection import iter_trials
+    from preshape.analysis.loading import read_frames
+
+    ids = [f"S{9 - k:02d}-test-{k:03d}" for k in range(len(lengths))]  # written unsorted
+    tid = np.repeat(ids, lengths)
+    frame = np.concatenate([np.arange(n) for n in lengths])
+    damp = np.asarray(damping[: len(tid)], dtype=float)
+    table = pd.DataFrame({"trial_id": tid, "frame": frame, "damping": damp, "t_s": frame / 50.0})
+    path = tmp_path_factory.mktemp("frames") / "frames.parquet"
+    table.to_parquet(path, index=False)
+    got = read_frames(path, ["damping", "t_s"])
+    assert isinstance(got["trial_id"].dtype, pd.CategoricalDtype)
+    want = table.sort_values(["trial_id", "frame"], kind="stable").reset_index(drop=True)
+    assert got["trial_id"].astype(str).tolist() == want["trial_id"].tolist()
+    a = [(t, v.tolist()) for t, v in iter_trials(got, "t_s")]
+    b = [(t, v.tolist()) for t, v in iter_trials(want, "t_s")]
+    assert a == b
+    pd.testing.assert_series_equal(damped_seconds(got, 50.0), damped_seconds(want, 50.0))
+    some = read_frames(path, ["damping"], ids[:1])
+    assert list(some["trial_id"].cat.categories) == ids[:1]
