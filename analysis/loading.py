@@ -192,7 +192,11 @@ def read_frames(
     filters = None
     if trial_ids is not None:
         filters = pc.field("trial_id").isin(pa.array(list(trial_ids), pa.string()))
-    table = pq.read_table(path, columns=wanted, filters=filters, read_dictionary=["trial_id"])
+    table = pq.read_table(path, columns=wanted, filters=filters)
+    # encoded after the read: asking the reader for a dictionary column (read_dictionary) loses
+    # the row-group pruning of the filter (one trial of 5120: 0.36 s -> 5.4 s)
+    k = table.schema.get_field_index("trial_id")
+    table = table.set_column(k, "trial_id", pc.dictionary_encode(table.column(k)))
     df = table.to_pandas()
     ids = df["trial_id"].cat.remove_unused_categories()
     df["trial_id"] = ids.cat.reorder_categories(sorted(ids.cat.categories))
