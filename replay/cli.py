@@ -421,6 +421,23 @@ def _meta(
     }
 
 
+def _mode_after_estimation(args: argparse.Namespace, mode: str, changed_logged: bool) -> str:
+    """The replay's mode once its master estimates are known: an estimate that changed the
+    logged input of a trial with a logged arm makes the replay counterfactual.
+
+    Raises:
+        ReplayError: that, with ``--mode fidelity``.
+    """
+    if not changed_logged:
+        return mode
+    if args.mode == "fidelity":
+        raise ReplayError(
+            f"--master-estimator {args.master_estimator} changes the logged master input of "
+            "trials with a logged arm, which makes the replay counterfactual; drop --mode fidelity"
+        )
+    return "counterfactual"
+
+
 def _replay(args: argparse.Namespace) -> int:
 
     from preshape.replay.figure import trial_figure
@@ -466,14 +483,7 @@ def _replay(args: argparse.Namespace) -> int:
     trials, estimation, changed_logged = estimate_trials(
         loaded, control_rate, args.master_estimator
     )
-    if changed_logged:
-        if args.mode == "fidelity":
-            raise ReplayError(
-                f"--master-estimator {args.master_estimator} changes the logged master input of "
-                "trials with a logged arm, which makes the replay counterfactual; drop --mode "
-                "fidelity"
-            )
-        mode = "counterfactual"
+    mode = _mode_after_estimation(args, mode, changed_logged)
     if args.assist_toggle is not None:  # issue 13: a recording replayed with the toggle set
         from preshape.replay.cli_whatif import with_assist_toggle
 
@@ -563,16 +573,10 @@ def _replay_all(
     infos = [p.info for p in planned]
     # estimate_trial's rule, known from the table: trials with a logged arm get slerp (their
     # logged input, unchanged) unless another estimator is asked for by name
-    if args.master_estimator not in (None, "slerp") and any(
+    changes_logged = args.master_estimator not in (None, "slerp") and any(
         bool(i.get("has_arm", True)) for i in infos
-    ):
-        if args.mode == "fidelity":
-            raise ReplayError(
-                f"--master-estimator {args.master_estimator} changes the logged master input of "
-                "trials with a logged arm, which makes the replay counterfactual; drop --mode "
-                "fidelity"
-            )
-        mode = "counterfactual"
+    )
+    mode = _mode_after_estimation(args, mode, changes_logged)
     if args.assist_toggle is not None:
         if args.mode == "fidelity":
             raise ReplayError("--assist-toggle changes the logged input; drop --mode fidelity")
