@@ -2,8 +2,9 @@
 
 The run directory is written into a temporary sibling and renamed into place only when
 complete (``preshape.io.atomic_dir``), so a killed run never leaves a half-written directory.
-Frames are streamed through a ``ParquetWriter`` one trial at a time, in input order, so a big
-run never holds all its frames in memory, and equal results give equal bytes.
+Frames are streamed through a ``ParquetWriter`` in input order, whole trials gathered into row
+groups of about :data:`_GROUP_ROWS` frames, so a big run never holds more than a row group of
+its frames, and equal results give equal bytes.
 """
 
 from __future__ import annotations
@@ -122,6 +123,10 @@ def git_revision(start: str | os.PathLike[str] | None = None) -> str | None:
     return rev if out.returncode == 0 and len(rev) == 40 else None
 
 
+#: frames per row group of ``frames.parquet`` at least (whole trials; the last group may be less)
+_GROUP_ROWS = 16_384
+
+
 def write_run(
     out_dir: str | os.PathLike[str],
     results: Iterable[TrialResult],
@@ -157,10 +162,18 @@ def write_run(
         with pq.ParquetWriter(
             tmp / "frames.parquet", schema, compression="zstd", use_dictionary=repeat
         ) as writer:
+            # trials are gathered into row groups of at least _GROUP_ROWS frames: a row group
+            # per trial (~2,000 rows) spent more time on per-group bookkeeping than on the data
+            pending: list[pa.Table] = []
+            rows_pending = 0
             for res in results:
                 if res.status == "ok" and res.n_frames > 0:
-                    writer.write_table(frames_table(res, n_configurations))
+                    pending.append(frames_table(res, n_configurations))
+                    rows_pending += res.n_frames
                     n_frames += res.n_frames
+                    if rows_pending >= _GROUP_ROWS:
+                        writer.write_table(pa.concat_tables(pending))
+                        pending, rows_pending = [], 0
                 rows.append(
                     TrialResult(
                         res.trial_id,
@@ -174,6 +187,8 @@ def write_run(
                         seed=res.seed,
                     )
                 )
+            if pending:
+                writer.write_table(pa.concat_tables(pending))
         pq.write_table(_trials_table(rows), tmp / "trials.parquet", compression="zstd")
         q_div = [r.divergence.get("max_q_divergence_rad", math.nan) for r in rows]
         agree = [r.divergence.get("intention_agreement", math.nan) for r in rows]
