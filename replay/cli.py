@@ -605,7 +605,8 @@ def _replay_all(
         "requested": args.master_estimator or "auto", "used": {}, "trials": {},
     }  # fmt: skip
     meta["master_estimator"] = estimation
-    load = -(-_LOAD_TRIALS // args.chunk_size) * args.chunk_size
+    chunk = max(1, int(args.chunk_size))  # a chunk size below 1 is refused by the executor
+    load = -(-_LOAD_TRIALS // chunk) * chunk
 
     def parts(ids: list[str]) -> Iterator[list[OpenLoopTrial]]:
         for k in range(0, len(ids), load):
