@@ -540,7 +540,7 @@ def _replay(args: argparse.Namespace) -> int:
 
 #: trials read from the tables at a time by ``replay --all`` (rounded up to whole chunks): the
 #: replay holds a part of this size and the chunks in flight, whatever the study's size
-_LOAD_TRIALS = 256
+_LOAD_TRIALS = 128
 
 
 def _replay_all(
@@ -563,7 +563,7 @@ def _replay_all(
     from preshape.replay.executors import iter_trial_batches
     from preshape.replay.master_estimate import estimate_trials
     from preshape.replay.runs import write_run
-    from preshape.replay.tables_io import load_trials, plan_trials, replay_rate
+    from preshape.replay.tables_io import load_planned, plan_trials, replay_rate
 
     scene = _scene_configurations(args.scene)
     planned = plan_trials(args.tables, None, phases=phases, configurations=scene)
@@ -608,9 +608,11 @@ def _replay_all(
     chunk = max(1, int(args.chunk_size))  # a chunk size below 1 is refused by the executor
     load = -(-_LOAD_TRIALS // chunk) * chunk
 
+    by_id = {p.trial_id: p for p in planned}
+
     def parts(ids: list[str]) -> Iterator[list[OpenLoopTrial]]:
         for k in range(0, len(ids), load):
-            loaded = load_trials(args.tables, ids[k : k + load], configurations=scene)
+            loaded = load_planned(args.tables, [by_id[t] for t in ids[k : k + load]])
             trials, record, changed = estimate_trials(loaded, control_rate, args.master_estimator)
             if changed and mode == "fidelity":  # the rule above is estimate_trial's
                 raise ReplayError("a master estimate changed a logged input in a fidelity replay")

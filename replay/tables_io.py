@@ -35,6 +35,7 @@ __all__ = [
     "PlannedTrial",
     "TableTrial",
     "load_configurations",
+    "load_planned",
     "load_trials",
     "plan_trials",
     "read_trials_table",
@@ -275,6 +276,22 @@ def load_trials(
             where the replay needs values, or no configurations for a trial.
     """
     planned = plan_trials(tables_dir, trial_ids, phases=phases, configurations=configurations)
+    return load_planned(tables_dir, planned, ready_pose=ready_pose, omni=omni)
+
+
+def load_planned(
+    tables_dir: str | os.PathLike[str],
+    planned: Sequence[PlannedTrial],
+    *,
+    ready_pose: NDArray[np.float64] | None = None,
+    omni: Omni | None = None,
+) -> list[TableTrial]:
+    """:func:`load_trials` of trials already chosen by :func:`plan_trials` (their frames only
+    are read: a study replayed a part at a time reads its small tables once).
+
+    Raises:
+        ReplayError: missing frames or columns, or nulls where the replay needs values.
+    """
     if not planned:
         return []
     selected = [p.trial_id for p in planned]

@@ -263,14 +263,14 @@ def test_replay_all_reads_the_tables_a_part_at_a_time_and_writes_the_same_run(
     whole = tmp_path / "whole"
     assert _replay_all(study, whole) == 0
     reads: list[list[str]] = []
-    load = tables_io.load_trials
+    load = tables_io.load_planned
 
-    def counted(tables, trial_ids=None, **kwargs):
-        reads.append(list(trial_ids))
-        return load(tables, trial_ids, **kwargs)
+    def counted(tables, planned, **kwargs):
+        reads.append([p.trial_id for p in planned])
+        return load(tables, planned, **kwargs)
 
     monkeypatch.setattr(replay_cli, "_LOAD_TRIALS", 1)
-    monkeypatch.setattr(tables_io, "load_trials", counted)
+    monkeypatch.setattr(tables_io, "load_planned", counted)
     parts = tmp_path / "parts"
     assert _replay_all(study, parts, "--chunk-size", "1") == 0
     assert reads == [[r.trial_id] for r in study["recorded"]]
