@@ -34,11 +34,11 @@ PER_FRAME = ("/omni/pose", "/omni/buttons", "/assist/enabled", "/wmra/joint_stat
 PER_FRAME += ("/wmra/gripper_pose", "/intention")
 
 
-def _tiny(tmp_path: Path, seed: int = 7) -> Path:
-    """One subject, one trial of each kind: two quick lockstep phases."""
+def _tiny(tmp_path: Path, seed: int = 7, subjects: int = 1) -> Path:
+    """``subjects`` subjects, one trial of each kind: two quick lockstep phases."""
     text = (STUDIES_DIR / "smoke.toml").read_text(encoding="utf-8")
     for old, new in (
-        ("subjects = 2", "subjects = 1"),
+        ("subjects = 2", f"subjects = {subjects}"),
         ("per_configuration = 2\nstart", "per_configuration = 1\nstart"),
         ("per_configuration = 2\nnear = 1\nfar = 1", "per_configuration = 1\nnear = 1\nfar = 0"),
         ("per_mode_configuration = 2\nchanges = 1", "per_mode_configuration = 1\nchanges = 0"),
@@ -48,7 +48,7 @@ def _tiny(tmp_path: Path, seed: int = 7) -> Path:
     ):
         assert old in text, old
         text = text.replace(old, new)
-    p = tmp_path / f"tiny{seed}.toml"
+    p = tmp_path / f"tiny{seed}-{subjects}.toml"
     p.write_text(text, encoding="utf-8")
     return p
 
@@ -56,6 +56,13 @@ def _tiny(tmp_path: Path, seed: int = 7) -> Path:
 @pytest.fixture(scope="module")
 def smoke_run():
     return simulate(load_study("smoke"))
+
+
+@pytest.fixture(scope="module")
+def sessions_run(tmp_path_factory: pytest.TempPathFactory):
+    """Two sessions of a few short trials (training, test and assisted comparison): what the
+    format round trips read back, a fifth of the smoke study's messages."""
+    return simulate(load_study(_tiny(tmp_path_factory.mktemp("sessions"), subjects=2)))
 
 
 def _read_any(
@@ -94,9 +101,9 @@ def test_unassisted_smoke_trials_complete_within_the_time_out(smoke_run) -> None
 
 @pytest.mark.parametrize("fmt", ["mcap", "bag", "ros2-sqlite", "ros2-mcap"])
 def test_each_format_reads_back_through_rosbags_with_the_declared_counts(
-    smoke_run, tmp_path: Path, fmt: str
+    sessions_run, tmp_path: Path, fmt: str
 ) -> None:
-    counts = record(smoke_run, tmp_path, fmt=fmt, layout="per-session")
+    counts = record(sessions_run, tmp_path, fmt=fmt, layout="per-session")
     files = sorted(p for p in tmp_path.glob("S0*/*") if not p.name.startswith("."))
     assert [f.parent.name for f in files] == ["S01", "S02"]
     got: dict[str, int] = collections.Counter()
@@ -115,13 +122,13 @@ def test_each_format_reads_back_through_rosbags_with_the_declared_counts(
         scene = decoded["/scene/grasp_configurations"][0]
         assert list(scene.names) == ["knob", "plate"]
     assert dict(got) == counts
-    frames = sum(r.n_frames for r in smoke_run.results.values())
+    frames = sum(r.n_frames for r in sessions_run.results.values())
     for topic in PER_FRAME:
         assert counts[topic] == frames
-    assert counts["/scene/grasp_configurations"] == len(smoke_run.specs)
+    assert counts["/scene/grasp_configurations"] == len(sessions_run.specs)
     # /tf at 30 Hz: one message per 15 control frames (450 Hz)
-    assert counts["/tf"] == sum(-(-r.n_frames // 15) for r in smoke_run.results.values())
-    assert set(trials) == {s.trial_id for s in smoke_run.specs}
+    assert counts["/tf"] == sum(-(-r.n_frames // 15) for r in sessions_run.results.values())
+    assert set(trials) == {s.trial_id for s in sessions_run.specs}
 
 
 def test_protocol_phases_modes_start_kinds_and_changes_are_in_the_logs(
@@ -217,9 +224,9 @@ def test_the_hmm_is_fitted_on_the_training_trials_and_recorded(smoke_run, tmp_pa
 
 
 def test_mcap_messages_decode_through_mcap_ros2_in_log_time_order(
-    smoke_run, tmp_path: Path
+    sessions_run, tmp_path: Path
 ) -> None:
-    record(smoke_run, tmp_path, fmt="mcap", layout="per-session")
+    record(sessions_run, tmp_path, fmt="mcap", layout="per-session")
     with open(tmp_path / "S01" / "S01.mcap", "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         times = [m.log_time for _, _, m in reader.iter_messages(log_time_order=False)]
@@ -229,7 +236,7 @@ def test_mcap_messages_decode_through_mcap_ros2_in_log_time_order(
             q = next(poses)[3].pose.orientation
             assert abs(q.x**2 + q.y**2 + q.z**2 + q.w**2 - 1.0) < 1e-9
     assert times == sorted(times)
-    assert kinds.count("start") == 16
+    assert kinds.count("start") == sum(s.subject == "S01" for s in sessions_run.specs)
     assert kinds.count("start") == kinds.count("complete") + kinds.count("abort")
 
 
@@ -308,7 +315,7 @@ def test_cli_writes_atomically_with_sidecars_and_a_summary(tmp_path: Path, capsy
 
 
 def test_a_failure_leaves_the_previous_output_untouched(
-    smoke_run, tmp_path: Path, monkeypatch
+    sessions_run, tmp_path: Path, monkeypatch
 ) -> None:
     import preshape.datasets.synth as synth_mod
 
@@ -324,7 +331,7 @@ def test_a_failure_leaves_the_previous_output_untouched(
     monkeypatch.setattr(synth_mod._TrialLogs, "write", broken)
     for layout in ("per-trial", "per-session"):
         with pytest.raises(DatasetError, match="disk full"):
-            synthesize(smoke_run.study, out, layout=layout, progress_bar=False)
+            synthesize(sessions_run.study, out, layout=layout, progress_bar=False)
         assert sorted(p.name for p in out.iterdir()) == [MARKER, "old.txt"]
         assert not [p for p in tmp_path.iterdir() if p.name.startswith(".raw")]
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,10 @@ from preshape.sweeps.sensitivity import (
     Prior,
     _subjects,
     load_sensitivity,
+    plan_sensitivity,
+    run_sensitivity,
     sample_outputs,
+    sample_table,
     unit_design,
 )
 from preshape.sweeps.sensitivity_report import INDEX_COLUMNS
@@ -132,20 +136,32 @@ def test_a_tiny_run_is_bit_identical_sequentially_and_on_two_dask_workers(
     tmp_path: Path, sequential: Path, dask_scheduler: str
 ) -> None:
     """Run on a cluster of two Dask workers (``--scheduler``), interrupted after 3 samples and
-    resumed: the same bytes as the sequential run (resuming, the executor and the cluster's
-    workers, reused between the two runs, change nothing)."""
+    resumed: the same result files, byte for byte, as the sequential run, and so the same
+    samples table (resuming, the executor and the cluster's workers, reused between the two
+    runs, change nothing). The report is a function of that table: the sequential run's
+    report is checked below, and not drawn a second time."""
     seq = sequential
-    out = tmp_path / "dask"
-    argv = ["sensitivity", str(SMOKE), "--runs", str(out / "runs"), "--out", str(out / "rep")]
+    runs = tmp_path / "dask" / "runs"
+    runs.mkdir(parents=True)
+    # the study's HMM is fitted in this process whatever the executor: the cached fit is reused
+    shutil.copy2(seq.parent / "runs" / "study_hmm.json", runs / "study_hmm.json")
+    argv = ["sensitivity", str(SMOKE), "--runs", str(runs), "--out", str(tmp_path / "rep")]
     argv += ["--no-progress", "--executor", "dask", "--scheduler", dask_scheduler]
     assert main([*argv, "--stop-after", "3"]) == 1
-    assert not (out / "rep" / "samples.parquet").exists()
-    assert main(argv) == 0
-    dask = out / "rep"
-    for name in ("samples.parquet", "indices.csv", "summary.json", "report.md"):
-        assert (seq / name).read_bytes() == (dask / name).read_bytes(), name
-    samples = pd.read_parquet(seq / "samples.parquet")
+    assert not (tmp_path / "rep").exists()
     spec = load_sensitivity(SMOKE)
+    plan = plan_sensitivity(spec, out=runs)
+    done = run_sensitivity(plan, runs, scheduler=dask_scheduler, progress=False)
+    assert done.tasks == len(plan.points) - 3  # only what the interrupted run left
+    files = sorted(p.relative_to(runs) for p in runs.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(seq.parent / "runs")
+                           for p in (seq.parent / "runs").rglob("*") if p.is_file())  # fmt: skip
+    for name in files:
+        assert (runs / name).read_bytes() == (seq.parent / "runs" / name).read_bytes(), name
+    pd.testing.assert_frame_equal(
+        sample_table(plan, runs), pd.read_parquet(seq / "samples.parquet"), check_exact=True
+    )
+    samples = pd.read_parquet(seq / "samples.parquet")
     assert len(samples) == spec.trajectories * (len(spec.priors) + 1)
     for column in ("subject.peak_speed", "saving_knob", "saving_overall",
                    "detection_median_knob", "change_latency_median"):  # fmt: skip
