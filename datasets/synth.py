@@ -256,8 +256,13 @@ def _run_phase(
 
 
 def _without_frames(result: TrialResult, *, keep_obs: bool) -> TrialResult:
-    """A result whose frames were written: what the study file and the HMM fit still read."""
-    kept = {k: v for k, v in result.frames.items() if keep_obs and k.startswith("obs_")}
+    """A result whose frames were written: what the study file and the HMM fit still read.
+
+    The observations kept are copies: a result's columns are rows of one (fields × frames)
+    block of the lockstep record, and a view of one row would keep the whole block, ~50
+    columns, alive until the fit (1.4 GB over the 1,600 training trials of 80 subjects).
+    """
+    kept = {k: v.copy() for k, v in result.frames.items() if keep_obs and k.startswith("obs_")}
     return replace(result, frames=kept)
 
 

@@ -23,7 +23,14 @@ from preshape.datasets.errors import DatasetError
 from preshape.datasets.operator.params import trial_streams
 from preshape.datasets.startposes import sample_design_start_poses
 from preshape.datasets.study import STUDIES_DIR
-from preshape.datasets.synth import OperatorFactory, prepare, record, simulate, synthesize
+from preshape.datasets.synth import (
+    OperatorFactory,
+    _without_frames,
+    prepare,
+    record,
+    simulate,
+    synthesize,
+)
 from preshape.io import MARKER
 from preshape.model import GaussianHMM
 from preshape.replay.engine import Engine
@@ -190,6 +197,24 @@ def test_toggles_follow_the_displayed_intention_and_only_in_assisted_trials(smok
             assert (shown[window] == goal[window]).any(), s.trial_id
             toggled += 1
     assert toggled >= 1
+
+
+def test_the_observations_kept_for_the_fit_hold_only_themselves(smoke_run) -> None:
+    """A training trial's log is written as its batch ends and only its observations are kept
+    for the HMM fit: copies, not views that would keep every column of the trial alive (at 80
+    subjects that was 1.4 GB held until the fit)."""
+    spec = next(s for s in smoke_run.specs if s.phase == "train")
+    full = smoke_run.results[spec.trial_id]
+    block = full.frames["obs_0"].base
+    assert block is not None
+    assert block is full.frames["q_0"].base  # rows of one record block
+    kept = _without_frames(full, keep_obs=True).frames
+    assert sorted(kept) == sorted(k for k in full.frames if k.startswith("obs_"))
+    for name, column in kept.items():
+        assert column.base is None, name  # owns its memory
+        assert column.nbytes == full.n_frames * column.itemsize, name
+        np.testing.assert_array_equal(column, full.frames[name])
+    assert _without_frames(full, keep_obs=False).frames == {}
 
 
 def test_the_hmm_is_fitted_on_the_training_trials_and_recorded(smoke_run, tmp_path: Path) -> None:
