@@ -27,7 +27,6 @@ from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
-from scipy import stats as sps
 
 from preshape.analysis.errors import AnalysisError
 
@@ -209,6 +208,9 @@ def _mean_ci(x: np.ndarray, level: float = 0.95) -> dict[str, float | int | None
     mean = float(x.mean())
     if n < 2:
         return {"n_subjects": n, "mean": mean, "se": None, "ci_low": None, "ci_high": None}
+    # imported here: the report page reads this module's tables without scipy.stats (~1.3 s)
+    from scipy import stats as sps
+
     se = float(x.std(ddof=1) / np.sqrt(n))
     q = float(sps.t.ppf(0.5 + level / 2, n - 1))
     return {

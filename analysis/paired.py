@@ -21,7 +21,6 @@ from typing import NotRequired, TypedDict
 import numpy as np
 import pandas as pd
 from scipy import stats as sps
-from statsmodels.stats.multitest import multipletests
 from statsmodels.stats.power import TTestPower
 
 __all__ = [
@@ -145,13 +144,23 @@ def paired_t_power(d_z: float, n: int, alpha: float = ALPHA) -> float:
 
 
 def holm(pvalues: Sequence[float | None]) -> list[float | None]:
-    """Holm-adjusted p values; None entries (tests not computed) stay None and are not counted."""
+    """Holm-adjusted p values; None entries (tests not computed) stay None and are not counted.
+
+    Holm's step-down (1979): the k-th smallest of m p values becomes max over j ≤ k of
+    (m − j + 1)·p_(j), capped at 1. The same arithmetic as statsmodels' ``multipletests(...,
+    method="holm")`` (the tests compare them), written out because that function runs a full
+    garbage collection on every call (0.1 s each in a loaded process).
+    """
     idx = [i for i, p in enumerate(pvalues) if p is not None and np.isfinite(p)]
     out: list[float | None] = [None] * len(pvalues)
     if idx:
-        adjusted = multipletests([pvalues[i] for i in idx], alpha=ALPHA, method="holm")[1]
-        for i, p in zip(idx, adjusted, strict=True):
-            out[i] = float(p)
+        p = np.asarray([pvalues[i] for i in idx], dtype=float)
+        order = np.argsort(p, kind="stable")
+        stepped = np.maximum.accumulate(p[order] * np.arange(p.size, 0, -1))
+        adjusted = np.empty_like(p)
+        adjusted[order] = np.minimum(stepped, 1.0)
+        for i, q in zip(idx, adjusted, strict=True):
+            out[i] = float(q)
     return out
 
 

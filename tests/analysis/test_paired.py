@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from unittest import mock
+
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import stats as sps
 from statsmodels.stats.multitest import multipletests
 from statsmodels.stats.power import TTestPower
@@ -101,7 +105,26 @@ def test_holm_skips_missing_p_values() -> None:
     got = holm([0.01, None, 0.04, 0.03])
     ref = multipletests([0.01, 0.04, 0.03], method="holm")[1]
     assert got[1] is None
-    assert [got[0], got[2], got[3]] == pytest.approx(list(ref))
+    assert [got[0], got[2], got[3]] == list(ref)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.one_of(st.none(), st.floats(0.0, 1.0), st.sampled_from([0.0, 0.01, 0.05, 1.0])),
+        max_size=12,
+    )
+)
+def test_holm_equals_statsmodels_bit_for_bit(pvalues: list[float | None]) -> None:
+    """Ties, zeros, ones and values that the step-down caps at 1 included."""
+    got = holm(pvalues)
+    present = [p for p in pvalues if p is not None]
+    assert [g is None for g in got] == [p is None for p in pvalues]
+    if present:
+        # statsmodels collects garbage on every call (why ours exists): not 200 times here
+        with mock.patch("gc.collect", return_value=0):
+            ref = multipletests(present, method="holm")[1]
+        assert [g for g in got if g is not None] == list(ref)
 
 
 def test_paired_test_with_one_pair_reports_no_test() -> None:
