@@ -114,10 +114,14 @@ TOPIC_MAP_FILE := $(wildcard $(TOPIC_MAP))
 TABLES_SETTINGS := $(call settings,tables,raw=$(abspath $(RAW)) topic_map=$(TOPIC_MAP))
 endif
 
+# synth replaces its own earlier output (and refuses any other folder); with EXECUTOR=sequential
+# and WORKERS>1 it runs its trials in local worker processes, each writing the logs of the
+# trials it ran (the same bytes; ~20 % faster on the paper study than one simulating process
+# with a writer beside it)
+SYNTH_EXECUTOR := $(if $(filter sequential,$(EXECUTOR)),$(if $(filter-out 0 1,$(WORKERS)),processes,sequential),$(EXECUTOR))
 $(RAW_DONE): $(STUDY_FILE) $(call code,datasets replay model) | $(STAMP)
 	@test -z "$(LOGS)" || { echo "make: LOGS is set; the synthetic study is not generated" >&2; exit 2; }
-	rm -rf $(DATA)/raw/$(STUDY)
-	$(PRESHAPE) synth --study $(STUDY_FILE) --out $(abspath $(DATA)/raw/$(STUDY)) --executor $(EXECUTOR) --workers $(WORKERS)
+	$(PRESHAPE) synth --study $(STUDY_FILE) --out $(abspath $(DATA)/raw/$(STUDY)) --executor $(SYNTH_EXECUTOR) --workers $(WORKERS) $(if $(SCHEDULER),--scheduler $(SCHEDULER),)
 	@touch $@
 
 data: $(if $(LOGS),,$(RAW_DONE)) ## generate the embedded synthetic study (skipped when LOGS is given)

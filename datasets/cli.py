@@ -37,7 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers",
         type=int,
         default=None,
-        help="workers of processes / dask; sequentially, 2+ writes the logs in a second process",
+        help="workers of processes / dask (processes: each writes the logs of its trials); "
+        "sequentially, 2+ writes the logs in a second process",
+    )
+    parser.add_argument(
+        "--scheduler",
+        default=None,
+        help="run on the Dask cluster at this address (tcp://host:8786; implies --executor dask)",
     )
     parser.add_argument(
         "--chunk-size",
@@ -65,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
             layout=args.layout,
             executor=args.executor,
             workers=args.workers,
+            scheduler=args.scheduler,
             chunk_size=args.chunk_size,
             progress_bar=not args.no_progress,
         )

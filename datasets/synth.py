@@ -58,7 +58,7 @@ from preshape.io import (
     contained,
 )
 from preshape.model import GaussianHMM, GraspConfigurations
-from preshape.replay.executors import EngineFactory, iter_trials
+from preshape.replay.executors import EngineFactory, Finish, iter_trials
 from preshape.replay.omni import MASTER_TO_WMRA
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
 from preshape.replay.wmra import WMRA
@@ -202,6 +202,7 @@ class _ExecutorOptions(TypedDict):
 
     executor: str
     workers: int | None
+    scheduler: str | None
     chunk_size: int | None
 
 
@@ -225,8 +226,10 @@ def _run_phase(
     *,
     executor: str,
     workers: int | None,
+    scheduler: str | None,
     chunk_size: int | None,
     progress: Progress | None,
+    finish: Finish | None = None,
 ) -> Iterator[tuple[TrialSpec, TrialResult]]:
     """The phase's trials and their results, batch by batch as the batches end."""
     if not specs:
@@ -248,9 +251,11 @@ def _run_phase(
         trials,
         executor=executor,
         workers=workers,
+        scheduler=scheduler,
         chunk_size=min(size, _MAX_BATCH),
         operator_factory=prep.operators,
         progress=progress,
+        finish=finish,
     )
     yield from zip(ordered, results, strict=True)
 
@@ -417,11 +422,13 @@ def simulate(
     *,
     executor: str = "sequential",
     workers: int | None = None,
+    scheduler: str | None = None,
     chunk_size: int | None = None,
     engine_overrides: dict[str, Any] | None = None,
     progress: Progress | None = None,
     prepared: Prepared | None = None,
     sink: Callable[[TrialSpec, TrialResult, GaussianHMM | None], None] | None = None,
+    finish: Callable[[GaussianHMM | None], Finish] | None = None,
 ) -> SynthRun:
     """Run a study's trials closed loop: training, HMM fit, test and comparison.
 
@@ -429,6 +436,8 @@ def simulate(
         study: the protocol.
         executor: ``sequential`` | ``processes`` | ``dask`` (``replay.run_trials``).
         workers: worker count for the parallel executors.
+        scheduler: a Dask scheduler's address (``tcp://host:8786``): run there (implies the
+            Dask executor).
         chunk_size: trials per lockstep batch (default: batches of 64 when sequential, else a
             phase split in 2 × workers batches; at most 256).
         engine_overrides: ``EngineConfig`` fields to change (tests: absurd scaling factors).
@@ -438,6 +447,9 @@ def simulate(
             training) as soon as its batch ends; the run then keeps each result without its
             frames (a training trial's observations until the fit), so memory stays that of
             a batch whatever the study's size.
+        finish: ``finish(model)`` gives the hook each phase's results pass through where
+            they are computed (``replay.executors.iter_trials(finish=...)``; the model is
+            None in training): :func:`synthesize` writes the logs there.
 
     Returns:
         The run, in memory (results without frames where a ``sink`` took them).
@@ -448,12 +460,15 @@ def simulate(
     t_begin = time.perf_counter()
     prep = prepared if prepared is not None else prepare(study, engine_overrides=engine_overrides)
     specs, conf, cfg = prep.specs, prep.configurations, prep.engine_config
-    opts: _ExecutorOptions = {"executor": executor, "workers": workers, "chunk_size": chunk_size}
+    opts: _ExecutorOptions = {
+        "executor": "dask" if scheduler else executor, "workers": workers,
+        "scheduler": scheduler, "chunk_size": chunk_size,
+    }  # fmt: skip
     train_specs = [s for s in specs if s.phase == "train"]
     results: dict[str, TrialResult] = {}
     for spec, r in _run_phase(
         EngineFactory.from_parts(None, conf, cfg), train_specs, prep, study,
-        progress=progress, **opts,
+        progress=progress, finish=None if finish is None else finish(None), **opts,
     ):  # fmt: skip
         if sink is not None:
             sink(spec, r, None)
@@ -464,7 +479,7 @@ def simulate(
         results = {k: _without_frames(r, keep_obs=False) for k, r in results.items()}
     for spec, r in _run_phase(
         EngineFactory.from_parts(hmm, conf, cfg), [s for s in specs if s.phase != "train"],
-        prep, study, progress=progress, **opts,
+        prep, study, progress=progress, finish=None if finish is None else finish(hmm), **opts,
     ):  # fmt: skip
         if sink is not None:
             sink(spec, r, hmm)
@@ -658,6 +673,24 @@ class _TrialLogs:
         return self.write(spec.trial_id, [(spec, result)], hmm_json)
 
 
+@dataclass(frozen=True)
+class _LogWhereRun:
+    """Writes each trial's log in the process that simulated it (the per-trial layout with the
+    processes or Dask executor), so that its frames never cross a process boundary: the
+    result comes back without them (a training trial's observations kept for the fit), with
+    the file and its message counts in ``outputs``. The log's bytes are those the calling
+    process would write (:meth:`_TrialLogs.write` depends only on the trial and the study)."""
+
+    logs: _TrialLogs
+    specs: dict[str, TrialSpec]
+    hmm_json: str | None
+
+    def __call__(self, result: TrialResult) -> TrialResult:
+        files, counts = self.logs.write_trial(self.specs[result.trial_id], result, self.hmm_json)
+        kept = _without_frames(result, keep_obs=self.hmm_json is None)
+        return replace(kept, outputs={"files": files, "counts": counts})
+
+
 def record(
     run: SynthRun,
     out: Path,
@@ -762,6 +795,7 @@ def synthesize(
     layout: str | None = None,
     executor: str = "sequential",
     workers: int | None = None,
+    scheduler: str | None = None,
     chunk_size: int | None = None,
     engine_overrides: dict[str, Any] | None = None,
     progress_bar: bool = True,
@@ -776,7 +810,10 @@ def synthesize(
         executor: see :func:`simulate`.
         workers: see :func:`simulate`; with the sequential executor, 2 or more has the
             per-trial logs written by a worker process while the study runs
-            (:mod:`preshape.datasets.write_behind`; the same bytes).
+            (:mod:`preshape.datasets.write_behind`; the same bytes). With the processes
+            executor each worker writes the per-trial logs of the trials it ran.
+        scheduler: see :func:`simulate` (the logs are then written here, in this process:
+            a cluster's workers need not share this file system).
         chunk_size: see :func:`simulate`.
         engine_overrides: see :func:`simulate`.
         progress_bar: show tqdm bars.
@@ -813,8 +850,8 @@ def synthesize(
     t0 = time.perf_counter()
     n = len(study.trials())
     run_options: dict[str, Any] = {
-        "executor": executor, "workers": workers, "chunk_size": chunk_size,
-        "engine_overrides": engine_overrides,
+        "executor": executor, "workers": workers, "scheduler": scheduler,
+        "chunk_size": chunk_size, "engine_overrides": engine_overrides,
     }  # fmt: skip
     try:
         with atomic_dir(out, _SYNTH_LEGACY) as tmp:
@@ -831,8 +868,18 @@ def synthesize(
                     behind: WriteBehind[tuple[dict[str, str], dict[str, int]]] | None = None
                     if executor == "sequential" and (workers or 1) > 1:
                         behind = stack.enter_context(WriteBehind(logs, "write_trial"))
+                    # with local worker processes each writes the logs of the trials it ran
+                    # (a Dask cluster's workers may not share this file system)
+                    where_run = executor == "processes" and not scheduler
+                    by_id = {s.trial_id: s for s in prep.specs}
+
+                    def finish(hmm: GaussianHMM | None) -> _LogWhereRun:
+                        return _LogWhereRun(logs, by_id, None if hmm is None else hmm.to_json())
 
                     def sink(spec: TrialSpec, result: TrialResult, hmm: GaussianHMM | None) -> None:
+                        if where_run:
+                            logs.merge(result.outputs["files"], result.outputs["counts"])
+                            return
                         model = None if hmm is None else hmm.to_json()
                         if behind is None:
                             logs.write_trial(spec, result, model)
@@ -843,8 +890,9 @@ def synthesize(
                     with tqdm(total=n, desc=f"synth {study.name}", unit="trial",
                               disable=not progress_bar) as bar:  # fmt: skip
                         run = simulate(
-                            study, **run_options, progress=bar.update, prepared=prep, sink=sink
-                        )
+                            study, **run_options, progress=bar.update, prepared=prep, sink=sink,
+                            finish=finish if where_run else None,
+                        )  # fmt: skip
                     for written in behind.drain() if behind is not None else ():
                         logs.merge(*written)
                 run.files.update(logs.files)

@@ -49,6 +49,8 @@ EXECUTORS = ("sequential", "processes", "dask")
 
 Trial = OpenLoopTrial | ClosedLoopTrial
 OperatorFactory = Callable[[list[ClosedLoopTrial]], BatchOperator]
+#: applied to each result where it was computed (``iter_trials(finish=...)``)
+Finish = Callable[[TrialResult], TrialResult]
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,7 @@ def run_chunk(
     trials: list[Trial],
     replay_mode: str = "fidelity",
     operator_factory: OperatorFactory | None = None,
+    finish: Finish | None = None,
 ) -> list[TrialResult]:
     """Run one chunk in lockstep; on an error, retry each trial alone to isolate it.
 
@@ -121,10 +124,22 @@ def run_chunk(
         trials: the chunk, all open-loop or all closed-loop.
         replay_mode: open loop: ``"fidelity"`` or ``"counterfactual"``.
         operator_factory: closed loop: builds the operator for a list of trials.
+        finish: called on every result, in trial order, in the process that ran the chunk
+            (see :func:`iter_trials`); its return values are the chunk's results.
 
     Returns:
         One result per trial, in order; a trial that fails alone is ``status="failed"``.
     """
+    results = _run_chunk(engine_factory, trials, replay_mode, operator_factory)
+    return results if finish is None else [finish(r) for r in results]
+
+
+def _run_chunk(
+    engine_factory: Callable[[], Engine],
+    trials: list[Trial],
+    replay_mode: str,
+    operator_factory: OperatorFactory | None,
+) -> list[TrialResult]:
     mode = "closed-loop" if isinstance(trials[0], ClosedLoopTrial) else replay_mode
     try:
         engine = engine_factory()
@@ -214,6 +229,7 @@ def iter_trials(
     operator_factory: OperatorFactory | None = None,
     replay_mode: str = "fidelity",
     progress: Callable[[int], None] | None = None,
+    finish: Finish | None = None,
 ) -> Iterator[TrialResult]:
     """Run trials and yield their results in input order, as soon as each is ready in order.
 
@@ -231,9 +247,14 @@ def iter_trials(
             picklable for the parallel executors.
         replay_mode: open loop: ``"fidelity"`` or ``"counterfactual"``.
         progress: called with the number of trials each finished chunk adds.
+        finish: ``finish(result) -> result``, called on every result in the process that
+            ran it (a worker's, with the parallel executors) before it is returned: e.g. to
+            write a trial's log there and return the result without its frames, so that they
+            never cross a process boundary. Picklable for the parallel executors; it must not
+            depend on which process calls it, or the outputs would depend on the executor.
 
     Yields:
-        One :class:`TrialResult` per trial, in input order.
+        One :class:`TrialResult` per trial (``finish``'s, when given), in input order.
 
     Raises:
         ReplayError: invalid arguments, or the executor itself failed (pool or cluster).
@@ -248,6 +269,7 @@ def iter_trials(
         operator_factory=operator_factory,
         replay_mode=replay_mode,
         progress=progress,
+        finish=finish,
     )
 
 
@@ -262,6 +284,7 @@ def iter_trial_batches(
     operator_factory: OperatorFactory | None = None,
     replay_mode: str = "fidelity",
     progress: Callable[[int], None] | None = None,
+    finish: Finish | None = None,
 ) -> Iterator[TrialResult]:
     """:func:`iter_trials` over trials that come in batches, drawn only as the run needs them.
 
@@ -278,7 +301,7 @@ def iter_trial_batches(
     n_workers = int(workers) if workers else (os.cpu_count() or 1)
     if n_workers < 1:
         raise ReplayError(f"workers: expected ≥ 1, got {workers!r}")
-    args = (replay_mode, operator_factory)
+    args = (replay_mode, operator_factory, finish)
     if executor == "sequential":
         for chunk in chunks:
             results = run_chunk(engine_factory, chunk, *args)
@@ -324,7 +347,7 @@ def _iter_in_order(
 def _iter_processes(
     engine_factory: Callable[[], Engine],
     chunks: Iterable[list[Trial]],
-    args: tuple[str, OperatorFactory | None],
+    args: tuple[str, OperatorFactory | None, Finish | None],
     n_workers: int,
     progress: Callable[[int], None] | None,
 ) -> Iterator[TrialResult]:
@@ -354,7 +377,7 @@ def _iter_processes(
 def _iter_dask(
     engine_factory: Callable[[], Engine],
     chunks: Iterable[list[Trial]],
-    args: tuple[str, OperatorFactory | None],
+    args: tuple[str, OperatorFactory | None, Finish | None],
     n_workers: int,
     scheduler: str | None,
     progress: Callable[[int], None] | None,

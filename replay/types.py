@@ -364,6 +364,9 @@ class TrialResult:
         divergence: fidelity / counterfactual with a log: ``max_q_divergence_rad``,
             ``max_gripper_divergence_rad``, ``intention_agreement`` (NaN when not comparable).
         seed: the trial's seed, when it has one.
+        outputs: what a ``finish`` hook of the executors did with the trial where it ran
+            (``replay.executors.iter_trials``), e.g. the log file it wrote and its message
+            counts; empty otherwise.
     """
 
     trial_id: str
@@ -377,6 +380,7 @@ class TrialResult:
     events: list[tuple[float, str, str]] = field(default_factory=list)
     divergence: dict[str, float] = field(default_factory=dict)
     seed: int | None = None
+    outputs: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
     def failed(

@@ -22,7 +22,6 @@ from preshape.datasets import load_study
 from preshape.datasets.errors import DatasetError
 from preshape.datasets.operator.params import trial_streams
 from preshape.datasets.startposes import sample_design_start_poses
-from preshape.datasets.study import STUDIES_DIR
 from preshape.datasets.synth import (
     OperatorFactory,
     _without_frames,
@@ -36,28 +35,10 @@ from preshape.model import GaussianHMM
 from preshape.replay.engine import Engine
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, OperatorView
 from preshape.replay.wmra import WMRA
+from tests.datasets.kit import tiny_study
 
 PER_FRAME = ("/omni/pose", "/omni/buttons", "/assist/enabled", "/wmra/joint_states")
 PER_FRAME += ("/wmra/gripper_pose", "/intention")
-
-
-def _tiny(tmp_path: Path, seed: int = 7, subjects: int = 1) -> Path:
-    """``subjects`` subjects, one trial of each kind: two quick lockstep phases."""
-    text = (STUDIES_DIR / "smoke.toml").read_text(encoding="utf-8")
-    for old, new in (
-        ("subjects = 2", f"subjects = {subjects}"),
-        ("per_configuration = 2\nstart", "per_configuration = 1\nstart"),
-        ("per_configuration = 2\nnear = 1\nfar = 1", "per_configuration = 1\nnear = 1\nfar = 0"),
-        ("per_mode_configuration = 2\nchanges = 1", "per_mode_configuration = 1\nchanges = 0"),
-        ('modes = ["unassisted", "assisted"]', 'modes = ["assisted"]'),
-        ("seed = 7", f"seed = {seed}"),
-        ("random_deg = [25.0, 55.0]", "random_deg = [30.0, 45.0]"),
-    ):
-        assert old in text, old
-        text = text.replace(old, new)
-    p = tmp_path / f"tiny{seed}-{subjects}.toml"
-    p.write_text(text, encoding="utf-8")
-    return p
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +50,7 @@ def smoke_run():
 def sessions_run(tmp_path_factory: pytest.TempPathFactory):
     """Two sessions of a few short trials (training, test and assisted comparison): what the
     format round trips read back, a fifth of the smoke study's messages."""
-    return simulate(load_study(_tiny(tmp_path_factory.mktemp("sessions"), subjects=2)))
+    return simulate(load_study(tiny_study(tmp_path_factory.mktemp("sessions"), subjects=2)))
 
 
 def _read_any(
@@ -266,7 +247,7 @@ def test_mcap_messages_decode_through_mcap_ros2_in_log_time_order(
 
 
 def test_same_seed_gives_the_same_files_and_another_seed_does_not(tmp_path: Path) -> None:
-    study = load_study(_tiny(tmp_path))
+    study = load_study(tiny_study(tmp_path))
     # sequential, the logs written by a worker process as the batches end (write-behind)
     run_a, a = synthesize(study, tmp_path / "a", progress_bar=False, workers=2)
     # every trial alone, in two worker processes: the executor, the worker count and the
@@ -304,7 +285,7 @@ def test_same_seed_gives_the_same_files_and_another_seed_does_not(tmp_path: Path
 
 
 def test_cli_writes_atomically_with_sidecars_and_a_summary(tmp_path: Path, capsys) -> None:
-    path = _tiny(tmp_path)
+    path = tiny_study(tmp_path)
     out = tmp_path / "raw"
     out.mkdir()
     (out / MARKER).write_text("")  # a previous synth output: it may be replaced

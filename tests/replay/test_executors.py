@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -93,6 +94,36 @@ def test_dask_executor_gives_the_same_bits(sequential, factory, trials, dask_sch
         factory, trials, executor="dask", scheduler=dask_scheduler, chunk_size=chunk_size
     )
     _same(res, sequential)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Summarise:
+    """A finish hook: the result without its frames, their q_0 sum and the process it ran in."""
+
+    def __call__(self, r):
+        q0 = float(r.frames["q_0"].sum()) if r.status == "ok" else None
+        return dataclasses.replace(r, frames={}, outputs={"q0_sum": q0, "pid": os.getpid()})
+
+
+@pytest.mark.parametrize("executor", ["sequential", "processes", "dask"])
+def test_the_finish_hook_runs_where_each_trial_ran(
+    sequential, factory, trials, executor, dask_scheduler
+):
+    """``finish`` sees every result, in the worker that computed it, and only what it returns
+    comes back (synth writes each trial's log there): the same values from every executor."""
+    # (the shared cluster is asked for by every case: the file's tests keep it up between them)
+    kw = {"scheduler": dask_scheduler} if executor == "dask" else {"workers": 2}
+    got = list(
+        iter_trials(factory, trials, executor=executor, chunk_size=2, finish=_Summarise(), **kw)
+    )
+    assert [r.trial_id for r in got] == [r.trial_id for r in sequential]
+    for r, ref in zip(got, sequential, strict=True):
+        assert r.frames == {}
+        assert (r.status, r.n_frames, r.error) == (ref.status, ref.n_frames, ref.error)
+        want = float(ref.frames["q_0"].sum()) if ref.status == "ok" else None
+        assert r.outputs["q0_sum"] == want
+    pids = {r.outputs["pid"] for r in got}
+    assert pids == {os.getpid()} if executor == "sequential" else os.getpid() not in pids
 
 
 def test_closed_loop_through_processes_equals_sequential(factory):
