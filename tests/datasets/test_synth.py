@@ -250,8 +250,8 @@ def test_same_seed_gives_the_same_files_and_another_seed_does_not(tmp_path: Path
     study = load_study(tiny_study(tmp_path))
     # sequential, the logs written by a worker process as the batches end (write-behind)
     run_a, a = synthesize(study, tmp_path / "a", progress_bar=False, workers=2)
-    # every trial alone, in two worker processes: the executor, the worker count and the
-    # lockstep batches change nothing
+    # every trial alone, in two worker processes that write the logs of the trials they ran:
+    # the executor, the worker count, the lockstep batches and the writing process change nothing
     _, b = synthesize(
         study, tmp_path / "b", progress_bar=False, chunk_size=1, executor="processes", workers=2
     )
