@@ -23,14 +23,14 @@ from typing import TYPE_CHECKING
 from preshape.ingest.errors import IngestError
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Sequence
+    from collections.abc import Callable, Iterator, Sequence
     from pathlib import Path
 
     from preshape.ingest.detect import LogSource
     from preshape.ingest.run import FileOutcome
     from preshape.ingest.topicmap import TopicMap
 
-__all__ = ["EXECUTORS", "IngestJob", "choose_executor", "ingest_jobs"]
+__all__ = ["EXECUTORS", "IngestJob", "choose_executor", "ingest_jobs", "iter_jobs"]
 
 EXECUTORS = ("sequential", "processes", "dask")
 
@@ -102,51 +102,68 @@ def ingest_jobs(
         IngestError: the Dask cluster cannot be started or reached.
     """
     results: dict[str, FileOutcome] = {}
+    for i, outcome in iter_jobs(jobs, executor, workers, scheduler):
+        results[jobs[i][1]] = outcome
+        if on_done is not None:
+            on_done(i)
+    return results
+
+
+def iter_jobs(
+    jobs: Sequence[IngestJob],
+    executor: str,
+    workers: int | None = None,
+    scheduler: str | None = None,
+) -> Iterator[tuple[int, FileOutcome]]:
+    """Run every job; yield ``(job index, outcome)`` as each finishes (any order).
+
+    The pool or cluster lives as long as the iterator: close it (or run it to the end) to
+    shut it down. Arguments and errors as :func:`ingest_jobs`.
+    """
     if executor == "sequential" or not jobs:
         for i, job in enumerate(jobs):
-            results[job[1]] = _run(job)
-            if on_done is not None:
-                on_done(i)
-        return results
+            yield i, _run(job)
+        return
     if executor == "processes":
         n = min(workers or multiprocessing.cpu_count(), len(jobs))
         with ProcessPoolExecutor(max_workers=n, mp_context=_context()) as pool:
             futures = {pool.submit(_run, job): i for i, job in enumerate(jobs)}
-            for future in as_completed(futures):
-                i = futures[future]
-                try:
-                    results[jobs[i][1]] = future.result()
-                except Exception as exc:  # a worker died (BrokenProcessPool) or could not pickle
-                    results[jobs[i][1]] = _failed(jobs[i], exc)
-                if on_done is not None:
-                    on_done(i)
-        return results
+            try:
+                for future in as_completed(futures):
+                    i = futures[future]
+                    try:
+                        outcome = future.result()
+                    except Exception as exc:  # a worker died (BrokenProcessPool), or pickling
+                        outcome = _failed(jobs[i], exc)
+                    yield i, outcome
+            finally:  # closed early (a --strict failure): the logs not started are not read
+                for future in futures:
+                    future.cancel()
+        return
     if executor == "dask":
-        return _dask(jobs, workers, scheduler, on_done)
+        yield from _dask(jobs, workers, scheduler)
+        return
     raise IngestError(f"executor: expected one of {list(EXECUTORS)}, got {executor!r}")
 
 
 def _dask(
-    jobs: Sequence[IngestJob],
-    workers: int | None,
-    scheduler: str | None,
-    on_done: Callable[[int], None] | None,
-) -> dict[str, FileOutcome]:
+    jobs: Sequence[IngestJob], workers: int | None, scheduler: str | None
+) -> Iterator[tuple[int, FileOutcome]]:
     from dask.distributed import as_completed as dask_completed
 
     from preshape.dask_client import dask_client
 
-    results: dict[str, FileOutcome] = {}
     with dask_client(workers, scheduler, error=IngestError) as client:
         # pure=False: two runs over the same logs are two computations, not a cached result
         futures = client.map(_run, list(jobs), pure=False)
         index = {future.key: i for i, future in enumerate(futures)}
-        for future in dask_completed(futures):
-            i = index[future.key]
-            try:
-                results[jobs[i][1]] = future.result()
-            except Exception as exc:  # a worker lost, or the task could not be sent
-                results[jobs[i][1]] = _failed(jobs[i], exc)
-            if on_done is not None:
-                on_done(i)
-    return results
+        try:
+            for future in dask_completed(futures):
+                i = index[future.key]
+                try:
+                    outcome = future.result()
+                except Exception as exc:  # a worker lost, or the task could not be sent
+                    outcome = _failed(jobs[i], exc)
+                yield i, outcome
+        finally:
+            client.cancel(futures)

@@ -31,13 +31,13 @@ from tqdm import tqdm
 from preshape.ingest.detect import LogSource, Problem, discover
 from preshape.ingest.errors import IngestError
 from preshape.ingest.logfile import LogResult, ingest_log
-from preshape.ingest.parallel import choose_executor, ingest_jobs
+from preshape.ingest.parallel import choose_executor, iter_jobs
 from preshape.ingest.parts import PartFrames, PartWriter, is_complete_part, read_part_table
 from preshape.io import OutputPathError, atomic_path, atomic_write_json, file_sha256, output_dir
 from preshape.tables import CONFIGURATIONS, EVENTS, INGEST_REPORT, TRIALS, frames_schema
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Callable, Iterator, Sequence
 
     from preshape.ingest.topicmap import TopicMap
 
@@ -253,13 +253,102 @@ def _in_order(tables: list[pa.Table], order: list[tuple[int, str]]) -> list[pa.T
     return out
 
 
+def _frames_writer(path: Path | str, schema: pa.Schema) -> pq.ParquetWriter:
+    # dictionary encoding only where values repeat: on float columns it costs 20x the write
+    return pq.ParquetWriter(path, schema, compression="zstd", use_dictionary=["trial_id"])
+
+
+def _write_trial_frames(
+    writer: pq.ParquetWriter, frames: PartFrames, part: int, trial_id: str, schema: pa.Schema
+) -> int:
+    """One trial's frames as row groups (one per record batch); returns the rows written."""
+    n = 0
+    for batch in frames.batches(part, trial_id):
+        group = _conform_frames(pa.Table.from_batches([batch]), schema)
+        n += len(group)
+        writer.write_table(group)
+    return n
+
+
+class _StreamedFrames:
+    """``frames.parquet`` written while the logs are still being read, part by part as each is
+    taken in order: the table itself when the assembly's order (study, subject, log; see
+    :func:`_trial_order`) turns out to be this order and no later part has more
+    configurations — the usual case, logs named by subject — so the frames are not read and
+    written a second time after the last log. Otherwise the file is dropped and the
+    assembly writes the table as always. Either way the bytes are the same (one writer, the
+    same row groups in the same order)."""
+
+    def __init__(self, out: Path) -> None:
+        self._out = out
+        self.path: Path | None = None
+        self._writer: pq.ParquetWriter | None = None
+        self.schema: pa.Schema | None = None
+        self.n_configurations = 0
+        self.order: list[tuple[int, str]] = []
+        self.n_frames = 0
+        self.valid = True
+
+    def add(self, part: int, folder: Path, dropped: set[str]) -> None:
+        """Write the frames of the ``part``-th part (its trials in table order)."""
+        if not self.valid:
+            return
+        frames = PartFrames([folder])
+        if frames.n_configurations > self.n_configurations:
+            if self._writer is not None:  # written with fewer observation columns
+                self.discard()
+                return
+            self.n_configurations = frames.n_configurations
+        ids = _without(read_part_table(folder, "trials"), dropped).column("trial_id").to_pylist()
+        for trial_id in ids:
+            self.order.append((part, trial_id))
+            if self._writer is None and frames.n_configurations:
+                fd, name = tempfile.mkstemp(prefix=".frames.", suffix=".tmp", dir=self._out)
+                os.close(fd)
+                self.path = Path(name)
+                self.schema = frames_schema(self.n_configurations)
+                self._writer = _frames_writer(self.path, self.schema)
+            if self._writer is not None:
+                assert self.schema is not None
+                self.n_frames += _write_trial_frames(self._writer, frames, 0, trial_id, self.schema)
+        frames.close()
+
+    def take(self, order: list[tuple[int, str]], n_configurations: int, to: Path) -> int | None:
+        """Move the written table to ``to`` if it is the assembly's (returns its frame count);
+        else drop it and return None."""
+        usable = self.valid and self.order == order and self.n_configurations == n_configurations
+        if not usable or self._writer is None or self.path is None:
+            self.discard()
+            return None
+        assert self.schema is not None
+        if not self.n_frames:
+            self._writer.write_table(self.schema.empty_table())
+        self._writer.close()
+        self._writer = None
+        os.replace(self.path, to)
+        self.path = None
+        return self.n_frames
+
+    def discard(self) -> None:
+        """Stop and remove the file (the assembly then writes the table)."""
+        self.valid = False
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        if self.path is not None:
+            self.path.unlink(missing_ok=True)
+            self.path = None
+
+
 def _assemble(
-    out: Path, parts: list[Path], report_rows: list[pa.Table], drops: dict[Path, set[str]]
+    out: Path,
+    parts: list[Path],
+    report_rows: list[pa.Table],
+    drops: dict[Path, set[str]],
+    streamed: _StreamedFrames,
 ) -> tuple[int, int]:
     trials = [_without(read_part_table(p, "trials"), drops.get(p, set())) for p in parts]
     order = _trial_order(trials)
-    frames = PartFrames(parts)
-    schema = frames_schema(frames.n_configurations)
     with contextlib.ExitStack() as stack:
 
         def stage(name: str) -> Path:
@@ -269,18 +358,20 @@ def _assemble(
 
         trials_tmp = stage("trials.parquet")  # staged first, so renamed last
         frames_tmp = stage("frames.parquet")
-        n_frames = 0
-        # dictionary encoding only where values repeat: on float columns it costs 20x the write
-        with pq.ParquetWriter(
-            frames_tmp, schema, compression="zstd", use_dictionary=["trial_id"]
-        ) as writer:
-            for part, trial_id in order:
-                for batch in frames.batches(part, trial_id):
-                    group = _conform_frames(pa.Table.from_batches([batch]), schema)
-                    n_frames += len(group)
-                    writer.write_table(group)
-            if not n_frames:
-                writer.write_table(schema.empty_table())
+        n_conf = max((PartFrames.configurations_of(p) for p in parts), default=0)
+        taken = streamed.take(order, n_conf, frames_tmp)
+        if taken is not None:
+            frames_tmp.chmod(_FILE_MODE)
+            n_frames = taken
+        else:
+            frames = PartFrames(parts)
+            schema = frames_schema(frames.n_configurations)
+            n_frames = 0
+            with _frames_writer(frames_tmp, schema) as writer:
+                for part, trial_id in order:
+                    n_frames += _write_trial_frames(writer, frames, part, trial_id, schema)
+                if not n_frames:
+                    writer.write_table(schema.empty_table())
         for name, schema_small in (("events", EVENTS), ("configurations", CONFIGURATIONS)):
             tables = [read_part_table(p, name) for p in parts]
             _write_small(stage(f"{name}.parquet"), _in_order(tables, order), schema_small)
@@ -365,6 +456,42 @@ class Executor:
     scheduler: str | None = None
 
 
+class _Ahead:
+    """The logs read by workers while the loop takes the parts in order: :meth:`get` waits
+    for a log's outcome (keeping those that finish first), so the loop, and the frames
+    written as it goes (:class:`_StreamedFrames`), keep pace with the workers."""
+
+    def __init__(
+        self,
+        rels: list[str],
+        outcomes: Iterator[tuple[int, FileOutcome]] | None,
+        on_done: Callable[[int], None],
+    ) -> None:
+        self._rels = rels
+        self._jobs = set(rels)
+        self._outcomes = outcomes
+        self._done: dict[str, FileOutcome] = {}
+        self._on_done = on_done
+
+    def __contains__(self, rel: object) -> bool:
+        return rel in self._jobs
+
+    def get(self, rel: str) -> FileOutcome | None:
+        """The outcome of ``rel`` once its worker is done; None if no worker reads it."""
+        if rel not in self._jobs or self._outcomes is None:
+            return None
+        while rel not in self._done:
+            i, outcome = next(self._outcomes)
+            self._done[self._rels[i]] = outcome
+            self._on_done(i)
+        return self._done.pop(rel)
+
+    def close(self) -> None:
+        """Shut the pool or cluster down (logs not started are not read)."""
+        if self._outcomes is not None:
+            self._outcomes.close()  # type: ignore[attr-defined]
+
+
 def _read_ahead(
     entries: list[tuple[str, object]],
     keys: dict[str, tuple[str, str]],
@@ -374,23 +501,21 @@ def _read_ahead(
     study: str,
     run: Executor,
     bar: tqdm,
-) -> dict[str, FileOutcome]:
-    """With a parallel executor, read every log whose part is not cached, all at once, before
-    the loop that takes the parts in order; sequentially, nothing (each log is then read in
-    its turn, so ``strict`` stops at the first one that fails)."""
-    if run.name == "sequential":
-        return {}
+) -> _Ahead:
+    """With a parallel executor, start reading every log whose part is not cached, all at once,
+    for the loop that takes the parts in order; sequentially, nothing (each log is then read
+    in its turn, so ``strict`` stops at the first one that fails)."""
     jobs = []
-    for rel, entry in entries:
-        if isinstance(entry, LogSource):
-            sha, key = keys[rel]
-            part = state / "parts" / key
-            if not _is_cached(manifest.get(rel), key, part):
-                jobs.append((entry, rel, sha, part, topic_map, study))
+    if run.name != "sequential":
+        for rel, entry in entries:
+            if isinstance(entry, LogSource):
+                sha, key = keys[rel]
+                part = state / "parts" / key
+                if not _is_cached(manifest.get(rel), key, part):
+                    jobs.append((entry, rel, sha, part, topic_map, study))
     sizes = [sum(f.stat().st_size for f in job[0].files) for job in jobs]
-    return ingest_jobs(
-        jobs, run.name, run.workers, run.scheduler, on_done=lambda i: bar.update(sizes[i])
-    )
+    outcomes = iter_jobs(jobs, run.name, run.workers, run.scheduler) if jobs else None
+    return _Ahead([job[1] for job in jobs], outcomes, lambda i: bar.update(sizes[i]))
 
 
 def _load_manifest(path: Path) -> dict[str, dict[str, str]]:
@@ -480,8 +605,9 @@ def _ingest_locked(
         rel: _part_key(e, rel, topic_map, study) for rel, e in entries if isinstance(e, LogSource)
     }
     bar = tqdm(total=total, unit="B", unit_scale=True, desc="ingest", disable=not progress)
+    streamed = _StreamedFrames(out_dir)
+    ahead = _read_ahead(entries, keys, manifest, state, topic_map, study, run, bar)
     try:
-        ahead = _read_ahead(entries, keys, manifest, state, topic_map, study, run, bar)
         for rel, entry in entries:
             if isinstance(entry, Problem):
                 outcome = FileOutcome(rel, "", "failed", entry.message)
@@ -531,6 +657,7 @@ def _ingest_locked(
                 outcome.topic_lines = _topic_lines(report)
                 if outcome.status != "failed":
                     parts.append(part)
+                    streamed.add(len(parts) - 1, part, drops.get(part, set()))
                     new_manifest[rel] = {
                         "key": key,
                         "sha256": sha,
@@ -542,9 +669,11 @@ def _ingest_locked(
             summary.files.append(outcome)
             if strict and not outcome.ingested:
                 raise IngestError(f"--strict: {outcome.file}: {outcome.status}: {outcome.error}")
+        summary.n_trials, summary.n_frames = _assemble(out_dir, parts, reports, drops, streamed)
     finally:
+        ahead.close()
         bar.close()
-    summary.n_trials, summary.n_frames = _assemble(out_dir, parts, reports, drops)
+        streamed.discard()  # when not taken: a failure, or not the assembly's order
     atomic_write_json(manifest_path, {"version": INGEST_VERSION, "files": new_manifest})
     _prune_parts(state / "parts", {Path(p).name for p in parts})
     return summary

@@ -253,6 +253,44 @@ def test_tables_are_grouped_by_study_and_subject(tmp_path: Path) -> None:
     assert pd.read_parquet(out / "events.parquet").trial_id.drop_duplicates().tolist() == order
 
 
+@pytest.mark.parametrize("interleaved", [False, True])
+def test_frames_written_while_reading_equal_the_assembled_table(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, interleaved: bool
+) -> None:
+    """frames.parquet is written as the logs are taken in order and kept when that is the
+    table's order; else (subjects interleaved across the files) it is dropped and the table
+    assembled after the last log. Either way: the bytes of the assembly alone."""
+    import preshape.ingest.run as run_mod
+
+    logs = tmp_path / "logs"
+    subjects = ["S02", "S01", "S02"] if interleaved else ["S01", "S01", "S02"]
+    for k, subject in enumerate(subjects):
+        spec = TrialSpec(f"{subject}-test-{k:03d}", subject=subject, n_frames=20 + k)
+        write_log(logs / f"{'abc'[k]}.mcap", [spec])
+    taken: list[bool] = []
+    take = run_mod._StreamedFrames.take
+
+    def spy(self, *args):
+        got = take(self, *args)
+        taken.append(got is not None)
+        return got
+
+    monkeypatch.setattr(run_mod._StreamedFrames, "take", spy)
+    assert _ingest([logs], tmp_path / "streamed").all_ingested
+    assert taken == [not interleaved]
+
+    def assembled_only(self, *args):
+        self.discard()
+
+    monkeypatch.setattr(run_mod._StreamedFrames, "take", assembled_only)
+    assert _ingest([logs], tmp_path / "assembled").all_ingested
+    for name in ("frames", "trials", "events", "configurations"):
+        a = (tmp_path / "streamed" / f"{name}.parquet").read_bytes()
+        assert a == (tmp_path / "assembled" / f"{name}.parquet").read_bytes(), name
+    left = [p.name for p in (tmp_path / "streamed").iterdir() if p.name.startswith(".frames")]
+    assert left == []
+
+
 def test_a_trial_id_repeated_within_a_log_is_kept_once(tmp_path: Path) -> None:
     logs = tmp_path / "logs"
     write_log(
