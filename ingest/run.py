@@ -279,6 +279,9 @@ class _StreamedFrames:
     assembly writes the table as always. Either way the bytes are the same (one writer, the
     same row groups in the same order)."""
 
+    #: the file's name starts so, in the table folder, until it is taken or dropped
+    PREFIX = ".frames."
+
     def __init__(self, out: Path) -> None:
         self._out = out
         self.path: Path | None = None
@@ -303,7 +306,7 @@ class _StreamedFrames:
         for trial_id in ids:
             self.order.append((part, trial_id))
             if self._writer is None and frames.n_configurations:
-                fd, name = tempfile.mkstemp(prefix=".frames.", suffix=".tmp", dir=self._out)
+                fd, name = tempfile.mkstemp(prefix=self.PREFIX, suffix=".tmp", dir=self._out)
                 os.close(fd)
                 self.path = Path(name)
                 self.schema = frames_schema(self.n_configurations)
@@ -605,6 +608,8 @@ def _ingest_locked(
         rel: _part_key(e, rel, topic_map, study) for rel, e in entries if isinstance(e, LogSource)
     }
     bar = tqdm(total=total, unit="B", unit_scale=True, desc="ingest", disable=not progress)
+    for stale in out_dir.glob(f"{_StreamedFrames.PREFIX}*.tmp"):  # of a killed run (we hold
+        stale.unlink(missing_ok=True)  # the folder's lock: no other run is writing it)
     streamed = _StreamedFrames(out_dir)
     ahead = _read_ahead(entries, keys, manifest, state, topic_map, study, run, bar)
     try:

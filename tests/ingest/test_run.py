@@ -277,7 +277,10 @@ def test_frames_written_while_reading_equal_the_assembled_table(
 
     monkeypatch.setattr(run_mod._StreamedFrames, "take", spy)
     assert _ingest([logs], tmp_path / "streamed").all_ingested
-    assert taken == [not interleaved]
+    # again, the logs now cached, over what a killed run would have left
+    (tmp_path / "streamed" / ".frames.killed.tmp").write_bytes(b"left by a killed ingest")
+    assert _ingest([logs], tmp_path / "streamed").all_ingested
+    assert taken == [not interleaved] * 2
 
     def assembled_only(self, *args):
         self.discard()
