@@ -116,8 +116,8 @@ endif
 
 # synth replaces its own earlier output (and refuses any other folder); with EXECUTOR=sequential
 # and WORKERS>1 it runs its trials in local worker processes, each writing the logs of the
-# trials it ran (the same bytes; ~20 % faster on the paper study than one simulating process
-# with a writer beside it)
+# trials it ran (the same bytes as one simulating process with a writer beside it, and no
+# slower: README, "Bigger studies")
 SYNTH_EXECUTOR := $(if $(filter sequential,$(EXECUTOR)),$(if $(filter-out 0 1,$(WORKERS)),processes,sequential),$(EXECUTOR))
 $(RAW_DONE): $(STUDY_FILE) $(call code,datasets replay model) | $(STAMP)
 	@test -z "$(LOGS)" || { echo "make: LOGS is set; the synthetic study is not generated" >&2; exit 2; }
