@@ -105,14 +105,16 @@ class _Summarise:
         return dataclasses.replace(r, frames={}, outputs={"q0_sum": q0, "pid": os.getpid()})
 
 
-@pytest.mark.parametrize("executor", ["sequential", "processes", "dask"])
+@pytest.mark.parametrize("executor", ["sequential", "dask"])
 def test_the_finish_hook_runs_where_each_trial_ran(
     sequential, factory, trials, executor, dask_scheduler
 ):
     """``finish`` sees every result, in the worker that computed it, and only what it returns
-    comes back (synth writes each trial's log there): the same values from every executor."""
-    # (the shared cluster is asked for by every case: the file's tests keep it up between them)
-    kw = {"scheduler": dask_scheduler} if executor == "dask" else {"workers": 2}
+    comes back: the same values from every executor. (Through a process pool it is run by
+    synth's processes executor, whose logs tests/datasets/test_synth.py compares byte for byte
+    with those written in one process.)"""
+    # (the shared cluster is asked for by both cases: the file's tests keep it up between them)
+    kw = {"scheduler": dask_scheduler} if executor == "dask" else {}
     got = list(
         iter_trials(factory, trials, executor=executor, chunk_size=2, finish=_Summarise(), **kw)
     )
