@@ -9,9 +9,9 @@ the stage's process tree as ``os.wait4`` reports it: the largest single process)
 
 Goals (issue 14): per-trial cost at 16x within 1.2x of that at 1x (wall time; the CPU-time
 ratio is printed beside it, steadier on a shared machine), and peak memory of every stage
-< 1.5 GB at 16x. synth runs in lockstep batches of ``BENCH_SCALE_SYNTH_CHUNK`` trials (default
-64, one subject's; the outputs do not depend on it): with make's default, one batch per phase,
-its memory grows with the study and the 4x study passed 8 GB. Prints the table and
+< 1.5 GB at 16x. synth runs in one process, in lockstep batches of ``BENCH_SCALE_SYNTH_CHUNK``
+trials (default 64; the outputs do not depend on it), so that its cost per trial is one
+core's (``make`` runs it in two worker processes). Prints the table and
 ``bench: <name> = <value> <unit>`` lines. Not a test: it takes most of an hour on the shared
 2-core machine. ``BENCH_SCALE_SUBJECTS=5,20`` runs
 other sizes (the first is the 1x the others are compared with); ``EXECUTOR`` and ``WORKERS``
@@ -37,8 +37,8 @@ GOAL_RATIO = 1.2
 GOAL_RSS_MB = 1536.0
 #: a stage's process tree beyond this is killed (BENCH_SCALE_CAP_MB)
 CAP_MB = float(os.environ.get("BENCH_SCALE_CAP_MB", "6144"))
-#: trials per lockstep batch of synth (BENCH_SCALE_SYNTH_CHUNK; "" = make's default, a whole
-#: phase per batch, whose engine state grows with the study: 3 GB at 1x, killed at 8 GB at 4x)
+#: trials per lockstep batch of synth, run here in one process (BENCH_SCALE_SYNTH_CHUNK; "" =
+#: synth's own default, also 64 sequentially; batches are capped at 256 trials whatever is asked)
 SYNTH_CHUNK = os.environ.get("BENCH_SCALE_SYNTH_CHUNK", "64")
 
 
