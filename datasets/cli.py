@@ -60,6 +60,10 @@ def run(args: argparse.Namespace) -> int:
     from preshape.datasets.study import load_study
     from preshape.datasets.synth import synthesize
 
+    if args.workers is not None and args.workers < 1:
+        message = f"--workers: expected at least 1, got {args.workers}"
+        print(f"preshape synth: {message}", file=sys.stderr)
+        return 2
     try:
         study = load_study(args.study)
         if args.seed is not None:

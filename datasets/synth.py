@@ -58,6 +58,7 @@ from preshape.io import (
     contained,
 )
 from preshape.model import GaussianHMM, GraspConfigurations
+from preshape.replay.errors import ReplayError
 from preshape.replay.executors import EngineFactory, Finish, iter_trials
 from preshape.replay.omni import MASTER_TO_WMRA
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
@@ -676,7 +677,7 @@ class _TrialLogs:
 @dataclass(frozen=True)
 class _LogWhereRun:
     """Writes each trial's log in the process that simulated it (the per-trial layout with the
-    processes or Dask executor), so that its frames never cross a process boundary: the
+    processes executor), so that its frames never cross a process boundary: the
     result comes back without them (a training trial's observations kept for the fit), with
     the file and its message counts in ``outputs``. The log's bytes are those the calling
     process would write (:meth:`_TrialLogs.write` depends only on the trial and the study)."""
@@ -822,7 +823,9 @@ def synthesize(
         The run in memory and the summary.
 
     Raises:
-        DatasetError: an unknown format or layout, or ``out`` cannot be an output folder.
+        DatasetError: an unknown format or layout, or ``out`` cannot be an output folder;
+            bad executor options, no pool or cluster, or a worker that failed (the executor's
+            message; nothing is written).
     """
     from tqdm import tqdm
 
@@ -907,6 +910,8 @@ def synthesize(
             atomic_write_json(tmp / "study.json", _study_json(run, fmt, layout))
     except OutputPathError as exc:  # refused or busy (checked again under the lock)
         raise DatasetError(str(exc)) from None
+    except ReplayError as exc:  # the executor's arguments, its pool or cluster, a worker's log
+        raise DatasetError(str(exc)) from exc
     results = run.results.values()
     summary = SynthSummary(
         trials=n,

@@ -342,6 +342,24 @@ def test_a_failure_leaves_the_previous_output_untouched(
         assert not [p for p in tmp_path.iterdir() if p.name.startswith(".raw")]
 
 
+@pytest.mark.parametrize(
+    ("options", "named"),
+    [
+        (["--chunk-size", "-1"], "chunk_size: expected an integer ≥ 1, got -1"),
+        (["--executor", "processes", "--workers", "0"], "--workers: expected at least 1, got 0"),
+    ],
+)
+def test_bad_executor_options_are_a_clear_error_and_write_nothing(
+    tmp_path: Path, capsys, options: list[str], named: str
+) -> None:
+    out = tmp_path / "raw"
+    argv = ["synth", "--study", str(tiny_study(tmp_path)), "--out", str(out), "--no-progress"]
+    assert preshape_main([*argv, *options]) == 2
+    assert f"preshape synth: {named}" in capsys.readouterr().err
+    assert not out.exists()
+    assert [p.name for p in tmp_path.iterdir()] == [p.name for p in tmp_path.glob("tiny*.toml")]
+
+
 class _WatchedView:
     """Gives the operator only the OperatorView's fields and records which it reads."""
 
