@@ -298,7 +298,8 @@ def iter_trial_batches(
         executor = "dask"
     checked = _Checked(executor, chunk_size, replay_mode, operator_factory)
     chunks = checked.chunks(batches)
-    n_workers = int(workers) if workers else (os.cpu_count() or 1)
+    # 0 is refused, not read as "the default" (None)
+    n_workers = int(workers) if workers is not None else (os.cpu_count() or 1)
     if n_workers < 1:
         raise ReplayError(f"workers: expected ≥ 1, got {workers!r}")
     args = (replay_mode, operator_factory, finish)

@@ -155,6 +155,9 @@ def test_invalid_arguments_are_refused(factory, trials):
         run_trials(factory, [trials[0], *kit.closed_loop_trials(1)])
     with pytest.raises(ReplayError, match="could not connect to the Dask scheduler at nowhere"):
         run_trials(factory, trials, scheduler="nowhere")
+    for executor in ("sequential", "processes"):
+        with pytest.raises(ReplayError, match="workers: expected ≥ 1, got 0"):
+            run_trials(factory, trials, executor=executor, workers=0)
 
 
 def test_engine_factory_rebuilds_the_same_engine(factory):
