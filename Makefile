@@ -28,7 +28,7 @@ HOLDOUT ?=
 # cluster are one group, and tests/conftest.py orders the groups (--no-loadscope-reorder)
 TEST_WORKERS ?= auto
 
-.PHONY: help setup browser test lint typecheck format bench clean analysis data tables model replay stats figures report replay-trial sensitivity
+.PHONY: help setup browser test lint typecheck format bench clean clean-data analysis data tables model replay stats figures report replay-trial sensitivity
 
 # colour only on a terminal (and not with NO_COLOR): piped or logged help is plain text
 help: ## list the targets
@@ -195,5 +195,21 @@ SCHEDULER ?=
 sensitivity: $(STAMP) ## global sensitivity analysis (SENSITIVITY=FILE, METHOD=sobol, SCHEDULER=...)
 	$(PRESHAPE) sensitivity $(SENSITIVITY) --no-progress $(if $(METHOD),--method $(METHOD),) $(if $(SCHEDULER),--scheduler $(SCHEDULER),--workers $(WORKERS))
 
-clean: ## remove generated data, reports and the virtual environment
-	rm -rf $(DATA) $(REPORTS) $(VENV) .pytest_cache .ruff_cache .hypothesis *.egg-info
+# Only what preshape wrote goes: the output folders it marked (.preshape-output), the models
+# it trained and make's own settings, then the folders this leaves empty; a file or folder of
+# yours under DATA or REPORTS stays, with the folders that hold it.
+clean-data: ## remove the outputs preshape wrote under DATA and REPORTS (nothing else there)
+	@for root in $(DATA) $(REPORTS); do \
+	  test -d "$$root" || continue; \
+	  { find "$$root" -name .preshape-output -type f -printf '%h\0'; \
+	    find "$$root" -path "$$root/models/*" -type f -name 'hmm*.json' -print0; \
+	    if test -d "$$root/.settings"; then printf '%s\0' "$$root/.settings"; fi; } | \
+	  while IFS= read -r -d '' gone; do \
+	    rm -rf -- "$$gone"; d=$$(dirname -- "$$gone"); \
+	    while [ "$$d" != "$$root" ] && rmdir -- "$$d" 2>/dev/null; do d=$$(dirname -- "$$d"); done; \
+	  done; \
+	  rmdir -- "$$root" 2>/dev/null || true; \
+	done
+
+clean: clean-data ## clean-data, then the virtual environment and the tools' caches
+	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis *.egg-info

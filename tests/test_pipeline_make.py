@@ -157,3 +157,40 @@ def test_a_changed_study_file_redoes_everything(stubbed: Path) -> None:
     _age(stubbed / "reports")
     study.write_text('name = "smoke"\nseed = 8\n')
     assert _make(stubbed, "analysis", STUDY_FILE=str(study)) == STAGES
+
+
+def test_clean_data_removes_only_what_preshape_wrote(tmp_path: Path) -> None:
+    """``make clean-data`` (and so ``make clean``) removes the folders preshape marked as its
+    outputs, the models it trained and make's settings, then the folders left empty; a file
+    or folder of the user's under DATA or REPORTS stays, and so does the folder holding it."""
+    data, reports = tmp_path / "data", tmp_path / "reports"
+    for out in ("raw/paper", "tables/paper", "replay/paper/main", "sensitivity/default"):
+        (data / out).mkdir(parents=True)
+        (data / out / ".preshape-output").touch()
+        (data / out / "trials.parquet").write_text("t")
+    (reports / "paper" / "figures").mkdir(parents=True)
+    (reports / "paper" / ".preshape-output").touch()
+    (reports / "paper" / "figures" / "fig1.png").write_text("f")
+    (data / "models" / "paper").mkdir(parents=True)
+    for name in ("hmm.json", "hmm.train.json", "hmm-holdout-S01.json"):
+        (data / "models" / "paper" / name).write_text("m")
+    (data / "models" / "paper" / "my_notes.txt").write_text("mine")
+    (data / ".settings" / "paper").mkdir(parents=True)
+    (data / ".settings" / "paper" / "tables").write_text("raw=...")
+    (data / "raw" / "mine" / "empty").mkdir(parents=True)  # the user's, beside preshape's
+    (data / "raw" / "mine" / "recording.bag").write_text("precious")
+    argv = ["make", "--no-print-directory", "-C", str(REPO), "clean-data"]
+    subprocess.run([*argv, f"DATA={data}", f"REPORTS={reports}"], check=True, capture_output=True)
+    left = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*"))
+    assert left == [
+        "data",
+        "data/models",
+        "data/models/paper",
+        "data/models/paper/my_notes.txt",
+        "data/raw",
+        "data/raw/mine",
+        "data/raw/mine/empty",
+        "data/raw/mine/recording.bag",
+    ]
+    # nothing to clean is not an error
+    subprocess.run([*argv, f"DATA={tmp_path / 'none'}", f"REPORTS={reports}"], check=True)
