@@ -2,7 +2,10 @@
 
 Runs every pipeline stage as its own make target into a fresh temporary DATA / REPORTS folder
 (so nothing cached from an earlier run counts), timing each (wall time, and the CPU time of the
-stage's processes, steadier on a shared machine), then runs `make analysis` a second time: that
+stage's processes, steadier on a shared machine; worker processes started by a forkserver, as
+synth's and replay's processes executor starts them, are not its children and are not counted:
+the data stage's CPU time is then only its main process's), then runs `make analysis` a second
+time: that
 run must do no work, and its time is the baseline the first run is compared with. Each stage is
 printed beside the time issue 14 measured before the work (82 s: data 24, tables 38, model 1,
 replay 8, stats 4, figures 5, report 2), the total beside the goal.
