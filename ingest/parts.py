@@ -230,16 +230,6 @@ class PartFrames:
                         self._where.setdefault((part, trial_id), []).append((path, i))
         self._open: tuple[Path, pa.ipc.RecordBatchFileReader] | None = None
 
-    @staticmethod
-    def configurations_of(folder: Path) -> int:
-        """The number of configurations (observation columns) of one part's frames (0 if it
-        has none): what :attr:`n_configurations` is over several, read from the schemas."""
-        n = 0
-        for path in folder.glob("frames-*.arrow"):
-            with pa.ipc.open_file(pa.OSFile(str(path))) as reader:
-                n = max(n, sum(1 for name in reader.schema.names if name.startswith("obs_")))
-        return n
-
     def batches(self, part: int, trial_id: str) -> Iterator[pa.RecordBatch]:
         """The record batches of one trial of one part, in the order they were written."""
         for path, i in self._where.get((part, trial_id), []):

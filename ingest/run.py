@@ -316,11 +316,11 @@ class _StreamedFrames:
                 self.n_frames += _write_trial_frames(self._writer, frames, 0, trial_id, self.schema)
         frames.close()
 
-    def take(self, order: list[tuple[int, str]], n_configurations: int, to: Path) -> int | None:
+    def take(self, order: list[tuple[int, str]], to: Path) -> int | None:
         """Move the written table to ``to`` if it is the assembly's (returns its frame count);
-        else drop it and return None."""
-        usable = self.valid and self.order == order and self.n_configurations == n_configurations
-        if not usable or self._writer is None or self.path is None:
+        else drop it and return None. Every part was added, so while the file is valid its
+        schema has the most configurations of any part: the assembly's."""
+        if not self.valid or self.order != order or self._writer is None or self.path is None:
             self.discard()
             return None
         assert self.schema is not None
@@ -361,8 +361,7 @@ def _assemble(
 
         trials_tmp = stage("trials.parquet")  # staged first, so renamed last
         frames_tmp = stage("frames.parquet")
-        n_conf = max((PartFrames.configurations_of(p) for p in parts), default=0)
-        taken = streamed.take(order, n_conf, frames_tmp)
+        taken = streamed.take(order, frames_tmp)
         if taken is not None:
             frames_tmp.chmod(_FILE_MODE)
             n_frames = taken

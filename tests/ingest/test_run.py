@@ -294,6 +294,52 @@ def test_frames_written_while_reading_equal_the_assembled_table(
     assert left == []
 
 
+def test_a_later_log_with_more_configurations_widens_the_frames_table(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The frames written while reading had two observation columns when a third log brings a
+    third configuration: that file is dropped, and the table has three columns, null where
+    a trial had no such configuration; the bytes of the assembly alone."""
+    import preshape.ingest.run as run_mod
+    from preshape.model import GraspConfigurations
+
+    logs = tmp_path / "logs"
+    R = Rotation.random(3, random_state=11).as_matrix()
+    p = np.array([[0.6, -0.4, 0.5], [0.5, -0.3, 0.3], [0.4, -0.2, 0.4]])
+    three = GraspConfigurations.from_desired_frames(("knob", "plate", "cup"), R, p)
+    write_log(logs / "a.mcap", [TrialSpec("S01-test-000", subject="S01", n_frames=20)])
+    write_log(logs / "b.mcap", [TrialSpec("S01-test-001", subject="S01", n_frames=21)])
+    write_log(
+        logs / "c.mcap", [TrialSpec("S02-test-000", subject="S02", n_frames=22)],
+        configurations=three,
+    )  # fmt: skip
+    taken: list[bool] = []
+    take = run_mod._StreamedFrames.take
+
+    def spy(self, *args):
+        got = take(self, *args)
+        taken.append(got is not None)
+        return got
+
+    monkeypatch.setattr(run_mod._StreamedFrames, "take", spy)
+    assert _ingest([logs], tmp_path / "streamed").all_ingested
+    assert taken == [False]
+    frames = _frames(tmp_path / "streamed")
+    assert [c for c in frames.columns if c.startswith("obs_")] == ["obs_0", "obs_1", "obs_2"]
+    assert frames.groupby("trial_id")["obs_2"].count().to_dict() == {
+        "S01-test-000": 0, "S01-test-001": 0, "S02-test-000": 22,
+    }  # fmt: skip
+
+    def assembled_only(self, *args):
+        self.discard()
+
+    monkeypatch.setattr(run_mod._StreamedFrames, "take", assembled_only)
+    assert _ingest([logs], tmp_path / "assembled").all_ingested
+    for name in ("frames", "trials", "configurations"):
+        a = (tmp_path / "streamed" / f"{name}.parquet").read_bytes()
+        assert a == (tmp_path / "assembled" / f"{name}.parquet").read_bytes(), name
+
+
 def test_a_trial_id_repeated_within_a_log_is_kept_once(tmp_path: Path) -> None:
     logs = tmp_path / "logs"
     write_log(
