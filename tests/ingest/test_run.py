@@ -253,20 +253,10 @@ def test_tables_are_grouped_by_study_and_subject(tmp_path: Path) -> None:
     assert pd.read_parquet(out / "events.parquet").trial_id.drop_duplicates().tolist() == order
 
 
-@pytest.mark.parametrize("interleaved", [False, True])
-def test_frames_written_while_reading_equal_the_assembled_table(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, interleaved: bool
-) -> None:
-    """frames.parquet is written as the logs are taken in order and kept when that is the
-    table's order; else (subjects interleaved across the files) it is dropped and the table
-    assembled after the last log. Either way: the bytes of the assembly alone."""
+def _watch_streamed_frames(monkeypatch: pytest.MonkeyPatch) -> list[bool]:
+    """Whether each ingest kept the frames it wrote while reading (appended as they end)."""
     import preshape.ingest.run as run_mod
 
-    logs = tmp_path / "logs"
-    subjects = ["S02", "S01", "S02"] if interleaved else ["S01", "S01", "S02"]
-    for k, subject in enumerate(subjects):
-        spec = TrialSpec(f"{subject}-test-{k:03d}", subject=subject, n_frames=20 + k)
-        write_log(logs / f"{'abc'[k]}.mcap", [spec])
     taken: list[bool] = []
     take = run_mod._StreamedFrames.take
 
@@ -276,16 +266,36 @@ def test_frames_written_while_reading_equal_the_assembled_table(
         return got
 
     monkeypatch.setattr(run_mod._StreamedFrames, "take", spy)
+    return taken
+
+
+def _assemble_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ingests from now on drop the frames written while reading: the assembly writes them."""
+    import preshape.ingest.run as run_mod
+
+    monkeypatch.setattr(run_mod._StreamedFrames, "take", lambda self, *args: self.discard())
+
+
+@pytest.mark.parametrize("interleaved", [False, True])
+def test_frames_written_while_reading_equal_the_assembled_table(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, interleaved: bool
+) -> None:
+    """frames.parquet is written as the logs are taken in order and kept when that is the
+    table's order; else (subjects interleaved across the files) it is dropped and the table
+    assembled after the last log. Either way: the bytes of the assembly alone."""
+    logs = tmp_path / "logs"
+    subjects = ["S02", "S01", "S02"] if interleaved else ["S01", "S01", "S02"]
+    for k, subject in enumerate(subjects):
+        spec = TrialSpec(f"{subject}-test-{k:03d}", subject=subject, n_frames=20 + k)
+        write_log(logs / f"{'abc'[k]}.mcap", [spec])
+    taken = _watch_streamed_frames(monkeypatch)
     assert _ingest([logs], tmp_path / "streamed").all_ingested
     # again, the logs now cached, over what a killed run would have left
     (tmp_path / "streamed" / ".frames.killed.tmp").write_bytes(b"left by a killed ingest")
     assert _ingest([logs], tmp_path / "streamed").all_ingested
     assert taken == [not interleaved] * 2
 
-    def assembled_only(self, *args):
-        self.discard()
-
-    monkeypatch.setattr(run_mod._StreamedFrames, "take", assembled_only)
+    _assemble_only(monkeypatch)
     assert _ingest([logs], tmp_path / "assembled").all_ingested
     for name in ("frames", "trials", "events", "configurations"):
         a = (tmp_path / "streamed" / f"{name}.parquet").read_bytes()
@@ -300,7 +310,6 @@ def test_a_later_log_with_more_configurations_widens_the_frames_table(
     """The frames written while reading had two observation columns when a third log brings a
     third configuration: that file is dropped, and the table has three columns, null where
     a trial had no such configuration; the bytes of the assembly alone."""
-    import preshape.ingest.run as run_mod
     from preshape.model import GraspConfigurations
 
     logs = tmp_path / "logs"
@@ -313,15 +322,7 @@ def test_a_later_log_with_more_configurations_widens_the_frames_table(
         logs / "c.mcap", [TrialSpec("S02-test-000", subject="S02", n_frames=22)],
         configurations=three,
     )  # fmt: skip
-    taken: list[bool] = []
-    take = run_mod._StreamedFrames.take
-
-    def spy(self, *args):
-        got = take(self, *args)
-        taken.append(got is not None)
-        return got
-
-    monkeypatch.setattr(run_mod._StreamedFrames, "take", spy)
+    taken = _watch_streamed_frames(monkeypatch)
     assert _ingest([logs], tmp_path / "streamed").all_ingested
     assert taken == [False]
     frames = _frames(tmp_path / "streamed")
@@ -330,10 +331,7 @@ def test_a_later_log_with_more_configurations_widens_the_frames_table(
         "S01-test-000": 0, "S01-test-001": 0, "S02-test-000": 22,
     }  # fmt: skip
 
-    def assembled_only(self, *args):
-        self.discard()
-
-    monkeypatch.setattr(run_mod._StreamedFrames, "take", assembled_only)
+    _assemble_only(monkeypatch)
     assert _ingest([logs], tmp_path / "assembled").all_ingested
     for name in ("frames", "trials", "configurations"):
         a = (tmp_path / "streamed" / f"{name}.parquet").read_bytes()
