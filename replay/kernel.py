@@ -641,7 +641,8 @@ def chain_batch(q, table, active, Rg, pg, J):  # pragma: no cover - compiled
 
     ``table`` is ``WMRA.kernel_constants().table``.
     """
-    _chain_rows(q, table, active, Rg, pg, J, _scratch(1))
+    # np.int64(1), not the constant 1: a literal argument would compile _scratch a second time
+    _chain_rows(q, table, active, Rg, pg, J, _scratch(np.int64(1)))
 
 
 @_jit(_HOT)
