@@ -45,10 +45,10 @@ import math
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from preshape.jit import njit_cached
 from preshape.model.hmm import HMMKernelArrays
 from preshape.model.online import windowed_intention
 from preshape.replay.errors import ReplayError
@@ -215,20 +215,8 @@ _INLINE = {**_HOT, "inline": "always"}
 
 
 def _jit(options: dict) -> Callable[[Callable], Callable]:
-    """``numba.njit`` with the on-disk cache where one can be written, else without it.
-
-    numba compiles on the first call and caches the machine code next to the source (or in
-    the user's cache directory); a read-only install with no writable cache directory makes
-    ``cache=True`` fail when the function is decorated, so it then compiles in memory only.
-    """
-
-    def decorate(fn: Callable) -> Callable:
-        try:
-            return numba.njit(cache=True, **options)(fn)
-        except RuntimeError:  # "cannot cache function ...: no locator available"
-            return numba.njit(cache=False, **options)(fn)
-
-    return decorate
+    """``numba.njit`` with ``options``, cached on disk where it can be (:func:`njit_cached`)."""
+    return njit_cached(**options)
 
 
 _NAN = math.nan

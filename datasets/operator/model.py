@@ -131,6 +131,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from preshape.datasets.operator.frame import (
+    advance_brakes,
+    advance_segments,
+    advance_timers,
+    command,
+)
 from preshape.datasets.operator.gimbal import half_ranges
 from preshape.datasets.operator.params import SubjectParams, TrialParams
 from preshape.datasets.operator.rowmath import (
@@ -222,13 +228,6 @@ class OperatorTrial:
     events_rng: np.random.Generator
 
 
-def _min_jerk(tau: Array) -> Array:
-    """Minimum-jerk position profile s(τ) on τ ∈ [0, 1] (Flash & Hogan 1985)."""
-    t = np.clip(tau, 0.0, 1.0)
-    t3 = t * t * t
-    return t3 * (10.0 + t * (-15.0 + 6.0 * t))
-
-
 class SimulatedOperators:
     """The operator model for B trials (module docstring); a ``replay.BatchOperator``.
 
@@ -285,7 +284,8 @@ class SimulatedOperators:
         self._map_tau = col(lambda tr: tr.subject.mapping_tau_s)
         self._press = col(lambda tr: tr.subject.clutch_press_s)
         self._key_press = col(lambda tr: tr.subject.key_press_s)
-        self._tremor_amp = col(lambda tr: tr.subject.tremor_amp)
+        # the two tremor components' sum scaled by amp / √2 (an RMS of amp about the axis)
+        self._tremor_scale = col(lambda tr: tr.subject.tremor_amp) / math.sqrt(2.0)
         self._start_rt = col(lambda tr: tr.params.start_rt_s)
         self._change_frac = col(lambda tr: tr.params.change_fraction)
         self._tremor_f = np.stack([tr.params.tremor_freq_hz for tr in trials]) * (2.0 * math.pi)
@@ -341,6 +341,10 @@ class SimulatedOperators:
         self._k = 0
         self._hist_R = np.zeros((self._H, B, 3, 3))
         self._hist_I = np.full((self._H, B), -1, dtype=np.int64)
+        # the compiled frame update's per-row outcomes (datasets.operator.frame)
+        self._ended = np.empty(B, dtype=np.int64)
+        self._stopped = np.empty(B, dtype=bool)
+        self._expired = np.empty(B, dtype=bool)
 
     # ---- the BatchOperator protocol ---------------------------------------------------------
 
@@ -380,35 +384,25 @@ class SimulatedOperators:
             self._perceive(t, live)
 
         # submovements and clutched returns: minimum-jerk angle along the segment's axis
-        moving = live & ((ph == MOVE) | (ph == RETURN))
-        if moving.any():
-            self.sub_t = np.where(moving, self.sub_t + dt, self.sub_t)
-            phi = _min_jerk(self.sub_t / self.sub_T) * self.sub_A
-            self.phi_rate = np.where(moving, (phi - self.phi) / dt, self.phi_rate)
-            self.phi = np.where(moving, phi, self.phi)
-            ended = moving & (self.sub_t >= self.sub_T)
-            if ended.any():
-                done_move = ended & (ph == MOVE)
-                if done_move.any():
-                    self._wait(np.flatnonzero(done_move))
-                done_return = ended & (ph == RETURN)
-                if done_return.any():
-                    ph[done_return] = RELEASE
-                    self.timer[done_return] = self._press[done_return]
+        # (compiled: datasets.operator.frame, the numpy expressions' bits row by row)
+        ended = self._ended
+        if advance_segments(
+            live, ph, self.sub_t, self.sub_T, self.sub_A, self.phi, self.phi_rate, dt, ended
+        ):
+            done_move = ended == MOVE
+            if done_move.any():
+                self._wait(np.flatnonzero(done_move))
+            done_return = ended == RETURN
+            if done_return.any():
+                ph[done_return] = RELEASE
+                self.timer[done_return] = self._press[done_return]
 
-        braking = live & (ph == BRAKE)
-        if braking.any():
-            self.sub_t = np.where(braking, self.sub_t + dt, self.sub_t)
-            rate = self.brake_rate * np.maximum(0.0, 1.0 - self.sub_t / st.brake_s)
-            self.phi = np.where(braking, self.phi + rate * dt, self.phi)
-            stopped = braking & (self.sub_t >= st.brake_s)
-            if stopped.any():
-                self._wait(np.flatnonzero(stopped))
+        stopped = self._stopped
+        if advance_brakes(live, ph, self.sub_t, self.phi, self.brake_rate, dt, st.brake_s, stopped):
+            self._wait(np.flatnonzero(stopped))
 
-        timed = live & ((ph == WAIT) | (ph == PRESS) | (ph == RELEASE))
-        self.timer = np.where(timed, self.timer - dt, self.timer)
-        expired = timed & (self.timer <= 0.0)
-        if expired.any():
+        expired = self._expired
+        if advance_timers(live, ph, self.timer, dt, expired):
             pressed = expired & (ph == PRESS)
             if pressed.any():
                 self._start_return(np.flatnonzero(pressed))
@@ -697,13 +691,10 @@ class SimulatedOperators:
 
     def _command(self, t: Array) -> MasterCommand:
         """Stylus pose with tremor and postural drift, clutch, key and done."""
-        tt = t[:, None]
-        osc = np.sin(self._tremor_f * tt + self._tremor_ph)
-        tremor = (osc[:, 0] + osc[:, 1]) * (self._tremor_amp / math.sqrt(2.0))
-        phi = (self.phi + tremor)[:, None, None]
-        R = self.seg_R + np.sin(phi) * self.seg_K1 + (1.0 - np.cos(phi)) * self.seg_K2
-        w = self._drift_a * np.sin(self._drift_f * tt[:, :, None] + self._drift_ph)
-        p = w[:, :, 0] + w[:, :, 1] + w[:, :, 2]
+        R, p = command(
+            t, self.phi, self._tremor_f, self._tremor_ph, self._tremor_scale, self.seg_R,
+            self.seg_K1, self.seg_K2, self._drift_a, self._drift_f, self._drift_ph,
+        )  # fmt: skip
         return MasterCommand(
             stylus_R=R,
             stylus_p_m=p,

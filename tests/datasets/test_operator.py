@@ -16,12 +16,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from preshape.datasets.errors import DatasetError
+from preshape.datasets.operator.frame import advance_segments
 from preshape.datasets.operator.gimbal import GIMBAL_JOINT_LIMITS_RAD, half_ranges, limits_from_urdf
 from preshape.datasets.operator.model import (
+    MOVE,
     OperatorSettings,
     OperatorTrial,
     SimulatedOperators,
-    _min_jerk,
 )
 from preshape.datasets.operator.params import draw_subject, draw_trial, subject_rng, trial_streams
 from preshape.datasets.operator.streams import RowStreams
@@ -377,14 +378,22 @@ def test_scaled_motion_saves_time_and_can_overshoot_without_the_operator_knowing
 
 
 def test_minimum_jerk_profile_is_bell_shaped_with_peak_1_875() -> None:
-    tau = np.linspace(0.0, 1.0, 100001)
-    s = _min_jerk(tau)
-    v = np.gradient(s, tau)
-    assert s[0] == 0.0
+    """One unit submovement (T = 1 s, A = 1) stepped at 10 kHz: the angle goes 0 → 1 with a
+    symmetric bell of speed peaking at 1.875 A/T halfway (Flash & Hogan 1985)."""
+    n, dt = 10_000, 1e-4
+    live, phase = np.ones(1, dtype=bool), np.full(1, MOVE)
+    sub_t, sub_T, sub_A = np.zeros(1), np.ones(1), np.ones(1)
+    phi, rate, ended = np.zeros(1), np.zeros(1), np.empty(1, dtype=np.int64)
+    s, v = np.empty(n), np.empty(n)
+    for k in range(n):
+        assert advance_segments(live, phase, sub_t, sub_T, sub_A, phi, rate, dt, ended) == 1
+        s[k], v[k] = phi[0], rate[0]
+        assert (ended[0] == MOVE) == (sub_t[0] >= 1.0)
+    tau = (np.arange(n) + 1) * dt
     assert s[-1] == pytest.approx(1.0)
     assert v.max() == pytest.approx(1.875, rel=1e-6)
-    assert tau[np.argmax(v)] == pytest.approx(0.5, abs=1e-4)
-    np.testing.assert_allclose(v, v[::-1], atol=1e-6)  # symmetric bell
+    assert tau[np.argmax(v)] == pytest.approx(0.5, abs=2e-4)
+    np.testing.assert_allclose(v[:-1], v[-2::-1], atol=1e-3)  # symmetric bell
 
 
 def test_row_streams_give_each_row_its_own_sequence() -> None:
