@@ -726,6 +726,9 @@ def _check_command(
             f"operator command: expected stylus_R ({B}, 3, 3), stylus_p_m ({B}, 3) and "
             f"({B},) flags, got {R.shape}, {p.shape}, {[f.shape for f in flags]}"
         )
+    # the usual case, every value finite, in two reductions; else which running rows are not
+    if np.isfinite(R).all() and np.isfinite(p).all():
+        return R, p, flags[0], flags[1], flags[2]
     finite = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(p).all(axis=1)
     bad = active & ~finite
     if bad.any():

@@ -282,6 +282,36 @@ def test_bad_inputs_name_the_trial(engine):
         engine.run_open_loop([tr], "closed-loop")
 
 
+class _NaNFrom(kit.ProportionalOperator):
+    """Sends a non-finite stylus pose for one row from frame ``at`` on."""
+
+    def __init__(self, *args, row: int, at: int, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.row, self.at, self.frame = row, at, 0
+
+    def __call__(self, view):
+        self.frame += 1
+        cmd = super().__call__(view)
+        if self.frame >= self.at:
+            cmd.stylus_R[self.row, 1, 2] = np.inf
+            cmd.stylus_p_m[self.row, 0] = np.nan
+        return cmd
+
+
+def test_a_non_finite_operator_command_names_its_running_trial(engine, conf):
+    """A NaN or inf stylus pose in a running trial is an error naming that trial only; in a
+    trial that has ended (its row no longer read) it is not."""
+    trials = kit.closed_loop_trials(3, max_duration_s=0.1)
+    goals, targets = conf.desired_rotations[[0, 1, 0]], ["knob", "plate", "knob"]
+    with pytest.raises(ReplayError, match=r"non-finite stylus pose.*\['S01-test-001'\]$"):
+        engine.run_closed_loop(trials, _NaNFrom(trials, goals, targets, row=1, at=5))
+    # trial 0 times out at frame 9 (0.02 s), before its row turns non-finite at frame 20
+    trials[0] = dataclasses.replace(trials[0], max_duration_s=0.02)
+    results = engine.run_closed_loop(trials, _NaNFrom(trials, goals, targets, row=0, at=20))
+    assert [r.n_frames for r in results] == [9, 45, 45]
+    assert all(r.status == "ok" for r in results)
+
+
 def test_model_must_match_the_configurations(conf):
     from preshape.model import GaussianHMM
 
