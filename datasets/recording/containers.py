@@ -20,7 +20,6 @@ from io import StringIO
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
-import numba
 import numpy as np
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
@@ -34,10 +33,9 @@ from preshape.datasets.recording.bag1_file import message_record_dtype as bag1_r
 from preshape.datasets.recording.mcap_file import McapFile
 from preshape.datasets.recording.mcap_file import message_record_dtype as mcap_record_dtype
 from preshape.datasets.recording.rosbag2_storage import Rosbag2Writer
+from preshape.jit import njit_cached
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
-
     from numpy.typing import NDArray
 
 __all__ = [
@@ -115,15 +113,7 @@ def _concat(batches: list[Batch]) -> tuple[NDArray[np.int64], NDArray[np.int64]]
     return t_all, keys
 
 
-def _jit(fn: Callable) -> Callable:
-    """``numba.njit`` with the on-disk cache where one can be written (see replay.kernel)."""
-    try:
-        return numba.njit(cache=True, nogil=True)(fn)
-    except RuntimeError:  # "cannot cache function ...: no locator available"
-        return numba.njit(cache=False, nogil=True)(fn)
-
-
-@_jit
+@njit_cached(nogil=True)
 def _gather(src, starts, lengths, out):  # pragma: no cover - compiled
     """Copy the byte ranges ``starts[k] : starts[k] + lengths[k]`` of ``src`` back to back."""
     pos = 0

@@ -40,8 +40,9 @@ from mcap.records import Chunk, Metadata, Statistics
 
 from preshape.ingest.errors import IngestError
 from preshape.ingest.readers.base import BATCH, Batch, Channel, LogReader
-from preshape.ingest.readers.raws import Raws, jit
+from preshape.ingest.readers.raws import Raws
 from preshape.ingest.typestores import normalize_type
+from preshape.jit import njit_cached
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -386,7 +387,7 @@ _SCAN_ERRORS = {
 }
 
 
-@jit
+@njit_cached(nogil=True)
 def _scan_chunk(buf, base):  # pragma: no cover - compiled
     """Walk the records of a decompressed chunk (opcode u8, length u64, body; little-endian).
 

@@ -15,31 +15,24 @@ larger than the messages it refers to.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, overload
 
-import numba
 import numpy as np
+
+from preshape.jit import njit_cached
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
 
-__all__ = ["Raws", "as_raws", "jit"]
+__all__ = ["Raws", "as_raws"]
 
 #: buffers held beyond this many bytes, and this many times the bytes referred to, are compacted
 _PIN_BYTES = 8 << 20
 _PIN_RATIO = 4
 
 
-def jit(fn: Callable) -> Callable:
-    """``numba.njit`` with the on-disk cache where one can be written (see replay.kernel)."""
-    try:
-        return numba.njit(cache=True, nogil=True)(fn)
-    except RuntimeError:  # "cannot cache function ...: no locator available"
-        return numba.njit(cache=False, nogil=True)(fn)
-
-
-@jit
+@njit_cached(nogil=True)
 def _gather_rows(buf, offsets, index, length, out):  # pragma: no cover - compiled
     """Rows ``index`` of ``out`` get the ``length`` bytes of ``buf`` at ``offsets[index]``."""
     for k in range(index.shape[0]):
@@ -48,7 +41,7 @@ def _gather_rows(buf, offsets, index, length, out):  # pragma: no cover - compil
         out[i, :] = buf[o : o + length]
 
 
-@jit
+@njit_cached(nogil=True)
 def _gather_flat(buf, offsets, lengths, out, pos0):  # pragma: no cover - compiled
     """Copy the messages at ``offsets`` back to back into ``out`` from ``pos0``."""
     pos = pos0
