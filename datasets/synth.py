@@ -212,10 +212,11 @@ class _ExecutorOptions(TypedDict):
 _MAX_BATCH = 256
 
 #: trials per lockstep batch when sequential. A batch steps until its slowest trial ends, and a
-#: step costs ~120 µs of Python (operator and engine) plus ~0.75 µs per trial, so a batch with
-#: one time-out (60 s, 27,000 frames) costs ~3 s whatever else it holds, plus the rows that have
-#: ended long before. Measured on the paper study (320 trials): whole phases (100 and 220
-#: trials) 13.5 s of closed loop, batches of 32: 12.8 s, of 48 or 64: 11.1 s.
+#: step costs ~80 µs of Python (engine and operator; ~120 µs before the operator's frame update
+#: was compiled) plus ~0.75 µs per running trial, so a batch with one time-out (60 s, 27,000
+#: frames) costs ~2 s whatever else it holds. Measured on the paper study (320 trials), closed
+#: loop: whole phases (100 and 220 trials) 13.5 s, batches of 32: 12.8 s, of 48 or 64: 11.1 s
+#: (before); now batches of 32: 7.6 s, of 64: 6.2-7.1 s, of 128: 6.5 s.
 _SEQUENTIAL_BATCH = 64
 
 
