@@ -1,5 +1,5 @@
 """The operator model's per-frame update, compiled (numba): the segments' angles, the brakes,
-the timers and the stylus command of every row, one plain loop over rows.
+the timers, the stylus command and the perceived error of every row, one plain loop over rows.
 
 :class:`~preshape.datasets.operator.model.SimulatedOperators` advances B trials in lockstep.
 Per frame its work is a few dozen elementwise operations on (B,) rows, each one numpy call
@@ -20,13 +20,26 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import NDArray
 
+from preshape.datasets.operator.rowmath import log_map, norm3
 from preshape.jit import njit_cached
 
-__all__ = ["advance_brakes", "advance_segments", "advance_timers", "command"]
+__all__ = [
+    "advance_brakes",
+    "advance_segments",
+    "advance_timers",
+    "command",
+    "error_terms",
+    "error_vector",
+    "perceived_error",
+]
 
 # the model's phase codes (model.py: WAIT, MOVE, BRAKE, PRESS, RETURN, RELEASE, HOLD, DONE)
 _WAIT, _MOVE, _BRAKE, _PRESS, _RETURN, _RELEASE = 0, 1, 2, 3, 4, 5
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 _JIT = {"fastmath": False, "error_model": "numpy", "nogil": True}
 
@@ -37,8 +50,9 @@ def advance_segments(
 ):  # pragma: no cover - compiled
     """Submovements and clutched returns one frame on: minimum-jerk angle along the segment.
 
-    For rows ``live`` in MOVE or RETURN: sub_t += dt, φ = s(sub_t / sub_T)·sub_A with
-    s(τ) = τ³(10 + τ(−15 + 6τ)) on τ clipped to [0, 1] (``model._min_jerk``), φ̇ = Δφ / dt.
+    For rows ``live`` in MOVE or RETURN: sub_t += dt, φ = s(sub_t / sub_T)·sub_A with the
+    minimum-jerk s(τ) = τ³(10 + τ(−15 + 6τ)) on τ clipped to [0, 1] (Flash & Hogan 1985), and
+    φ̇ = Δφ / dt.
     ``ended[b]`` (written for every row) is the phase of a row whose segment ended this frame
     (sub_t ≥ sub_T), else −1. Returns the number of rows that moved.
     """
@@ -136,3 +150,69 @@ def command(
             w2 = drift_a[b, i, 2] * math.sin(drift_f[b, i, 2] * tb + drift_ph[b, i, 2])
             p[b, i] = w0 + w1 + w2
     return R, p
+
+
+@njit_cached(**_JIT)
+def error_terms(goals, goal, R_seen):  # pragma: no cover - compiled
+    """The perceived error's rotation and the terms of its angle, every row (the first half of
+    ``rowmath.log_map(rowmath.matmul_t(goals[goal], R_seen))``).
+
+    Returns ``(M, v, s, c)``: M = G Rᵀ (B, 3, 3) with G the row's goal, v its axial vector
+    ½(M₂₁ − M₁₂, M₀₂ − M₂₀, M₁₀ − M₀₁), s = |v| = sin θ and c = ½(tr M − 1) = cos θ. The
+    angle θ = arctan2(s, c) is numpy's (:func:`error_vector` takes it): numpy's float64
+    arctan2 is its own, not the C library's.
+    """
+    B = R_seen.shape[0]
+    M = np.empty((B, 3, 3))
+    v = np.empty((B, 3))
+    s = np.empty(B)
+    c = np.empty(B)
+    for b in range(B):
+        G = goals[goal[b]]
+        R = R_seen[b]
+        for i in range(3):
+            for j in range(3):
+                M[b, i, j] = G[i, 0] * R[j, 0] + G[i, 1] * R[j, 1] + G[i, 2] * R[j, 2]
+        v0 = 0.5 * (M[b, 2, 1] - M[b, 1, 2])
+        v1 = 0.5 * (M[b, 0, 2] - M[b, 2, 0])
+        v2 = 0.5 * (M[b, 1, 0] - M[b, 0, 1])
+        v[b, 0], v[b, 1], v[b, 2] = v0, v1, v2
+        s[b] = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        c[b] = 0.5 * (M[b, 0, 0] + M[b, 1, 1] + M[b, 2, 2] - 1.0)
+    return M, v, s, c
+
+
+@njit_cached(**_JIT)
+def error_vector(v, s, c, theta):  # pragma: no cover - compiled
+    """The perceived error θ·axis and its norm, every row (the second half of ``log_map``).
+
+    Returns ``(err_vec (B, 3), err (B,), near_pi (B,))``; rows ``near_pi`` (within ~1e-6 rad of
+    π, where the axial vector vanishes) are left to ``rowmath.log_map``, which takes the axis
+    from the symmetric part.
+    """
+    B = s.shape[0]
+    out = np.empty((B, 3))
+    err = np.empty(B)
+    near_pi = np.empty(B, dtype=np.bool_)
+    for b in range(B):
+        safe = s[b] if s[b] > 0.0 else 1.0
+        th = theta[b]
+        factor = 1.0 + th * th / 6.0 if th < 1e-6 else th / safe
+        o0, o1, o2 = factor * v[b, 0], factor * v[b, 1], factor * v[b, 2]
+        out[b, 0], out[b, 1], out[b, 2] = o0, o1, o2
+        err[b] = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+        near_pi[b] = s[b] < 1e-6 and c[b] < 0.0
+    return out, err, near_pi
+
+
+def perceived_error(goals: Array, goal: IntArray, R_seen: Array) -> tuple[Array, Array]:
+    """``(err_vec, err)``: ``rowmath.log_map(rowmath.matmul_t(goals[goal], R_seen))`` (B, 3) and
+    its ``rowmath.norm3``, bit for bit: compiled (:func:`error_terms`, :func:`error_vector`)
+    around numpy's arctan2, with ``log_map`` itself for rows within ~1e-6 rad of π."""
+    M, v, s, c = error_terms(goals, goal, R_seen)
+    err_vec, err, near_pi = error_vector(v, s, c, np.arctan2(s, c))
+    if near_pi.any():
+        rows = np.flatnonzero(near_pi)
+        err_vec[rows] = log_map(M[rows])
+        err[rows] = norm3(err_vec[rows])
+    return err_vec, err

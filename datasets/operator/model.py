@@ -136,6 +136,7 @@ from preshape.datasets.operator.frame import (
     advance_segments,
     advance_timers,
     command,
+    perceived_error,
 )
 from preshape.datasets.operator.gimbal import half_ranges
 from preshape.datasets.operator.params import SubjectParams, TrialParams
@@ -469,8 +470,9 @@ class SimulatedOperators:
                 self.timer[slipped] = 0.0
 
     def _error(self) -> None:
-        self.err_vec = log_map(matmul_t(self._goals[self.goal], self.R_seen))
-        self.err = norm3(self.err_vec)
+        """The perceived error, ``log_map(matmul_t(goal, R_seen))``, and its norm (compiled:
+        ``frame.perceived_error``, the same bits)."""
+        self.err_vec, self.err = perceived_error(self._goals, self.goal, self.R_seen)
 
     def _error_rate(self, live: NDArray[np.bool_]) -> Array:
         """How fast the perceived error shrinks or grows (rad/s), from the last two looks."""

@@ -21,8 +21,10 @@ from preshape.datasets.operator.frame import (
     advance_segments,
     advance_timers,
     command,
+    perceived_error,
 )
 from preshape.datasets.operator.model import BRAKE, MOVE, PRESS, RELEASE, RETURN, WAIT
+from preshape.datasets.operator.rowmath import exp_map, log_map, matmul, matmul_t, norm3
 
 DT = 1.0 / 450.0
 _f = st.floats(-3.0, 3.0, allow_nan=False, width=64)
@@ -146,3 +148,24 @@ def test_the_stylus_command_is_the_numpy_form(B, seed, t_s) -> None:
     w = drift_a * np.sin(drift_f * tt[:, :, None] + drift_ph)
     np.testing.assert_array_equal(R, want_R)
     np.testing.assert_array_equal(p, w[:, :, 0] + w[:, :, 1] + w[:, :, 2])
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 8), st.integers(0, 2**32 - 1))
+def test_the_perceived_error_is_log_map_of_the_goal_against_the_seen_pose(B, seed) -> None:
+    """``log_map(matmul_t(goals[goal], R_seen))`` and its norm, bit for bit, with rows at the
+    goal (θ = 0), just off it (the series branch), at and near π (log_map's own branch)."""
+    rng = np.random.default_rng(seed)
+    goals = exp_map(rng.normal(0.0, 1.5, (3, 3)))
+    goal = rng.integers(0, 3, B)
+    angle = rng.choice([0.0, 1e-7, 0.3, 2.0, math.pi - 1e-8, math.pi], B)
+    axis = rng.normal(0.0, 1.0, (B, 3))
+    axis /= norm3(axis)[:, None]
+    # R_seen = exp(angle·axis)ᵀ G: the error rotation G R_seenᵀ is that angle about that axis
+    E = exp_map(angle[:, None] * axis)
+    R_seen = np.ascontiguousarray(matmul(np.swapaxes(E, -1, -2), goals[goal]))
+    want = log_map(matmul_t(goals[goal], R_seen))
+    err_vec, err = perceived_error(goals, goal, R_seen)
+    np.testing.assert_array_equal(err_vec, want)
+    np.testing.assert_array_equal(err, norm3(want))
+    np.testing.assert_allclose(err, angle, atol=1e-6)
