@@ -212,7 +212,7 @@ class _ExecutorOptions(TypedDict):
 _MAX_BATCH = 256
 
 #: trials per lockstep batch when sequential. A batch steps until its slowest trial ends, and a
-#: step costs ~80 µs of Python (engine and operator; ~120 µs before the operator's frame update
+#: step costs ~70-80 µs of Python (engine and operator; ~120 µs before the operator's frame update
 #: was compiled) plus ~0.75 µs per running trial, so a batch with one time-out (60 s, 27,000
 #: frames) costs ~2 s whatever else it holds. Measured on the paper study (320 trials), closed
 #: loop: whole phases (100 and 220 trials) 13.5 s, batches of 32: 12.8 s, of 48 or 64: 11.1 s
