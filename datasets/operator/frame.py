@@ -6,13 +6,13 @@ Per frame its work is a few dozen elementwise operations on (B,) rows, each one 
 of ~1 µs whatever B, so a lockstep step cost ~70 µs of operator alone, and a trial that times
 out (27,000 frames at 450 Hz) stepped for seconds after the rest of its batch had ended. These
 functions do that elementwise work row by row with the same operations in the same order
-(IEEE +, −, ×, ÷ and the C library's sin and cos, which numpy's float64 sin and cos also
-call), so a row's numbers are the bits the numpy expressions give
-(``tests/datasets/test_operator_frame.py``). What happens at the segments' ends (a pause
+(IEEE +, −, ×, ÷ and √, and the C library's sin and cos, which numpy's float64 sin and cos also
+call; numpy's own arctan2 stays numpy's), so a row's numbers are the bits the numpy
+expressions give (``tests/datasets/test_operator_frame.py``). What happens at the segments' ends (a pause
 drawn from the row's stream, a plan, a clutched return) stays in the model, in numpy; these
 functions only say which rows got there.
 
-Phases are the model's integer codes (``model.WAIT`` … ``model.DONE``).
+Phases are integer codes (:data:`WAIT` … :data:`DONE`, defined here and used by the model).
 """
 
 from __future__ import annotations
@@ -35,8 +35,8 @@ __all__ = [
     "perceived_error",
 ]
 
-# the model's phase codes (model.py: WAIT, MOVE, BRAKE, PRESS, RETURN, RELEASE, HOLD, DONE)
-_WAIT, _MOVE, _BRAKE, _PRESS, _RETURN, _RELEASE = 0, 1, 2, 3, 4, 5
+#: the phases of an operator's row (the model's and these functions' codes)
+WAIT, MOVE, BRAKE, PRESS, RETURN, RELEASE, HOLD, DONE = range(8)
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -60,7 +60,7 @@ def advance_segments(
     for b in range(phase.shape[0]):
         ended[b] = -1
         ph = phase[b]
-        if not live[b] or (ph != _MOVE and ph != _RETURN):
+        if not live[b] or (ph != MOVE and ph != RETURN):
             continue
         moved += 1
         sub_t[b] = sub_t[b] + dt
@@ -89,7 +89,7 @@ def advance_brakes(
     n = 0
     for b in range(phase.shape[0]):
         stopped[b] = False
-        if not live[b] or phase[b] != _BRAKE:
+        if not live[b] or phase[b] != BRAKE:
             continue
         sub_t[b] = sub_t[b] + dt
         x = 1.0 - sub_t[b] / brake_s
@@ -112,7 +112,7 @@ def advance_timers(live, phase, timer, dt, expired):  # pragma: no cover - compi
     for b in range(phase.shape[0]):
         expired[b] = False
         ph = phase[b]
-        if not live[b] or (ph != _WAIT and ph != _PRESS and ph != _RELEASE):
+        if not live[b] or (ph != WAIT and ph != PRESS and ph != RELEASE):
             continue
         timer[b] = timer[b] - dt
         if timer[b] <= 0.0:

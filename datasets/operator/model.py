@@ -132,6 +132,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from preshape.datasets.operator.frame import (
+    BRAKE,
+    DONE,
+    HOLD,
+    MOVE,
+    PRESS,
+    RELEASE,
+    RETURN,
+    WAIT,
     advance_brakes,
     advance_segments,
     advance_timers,
@@ -159,9 +167,6 @@ _DEG = math.pi / 180.0
 
 #: a submovement that achieved less than this share of what was wanted found the arm blocked
 _BLOCKED = 0.2
-
-# phases of a row
-WAIT, MOVE, BRAKE, PRESS, RETURN, RELEASE, HOLD, DONE = range(8)
 
 
 @dataclass(frozen=True)
