@@ -1,5 +1,6 @@
 """numba's ``njit`` with the on-disk cache where one can be written: the one way every stage
-compiles its per-frame code (the replay kernel, the operator model's frame update)."""
+compiles its loops (the replay kernel, the operator's frame update, the log readers' and
+writers' byte gathers)."""
 
 from __future__ import annotations
 
