@@ -8,9 +8,9 @@ out (27,000 frames at 450 Hz) stepped for seconds after the rest of its batch ha
 functions do that elementwise work row by row with the same operations in the same order
 (IEEE +, −, ×, ÷ and √, and the C library's sin and cos, which numpy's float64 sin and cos also
 call; numpy's own arctan2 stays numpy's), so a row's numbers are the bits the numpy
-expressions give (``tests/datasets/test_operator_frame.py``). What happens at the segments' ends (a pause
-drawn from the row's stream, a plan, a clutched return) stays in the model, in numpy; these
-functions only say which rows got there.
+expressions give (``tests/datasets/test_operator_frame.py``). What happens at the segments'
+ends (a pause drawn from the row's stream, a plan, a clutched return) stays in the model, in
+numpy; these functions only say which rows got there.
 
 Phases are integer codes (:data:`WAIT` … :data:`DONE`, defined here and used by the model).
 """
