@@ -30,11 +30,13 @@ import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = [
     "MARKER",
@@ -415,7 +417,7 @@ def atomic_write_parquet(
     path: str | os.PathLike[str], table: pa.Table | pd.DataFrame, **kwargs: Any
 ) -> None:
     """Write a table to Parquet atomically, with deterministic bytes for equal content."""
-    if isinstance(table, pd.DataFrame):
+    if not isinstance(table, pa.Table):  # a DataFrame (pandas is imported only by those who use it)
         table = pa.Table.from_pandas(table, preserve_index=False)
     table = table.replace_schema_metadata(
         {k: v for k, v in (table.schema.metadata or {}).items() if k != b"pandas"} or None
