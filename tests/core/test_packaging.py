@@ -21,12 +21,15 @@ STAGES = ("model", "replay", "ingest", "datasets", "analysis", "sweeps")
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The wheel, built by the backend the test extra installs (no isolated build environment:
+    ``make setup`` builds the project through one, from ``[build-system]``)."""
     out = tmp_path_factory.mktemp("wheel")
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(out), str(REPO)],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--quiet",
+         "-w", str(out), str(REPO)],
         check=True,
         capture_output=True,
-    )
+    )  # fmt: skip
     (built,) = out.glob("preshape-*.whl")
     return built
 
