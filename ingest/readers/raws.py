@@ -34,11 +34,19 @@ _PIN_RATIO = 4
 
 @njit_cached(nogil=True)
 def _gather_rows(buf, offsets, index, length, out):  # pragma: no cover - compiled
-    """Rows ``index`` of ``out`` get the ``length`` bytes of ``buf`` at ``offsets[index]``."""
+    """Rows ``index`` of ``out`` get the ``length`` bytes of ``buf`` at ``offsets[index]``.
+
+    Both gathers copy with a loop over two views: a slice assignment brings in numba's
+    shape-mismatch error (2 s of a cold compile) and copies several times slower, and
+    indexing ``out[pos + j]`` directly is not turned into a block copy. The callers size
+    ``out`` to the bytes copied (a short view copies less, never past either array).
+    """
     for k in range(index.shape[0]):
         i = index[k]
-        o = offsets[i]
-        out[i, :] = buf[o : o + length]
+        a = out[i]
+        b = buf[offsets[i] : offsets[i] + length]
+        for j in range(min(a.shape[0], b.shape[0])):
+            a[j] = b[j]
 
 
 @njit_cached(nogil=True)
@@ -46,10 +54,12 @@ def _gather_flat(buf, offsets, lengths, out, pos0):  # pragma: no cover - compil
     """Copy the messages at ``offsets`` back to back into ``out`` from ``pos0``."""
     pos = pos0
     for k in range(offsets.shape[0]):
-        o = offsets[k]
-        for j in range(lengths[k]):
-            out[pos + j] = buf[o + j]
-        pos += lengths[k]
+        n = lengths[k]
+        a = out[pos : pos + n]
+        b = buf[offsets[k] : offsets[k] + n]
+        for j in range(min(a.shape[0], b.shape[0])):
+            a[j] = b[j]
+        pos += n
     return pos
 
 
