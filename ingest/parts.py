@@ -210,6 +210,10 @@ class PartFrames:
     Scanning reads only the trial id of each record batch; a part's file is opened again when
     its batches are wanted, and only the last one opened is kept open (the assembly reads the
     parts mostly in order), so a study of thousands of logs never holds thousands of files.
+    A batch is read from the file, not memory-mapped: the pages of a mapped file stay resident
+    while it is open, and the batches are LZ4-compressed (decompressed into new buffers
+    anyway), so mapping only added the file's size to the process's memory (one 1 M-message
+    log: peak 315 MB mapped, 278 MB read).
 
     Args:
         parts: the part folders, indexed by position.
@@ -235,7 +239,7 @@ class PartFrames:
         for path, i in self._where.get((part, trial_id), []):
             if self._open is None or self._open[0] != path:
                 self.close()
-                self._open = (path, pa.ipc.open_file(pa.memory_map(str(path))))
+                self._open = (path, pa.ipc.open_file(pa.OSFile(str(path))))
             yield self._open[1].get_batch(i)
 
     def close(self) -> None:
