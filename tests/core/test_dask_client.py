@@ -24,6 +24,10 @@ class CallerError(Exception):
     """Stands for a stage's own error type (ReplayError, SweepError)."""
 
 
+#: the connect time-out of the failure tests: each waits it out (twice, for the handshake)
+_TIMEOUT_S = 0.25
+
+
 @pytest.fixture
 def silent_scheduler() -> Iterator[str]:
     """The address of a TCP socket that accepts connections and never speaks Dask."""
@@ -38,12 +42,12 @@ def test_a_scheduler_that_never_answers_is_the_callers_error_naming_the_address(
 ) -> None:
     with (
         pytest.raises(CallerError) as info,
-        dask_client(None, silent_scheduler, error=CallerError, timeout_s=1),
+        dask_client(None, silent_scheduler, error=CallerError, timeout_s=_TIMEOUT_S),
     ):
         pytest.fail("connected to a socket that never answers")
     # without a bound of its own on Dask's handshake this test would hang, not fail
     message = str(info.value)
-    assert f"connect to the Dask scheduler at {silent_scheduler} (time-out 1 s)" in message
+    assert f"connect to the Dask scheduler at {silent_scheduler} (time-out 0.25 s)" in message
     assert "accepts connections but sent no Dask handshake" in message
     assert isinstance(info.value.__cause__, TimeoutError)
 
@@ -54,13 +58,13 @@ def test_a_port_nobody_listens_on_is_the_callers_error_after_the_time_out() -> N
         address = f"tcp://127.0.0.1:{sock.getsockname()[1]}"  # bound, not listening: refused
         with (
             pytest.raises(CallerError) as info,
-            dask_client(None, address, error=CallerError, timeout_s=1),
+            dask_client(None, address, error=CallerError, timeout_s=_TIMEOUT_S),
         ):
             pytest.fail("connected to a port nobody listens on")
     # Dask retried until the time-out it was given, and says so
     message = str(info.value)
-    assert f"at {address} (time-out 1 s): OSError: Timed out trying to connect" in message
-    assert "after 1 s" in message
+    assert f"at {address} (time-out 0.25 s): OSError: Timed out trying to connect" in message
+    assert "after 0.25 s" in message
 
 
 def test_an_address_that_is_not_one_is_the_callers_error() -> None:
