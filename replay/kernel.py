@@ -706,16 +706,14 @@ def stylus_rows(
         _quat_matrix(q_out[b], R_out[b])
         for c in range(3):
             p_out[b, c] = p[c]
-        if first:
-            _master_twist(
-                R_out[b], R_out[b], p_out[b], p_out[b], active[b] and not clutch[b], dt, M,
-                omega_i[b], v_mm[b],
-            )  # fmt: skip
-        else:
-            _master_twist(
-                prev_R[b], R_out[b], prev_p[b], p_out[b], active[b] and not clutch[b], dt, M,
-                omega_i[b], v_mm[b],
-            )  # fmt: skip
+        # the first frame's "previous" pose is itself; one inlined call for both cases (each
+        # inlined copy of the twist is compiled anew)
+        R_prev = R_out[b] if first else prev_R[b]
+        p_prev = p_out[b] if first else prev_p[b]
+        _master_twist(
+            R_prev, R_out[b], p_prev, p_out[b], active[b] and not clutch[b], dt, M, omega_i[b],
+            v_mm[b],
+        )  # fmt: skip
 
 
 @_jit(_INLINE)
