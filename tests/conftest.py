@@ -79,7 +79,9 @@ def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> 
 _FIRST = (
     # compiles the frame kernel into numba's on-disk cache (~15 s): the others then load it
     "tests/replay/test_kernel.py",
-    # meanwhile the other worker runs tests that never compile the kernel
+    # meanwhile the other worker compiles the simulated operator's update (~2 s), before
+    # any two tests could compile it at once, then runs tests that never compile the kernel
+    "tests/datasets/test_operator_frame.py",
     "tests/ingest/",
     "tests/model/",
     "tests/core/",
