@@ -75,7 +75,6 @@ __all__ = [
     "TrialArrays",
     "chain_batch",
     "frame_batch",
-    "open_loop_batch",
 ]
 
 #: codes of the decoder option, as the kernels take it
@@ -220,6 +219,10 @@ def _jit(options: dict) -> Callable[[Callable], Callable]:
 
 
 _NAN = math.nan
+#: the open loop's empty twist and stylus-quaternion streams (``_run`` derives both; never
+#: written: they hold no frames)
+_NO_TWIST = np.empty((1, 0, 3))
+_NO_QUAT = np.empty((1, 0, 4))
 
 
 @_jit(_INLINE)
@@ -665,8 +668,8 @@ def frame_batch(
     (:class:`KernelConstants`) and the state ``st`` (:class:`TrialArrays`). State arrays are
     updated in place; rows that are not active are neither read nor written.
 
-    It is the open loop's driver run for one frame: every stream is a (B, 1, ·) view and the
-    record rows are (B, ·, 1) views.
+    It is ``_run``, the open loop's driver, run for one frame: every stream is a (B, 1, ·)
+    view and the record rows are (B, ·, 1) views.
     """
     B = active.shape[0]
     lengths = np.empty(B, dtype=np.int64)
@@ -731,40 +734,6 @@ def _quat_matrix(q, R):  # pragma: no cover - compiled
     R[2, 0] = 2.0 * (x * z - y * w)
     R[2, 1] = 2.0 * (y * z + x * w)
     R[2, 2] = 1.0 - 2.0 * (x * x + y * y)
-
-
-@_jit(_JIT)
-def open_loop_batch(
-    lengths,
-    p_all,
-    R_all,
-    clutch_all,
-    toggle_all,
-    available,
-    rec_f,
-    rec_i,
-    rec_b,
-    con,
-    st,
-):  # pragma: no cover - compiled
-    """Every frame of every trial of a fixed master stream (open loop), trial after trial.
-
-    Everything is trial-major: the streams (B, T_max, ·) and the record rec_f
-    (B, width, T_max), rec_i (B, 2, T_max), rec_b (B, 3, T_max), so one trial's frames read
-    and write their own memory and its state stays in cache (a lockstep order would touch
-    every trial's state and a new page of each stream per frame); a field of a trial is one
-    contiguous run of its frames, the column the trial's result holds. Trial b runs frames
-    0..lengths[b]−1 from the state its rows hold (q, pose and Jacobian of q_0, decoder). The
-    master twist of each frame is derived from the stylus poses R_all (B, T_max, 3, 3) and
-    p_all (B, T_max, 3) (m) by :func:`_master_twist`, and the stylus quaternion columns with
-    Shepperd's method, as the gripper's are.
-    """
-    _run(
-        lengths, np.empty((1, 0, 3)), np.empty((1, 0, 3)), p_all, R_all, np.empty((1, 0, 4)),
-        clutch_all,
-        toggle_all, available, rec_f, rec_i, rec_b, con, st, _scratch(con.C.shape[0]),
-        _stage(rec_f.shape[1]),
-    )  # fmt: skip
 
 
 @_jit(_HOT)
@@ -1119,9 +1088,17 @@ class KernelState:
         rec_i: IntArray,
         rec_b: BoolArray,
     ) -> None:
-        """Every frame of every trial of a fixed stylus stream; see :func:`open_loop_batch`.
+        """Every frame of every trial of a fixed stylus stream (open loop), trial after trial.
 
-        The streams are trial-major (B, T_max, ·), the record (B, ·, T_max).
+        Everything is trial-major: the streams (B, T_max, ·) and the record rec_f
+        (B, width, T_max), rec_i (B, 2, T_max), rec_b (B, 3, T_max), so one trial's frames
+        read and write their own memory and its state stays in cache (a lockstep order would
+        touch every trial's state and a new page of each stream per frame); a field of a
+        trial is one contiguous run of its frames, the column the trial's result holds. Trial
+        b runs frames 0..lengths[b]−1 from the state its rows hold (q, pose and Jacobian of
+        q_0, decoder). The master twist of each frame is derived from the stylus poses R_all
+        (B, T_max, 3, 3) and p_all (B, T_max, 3) (m) by :func:`_master_twist`, and the stylus
+        quaternion columns with Shepperd's method, as the gripper's are.
 
         Raises:
             ReplayError: streams or record of the wrong shape (the kernel checks no bounds).
@@ -1143,8 +1120,12 @@ class KernelState:
             if len(shape) != 3 or shape[2] < T:
                 raise ReplayError(f"kernel {name}: expected (B, ·, >= {T}), got {shape}")
         c = np.ascontiguousarray
-        open_loop_batch(
-            c(lengths, dtype=np.int64), c(p_all, dtype=np.float64), c(R_all, dtype=np.float64),
-            c(clutch_all, dtype=np.bool_), c(toggle_all, dtype=np.bool_), self.available,
-            rec_f, rec_i, rec_b, self.k.con, self.arrays,
+        # _run itself, called from here: a compiled wrapper around it would link and optimise
+        # the whole driver and frame once more (1.8 s of every cold compile), for the work
+        # arrays, which are made here as cheaply (once per batch)
+        _run(
+            c(lengths, dtype=np.int64), _NO_TWIST, _NO_TWIST, c(p_all, dtype=np.float64),
+            c(R_all, dtype=np.float64), _NO_QUAT, c(clutch_all, dtype=np.bool_),
+            c(toggle_all, dtype=np.bool_), self.available, rec_f, rec_i, rec_b, self.k.con,
+            self.arrays, _scratch(np.int64(self.k.n)), _stage(np.int64(rec_f.shape[1])),
         )  # fmt: skip
