@@ -626,13 +626,15 @@ def _scratch(n):  # pragma: no cover - compiled
     )
 
 
-@_jit(_JIT)
-def chain_batch(q, table, active, Rg, pg, J):  # pragma: no cover - compiled
+def chain_batch(q: Array, table: Array, active: BoolArray, Rg: Array, pg: Array, J: Array) -> None:
     """Pose (Rg (B,3,3), pg (B,3) mm) and Jacobian J (B,6,7) of every active row of q (B,7).
 
-    ``table`` is ``WMRA.kernel_constants().table``.
+    ``table`` is ``WMRA.kernel_constants().table``. The arrays must be C-contiguous float64
+    (bool for ``active``) of these shapes: the compiled rows check no bounds. Plain Python
+    around the compiled :func:`_chain_rows`: a compiled wrapper would link and optimise the
+    kinematics once more (as ``run_open_loop`` calls the driver directly).
     """
-    # np.int64(1), not the constant 1: a literal argument would compile _scratch a second time
+    # np.int64, not 1: the driver's own call types the size so, and _scratch compiles once
     _chain_rows(q, table, active, Rg, pg, J, _scratch(np.int64(1)))
 
 

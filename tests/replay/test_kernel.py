@@ -354,7 +354,7 @@ table = arm.kernel_constants().table
 q = arm.ready_pose[None].copy()
 Rg, pg, J = np.empty((1, 3, 3)), np.empty((1, 3)), np.empty((1, 6, 7))
 kernel.chain_batch(q, table, np.ones(1, dtype=bool), Rg, pg, J)
-assert type(kernel.chain_batch._cache).__name__ == "NullCache"
+assert type(kernel._chain_rows._cache).__name__ == "NullCache"
 assert np.abs(Rg[0] - arm.fk(q[0])[:3, :3]).max() < 1e-14
 print("ok")
 """
