@@ -59,7 +59,7 @@ from preshape.io import (
 )
 from preshape.model import GaussianHMM, GraspConfigurations
 from preshape.replay.errors import ReplayError
-from preshape.replay.executors import EngineFactory, Finish, iter_trials
+from preshape.replay.executors import EngineFactory, Finish, ProcessPool, iter_trials
 from preshape.replay.omni import MASTER_TO_WMRA
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
 from preshape.replay.wmra import WMRA
@@ -205,6 +205,12 @@ class _ExecutorOptions(TypedDict):
     workers: int | None
     scheduler: str | None
     chunk_size: int | None
+    pool: ProcessPool | None
+
+
+def _n_workers(workers: int | None) -> int:
+    """The worker count of the parallel executors (default: the CPU count)."""
+    return int(workers) if workers is not None else (os.cpu_count() or 1)
 
 
 #: trials per lockstep batch at most: a batch's record is its trials' frames, so a large study
@@ -232,6 +238,7 @@ def _run_phase(
     chunk_size: int | None,
     progress: Progress | None,
     finish: Finish | None = None,
+    pool: ProcessPool | None = None,
 ) -> Iterator[tuple[TrialSpec, TrialResult]]:
     """The phase's trials and their results, batch by batch as the batches end."""
     if not specs:
@@ -258,6 +265,7 @@ def _run_phase(
         operator_factory=prep.operators,
         progress=progress,
         finish=finish,
+        pool=pool,
     )
     yield from zip(ordered, results, strict=True)
 
@@ -462,31 +470,36 @@ def simulate(
     t_begin = time.perf_counter()
     prep = prepared if prepared is not None else prepare(study, engine_overrides=engine_overrides)
     specs, conf, cfg = prep.specs, prep.configurations, prep.engine_config
-    opts: _ExecutorOptions = {
-        "executor": "dask" if scheduler else executor, "workers": workers,
-        "scheduler": scheduler, "chunk_size": chunk_size,
-    }  # fmt: skip
-    train_specs = [s for s in specs if s.phase == "train"]
-    results: dict[str, TrialResult] = {}
-    for spec, r in _run_phase(
-        EngineFactory.from_parts(None, conf, cfg), train_specs, prep, study,
-        progress=progress, finish=None if finish is None else finish(None), **opts,
-    ):  # fmt: skip
+    # both phases run on one pool of local workers: the test phase reuses the training
+    # phase's workers (and the pipeline they imported) while the HMM is fitted here
+    local = executor == "processes" and not scheduler
+    with contextlib.ExitStack() as stack:
+        pool = stack.enter_context(ProcessPool(_n_workers(workers))) if local else None
+        opts: _ExecutorOptions = {
+            "executor": "dask" if scheduler else executor, "workers": workers,
+            "scheduler": scheduler, "chunk_size": chunk_size, "pool": pool,
+        }  # fmt: skip
+        train_specs = [s for s in specs if s.phase == "train"]
+        results: dict[str, TrialResult] = {}
+        for spec, r in _run_phase(
+            EngineFactory.from_parts(None, conf, cfg), train_specs, prep, study,
+            progress=progress, finish=None if finish is None else finish(None), **opts,
+        ):  # fmt: skip
+            if sink is not None:
+                sink(spec, r, None)
+                r = _without_frames(r, keep_obs=True)  # the fit reads the observations
+            results[spec.trial_id] = r
+        hmm = fit_study_hmm(study, conf, results, train_specs)
         if sink is not None:
-            sink(spec, r, None)
-            r = _without_frames(r, keep_obs=True)  # the fit reads the observations
-        results[spec.trial_id] = r
-    hmm = fit_study_hmm(study, conf, results, train_specs)
-    if sink is not None:
-        results = {k: _without_frames(r, keep_obs=False) for k, r in results.items()}
-    for spec, r in _run_phase(
-        EngineFactory.from_parts(hmm, conf, cfg), [s for s in specs if s.phase != "train"],
-        prep, study, progress=progress, finish=None if finish is None else finish(hmm), **opts,
-    ):  # fmt: skip
-        if sink is not None:
-            sink(spec, r, hmm)
-            r = _without_frames(r, keep_obs=False)
-        results[spec.trial_id] = r
+            results = {k: _without_frames(r, keep_obs=False) for k, r in results.items()}
+        for spec, r in _run_phase(
+            EngineFactory.from_parts(hmm, conf, cfg), [s for s in specs if s.phase != "train"],
+            prep, study, progress=progress, finish=None if finish is None else finish(hmm), **opts,
+        ):  # fmt: skip
+            if sink is not None:
+                sink(spec, r, hmm)
+                r = _without_frames(r, keep_obs=False)
+            results[spec.trial_id] = r
     return SynthRun(
         study=study,
         configurations=conf,

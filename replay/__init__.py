@@ -15,7 +15,13 @@ from preshape.replay.errors import ReplayError
 
 if TYPE_CHECKING:
     from preshape.replay.engine import Engine
-    from preshape.replay.executors import EngineFactory, iter_trial_batches, iter_trials, run_trials
+    from preshape.replay.executors import (
+        EngineFactory,
+        ProcessPool,
+        iter_trial_batches,
+        iter_trials,
+        run_trials,
+    )
     from preshape.replay.omni import MASTER_TO_WMRA, Omni
     from preshape.replay.seeds import trial_rng, trial_seed_sequence
     from preshape.replay.types import (
@@ -34,6 +40,7 @@ if TYPE_CHECKING:
 _EXPORTS: dict[str, str] = {
     "Engine": "preshape.replay.engine",
     "EngineFactory": "preshape.replay.executors",
+    "ProcessPool": "preshape.replay.executors",
     "iter_trial_batches": "preshape.replay.executors",
     "iter_trials": "preshape.replay.executors",
     "run_trials": "preshape.replay.executors",
@@ -66,6 +73,7 @@ __all__ = [
     "Omni",
     "OpenLoopTrial",
     "OperatorView",
+    "ProcessPool",
     "ReplayError",
     "StepInfo",
     "TrialResult",

@@ -39,6 +39,7 @@ if TYPE_CHECKING:
 __all__ = [
     "EXECUTORS",
     "EngineFactory",
+    "ProcessPool",
     "iter_trial_batches",
     "iter_trials",
     "run_chunk",
@@ -230,6 +231,7 @@ def iter_trials(
     replay_mode: str = "fidelity",
     progress: Callable[[int], None] | None = None,
     finish: Finish | None = None,
+    pool: ProcessPool | None = None,
 ) -> Iterator[TrialResult]:
     """Run trials and yield their results in input order, as soon as each is ready in order.
 
@@ -252,6 +254,9 @@ def iter_trials(
             write a trial's log there and return the result without its frames, so that they
             never cross a process boundary. Picklable for the parallel executors; it must not
             depend on which process calls it, or the outputs would depend on the executor.
+        pool: with ``executor="processes"``, a :class:`ProcessPool` to run on (kept up
+            after the run; ``workers`` is then its size) instead of a pool made for this
+            run alone. Ignored by the other executors.
 
     Yields:
         One :class:`TrialResult` per trial (``finish``'s, when given), in input order.
@@ -270,6 +275,7 @@ def iter_trials(
         replay_mode=replay_mode,
         progress=progress,
         finish=finish,
+        pool=pool,
     )
 
 
@@ -285,6 +291,7 @@ def iter_trial_batches(
     replay_mode: str = "fidelity",
     progress: Callable[[int], None] | None = None,
     finish: Finish | None = None,
+    pool: ProcessPool | None = None,
 ) -> Iterator[TrialResult]:
     """:func:`iter_trials` over trials that come in batches, drawn only as the run needs them.
 
@@ -316,7 +323,8 @@ def iter_trial_batches(
         return
     todo = itertools.chain(first, chunks)
     if executor == "processes":
-        yield from _iter_processes(engine_factory, todo, args, min(n_workers, len(first)), progress)
+        size = min(n_workers, len(first))
+        yield from _iter_processes(engine_factory, todo, args, size, progress, pool)
         return
     yield from _iter_dask(engine_factory, todo, args, n_workers, scheduler, progress)
 
@@ -345,19 +353,55 @@ def _iter_in_order(
         yield from results
 
 
+class ProcessPool:
+    """The processes executor's pool of local worker processes (forkserver start), to keep up
+    across several runs: a study's phases, each a run of :func:`iter_trials`, then share
+    one pool instead of starting (and importing the pipeline in) new workers for each.
+
+    Workers start as the first tasks are submitted, at most ``workers`` of them. Results do
+    not depend on the pool: a task carries its engine, trials and operator.
+
+    Use as a context manager (the workers stop on exit), and pass it as ``pool=`` to
+    :func:`iter_trials` with ``executor="processes"``.
+
+    Args:
+        workers: the most worker processes (≥ 1).
+
+    Raises:
+        ReplayError: the pool could not be made.
+    """
+
+    def __init__(self, workers: int) -> None:
+        if int(workers) != workers or workers < 1:
+            raise ReplayError(f"workers: expected ≥ 1, got {workers!r}")
+        self.workers = int(workers)
+        method = (
+            "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+        )
+        try:
+            self.pool = ProcessPoolExecutor(
+                max_workers=self.workers, mp_context=multiprocessing.get_context(method)
+            )
+        except (OSError, ValueError) as exc:
+            raise ReplayError(f"processes executor: could not start the pool ({exc})") from exc
+
+    def __enter__(self) -> ProcessPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _iter_processes(
     engine_factory: Callable[[], Engine],
     chunks: Iterable[list[Trial]],
     args: tuple[str, OperatorFactory | None, Finish | None],
     n_workers: int,
     progress: Callable[[int], None] | None,
+    shared: ProcessPool | None = None,
 ) -> Iterator[TrialResult]:
-    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    ctx = multiprocessing.get_context(method)
-    try:
-        pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
-    except (OSError, ValueError) as exc:
-        raise ReplayError(f"processes executor: could not start the pool ({exc})") from exc
+    """The results of ``chunks`` run on ``shared``, or on a pool of ``n_workers`` made (and
+    stopped) here."""
 
     def get(fut: Future[list[TrialResult]]) -> list[TrialResult]:
         try:
@@ -365,14 +409,20 @@ def _iter_processes(
         except Exception as exc:
             raise ReplayError(f"processes executor: a worker failed ({error_text(exc)})") from exc
 
-    with pool:
+    def run(pool: ProcessPool) -> Iterator[TrialResult]:
         yield from _iter_in_order(
-            lambda c: pool.submit(run_chunk, engine_factory, c, *args),
+            lambda c: pool.pool.submit(run_chunk, engine_factory, c, *args),
             get,
             chunks,
-            2 * n_workers,
+            2 * pool.workers,
             progress,
         )
+
+    if shared is not None:
+        yield from run(shared)
+        return
+    with ProcessPool(n_workers) as pool:
+        yield from run(pool)
 
 
 def _iter_dask(

@@ -11,6 +11,7 @@ import pytest
 from preshape.replay import (
     EngineConfig,
     EngineFactory,
+    ProcessPool,
     ReplayError,
     iter_trial_batches,
     iter_trials,
@@ -126,6 +127,31 @@ def test_the_finish_hook_runs_where_each_trial_ran(
         assert r.outputs["q0_sum"] == want
     pids = {r.outputs["pid"] for r in got}
     assert pids == {os.getpid()} if executor == "sequential" else os.getpid() not in pids
+
+
+def test_one_pool_serves_several_runs_with_the_same_workers(sequential, factory, trials):
+    """A :class:`ProcessPool` kept up across runs (synth's two phases): each run gives the
+    sequential bits, the second in the workers the first started, and the pool's workers
+    stop when it closes."""
+    with ProcessPool(2) as pool:
+        first = list(iter_trials(factory, trials, executor="processes", chunk_size=2,
+                                 finish=_Summarise(), pool=pool))  # fmt: skip
+        second = list(iter_trials(factory, trials, executor="processes", chunk_size=3,
+                                  finish=_Summarise(), pool=pool))  # fmt: skip
+        workers = {p.pid for p in pool.pool._processes.values()}
+    for got in (first, second):
+        assert [r.trial_id for r in got] == [r.trial_id for r in sequential]
+        for r, ref in zip(got, sequential, strict=True):
+            want = float(ref.frames["q_0"].sum()) if ref.status == "ok" else None
+            assert (r.status, r.n_frames, r.outputs["q0_sum"]) == (ref.status, ref.n_frames, want)
+    pids = {r.outputs["pid"] for r in first + second}
+    assert os.getpid() not in pids
+    assert pids <= workers  # both runs ran in the pool's workers, none started anew
+    assert len(workers) <= 2
+    with pytest.raises(RuntimeError):  # closed: it takes no more work
+        pool.pool.submit(os.getpid)
+    with pytest.raises(ReplayError, match=r"workers: expected ≥ 1, got 0"):
+        ProcessPool(0)
 
 
 def test_closed_loop_through_processes_equals_sequential(factory):
