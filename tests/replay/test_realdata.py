@@ -48,14 +48,26 @@ def _replay(ingested: tuple[Path, Path], out: Path, *extra: str) -> int:
     return main([*argv, "--scene", "tripod", "--mode", "counterfactual", *extra])
 
 
+@pytest.fixture(scope="module")
+def replayed(
+    ingested: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, str]:
+    """The recording replayed once with the default master estimator: (output, printed)."""
+    import contextlib
+    import io
+
+    out = tmp_path_factory.mktemp("replay-auto") / "replay"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert _replay(ingested, out) == 0
+    return out, printed.getvalue()
+
+
 def test_the_real_recording_drives_the_wmra_against_the_tripod(
-    ingested: tuple[Path, Path], tmp_path: Path, capsys
+    ingested: tuple[Path, Path], replayed: tuple[Path, str]
 ) -> None:
     tables, _ = ingested
-    out = tmp_path / "replay"
-    capsys.readouterr()
-    assert _replay(ingested, out) == 0
-    printed = capsys.readouterr().out
+    out, printed = replayed
     assert "master-only recording" in printed
     # a 100 Hz stream is below the control rate: the RTS smoother is the default
     assert "resampled from 100 Hz to 450 Hz by rts" in printed
@@ -93,13 +105,17 @@ def test_the_real_recording_drives_the_wmra_against_the_tripod(
 
 
 def test_the_smoothed_master_has_no_steps_at_the_100_hz_sample_boundaries(
-    ingested: tuple[Path, Path], tmp_path: Path, capsys
+    ingested: tuple[Path, Path], replayed: tuple[Path, str], tmp_path: Path, capsys
 ) -> None:
     speed = {}
     for estimator in ("slerp", "rts"):
-        out = tmp_path / estimator
-        assert _replay(ingested, out, "--master-estimator", estimator) == 0
-        assert f"by {estimator}" in capsys.readouterr().out
+        if estimator == "rts":  # the default estimator of a 100 Hz stream: replayed already
+            out, printed = replayed
+        else:
+            out = tmp_path / estimator
+            assert _replay(ingested, out, "--master-estimator", estimator) == 0
+            printed = capsys.readouterr().out
+        assert f"by {estimator}" in printed
         run = json.loads((out / "run.json").read_text())
         assert run["master_estimator"]["used"] == {estimator: 1}
         assert (out / f"{TRIAL}_master.png").is_file()  # a resampled stream: the master figure
