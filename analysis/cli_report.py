@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from preshape.analysis.errors import AnalysisError
+from preshape.analysis.manifest import FigureInfo
 from preshape.io import OutputPathError, output_dir
 
 __all__ = ["add_arguments", "run"]
@@ -41,18 +42,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Draw the figures and/or write the report; print a one-line summary."""
-    from preshape.analysis.figures import draw_all_figures
-
     try:
         if not (args.tables / "trials.parquet").is_file():
             raise AnalysisError(f"{args.tables / 'trials.parquet'}: not found")
         # the folder analyze wrote (stats.json); one run at a time
         with output_dir(args.out, legacy=("stats.json",)):
-            drawn, trials = (
-                ([], [])
-                if args.no_figures
-                else draw_all_figures(args.out, args.replay, args.tables, args.trials, args.workers)
-            )
+            drawn: list[FigureInfo] = []
+            trials: list[str] = []
+            if not args.no_figures:  # matplotlib only when drawing
+                from preshape.analysis.figures import draw_all_figures
+
+                drawn, trials = draw_all_figures(
+                    args.out, args.replay, args.tables, args.trials, args.workers
+                )
             if args.figures_only:
                 print(
                     f"report: {len(drawn)} figures and {len(trials)} trial figures -> "

@@ -15,9 +15,7 @@ chosen few trials by default, for all on request.
 from __future__ import annotations
 
 import json
-import re
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -28,6 +26,7 @@ import pyarrow.parquet as pq
 
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.loading import read_frames
+from preshape.analysis.manifest import FigureInfo, read_manifest, trial_figure_name
 from preshape.analysis.paper_reported import (
     PAPER_REPORTED_OVERALL_SAVING_PCT,
     PAPER_REPORTED_SAVING_PCT,
@@ -58,25 +57,6 @@ __all__ = [
 ]
 
 MODES = ("unassisted", "assisted")
-
-
-@dataclass(frozen=True)
-class FigureInfo:
-    """One figure: its stem under ``figures/``, a title, the caption (says what bars are), its
-    files under ``figures/`` and the data behind it (paths relative to the report folder)."""
-
-    name: str
-    title: str
-    caption: str
-    files: tuple[str, ...]
-    data: tuple[str, ...] = field(default=())
-
-
-def trial_figure_name(trial_id: str) -> str:
-    """The file name of a trial's figure under ``figures/trials/``: trial ids come from logs,
-    so anything but ``[A-Za-z0-9_.-]`` (and a leading dot or dash) becomes ``_``."""
-    name = re.sub(r"[^A-Za-z0-9_.-]", "_", trial_id)[:128] or "_"
-    return ("_" + name[1:] if name[0] in ".-" else name) + ".png"
 
 
 def _offsets(n: int, width: float) -> np.ndarray:
@@ -645,26 +625,4 @@ def draw_figures(out_dir: str | Path, replay_dir: str | Path) -> list[FigureInfo
         if example is not None:
             infos.append(example)
     atomic_write_json(fig_dir / "figures.json", {"figures": [asdict(i) for i in infos]})
-    return infos
-
-
-def read_manifest(out_dir: str | Path) -> Sequence[FigureInfo]:
-    """The figures listed in ``figures/figures.json``, checked to exist and be non-empty.
-
-    Raises:
-        AnalysisError: the manifest or one of its files is missing or empty.
-    """
-    path = Path(out_dir) / "figures" / "figures.json"
-    if not path.is_file():
-        raise AnalysisError(f"{path}: not found (run `preshape report --figures-only` first)")
-    items = json.loads(path.read_text(encoding="utf-8"))["figures"]
-    infos = [
-        FigureInfo(i["name"], i["title"], i["caption"], tuple(i["files"]), tuple(i.get("data", ())))
-        for i in items
-    ]
-    for info in infos:
-        for name in info.files:
-            f = path.parent / name
-            if not f.is_file() or f.stat().st_size == 0:
-                raise AnalysisError(f"{f}: figure file missing or empty; redraw the figures")
     return infos

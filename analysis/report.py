@@ -36,9 +36,9 @@ from preshape.analysis.document import (
     to_markdown,
 )
 from preshape.analysis.errors import AnalysisError
-from preshape.analysis.figures import FigureInfo, read_manifest, trial_figure_name
 from preshape.analysis.influence import ESTIMANDS, influence_move, influence_sentence
 from preshape.analysis.labels import task_label
+from preshape.analysis.manifest import FigureInfo, read_manifest, trial_figure_name
 from preshape.analysis.paper_reported import (
     PAPER_REPORTED_OVERALL_SAVING_PCT,
     PAPER_REPORTED_SAVING_PCT,

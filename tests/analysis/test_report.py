@@ -159,6 +159,35 @@ def test_the_papers_numbers_are_never_used_in_a_computation() -> None:
             assert path.name in {"report.py", "figures.py"}, path
 
 
+def _top_level_imports(path: Path) -> set[str]:
+    """The modules a file imports when it is imported (not inside functions)."""
+    out: set[str] = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            out.add(node.module)
+    return out
+
+
+def test_writing_the_page_imports_no_plotting_library() -> None:
+    """``report --no-figures`` (the report stage of ``make analysis``) reads what the figures
+    stage drew through the manifest: no module it imports on the way pulls in matplotlib or
+    the drawing modules (half the stage's time was that import)."""
+    todo, seen = ["cli_report", "report"], set()
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        imported = _top_level_imports(REPO / "analysis" / f"{name}.py")
+        assert not {m for m in imported if m.split(".")[0] == "matplotlib"}, name
+        here = {m.rsplit(".", 1)[1] for m in imported if m.startswith("preshape.analysis.")}
+        assert not here & {"figures", "style"}, name
+        todo += sorted(here)
+    assert "manifest" in seen
+
+
 def test_report_needs_stats_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     w = write_study(tmp_path, random_study_specs(n_subjects=2, n_compare=2))
     argv = ["report", "--tables", str(w.tables), "--replay", str(w.replay)]
