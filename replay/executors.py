@@ -461,6 +461,7 @@ def run_trials(
     operator_factory: OperatorFactory | None = None,
     replay_mode: str = "fidelity",
     progress: Callable[[int], None] | None = None,
+    pool: ProcessPool | None = None,
 ) -> list[TrialResult]:
     """All results of :func:`iter_trials` as a list, in input order."""
     return list(
@@ -474,5 +475,6 @@ def run_trials(
             operator_factory=operator_factory,
             replay_mode=replay_mode,
             progress=progress,
+            pool=pool,
         )
     )

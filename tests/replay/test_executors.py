@@ -58,6 +58,14 @@ def sequential(factory, trials):
     return run_trials(factory, trials, chunk_size=2)
 
 
+@pytest.fixture(scope="module")
+def pool():
+    """Two local workers kept up for the file's processes-executor tests, as synth keeps them
+    for a study's phases (a pool made per run has its own test)."""
+    with ProcessPool(2) as shared:
+        yield shared
+
+
 def test_failing_trial_is_recorded_and_the_others_finish(sequential, factory, trials):
     assert [r.status for r in sequential] == ["ok", "ok", "failed", "ok", "ok"]
     bad = sequential[2]
@@ -129,16 +137,15 @@ def test_the_finish_hook_runs_where_each_trial_ran(
     assert pids == {os.getpid()} if executor == "sequential" else os.getpid() not in pids
 
 
-def test_one_pool_serves_several_runs_with_the_same_workers(sequential, factory, trials):
+def test_one_pool_serves_several_runs_with_the_same_workers(sequential, factory, trials, pool):
     """A :class:`ProcessPool` kept up across runs (synth's two phases): each run gives the
-    sequential bits, the second in the workers the first started, and the pool's workers
-    stop when it closes."""
-    with ProcessPool(2) as pool:
-        first = list(iter_trials(factory, trials, executor="processes", chunk_size=2,
-                                 finish=_Summarise(), pool=pool))  # fmt: skip
-        second = list(iter_trials(factory, trials, executor="processes", chunk_size=3,
-                                  finish=_Summarise(), pool=pool))  # fmt: skip
-        workers = {p.pid for p in pool.pool._processes.values()}
+    sequential bits, the second in the workers the first started, and a closed pool takes
+    no more work."""
+    first = list(iter_trials(factory, trials, executor="processes", chunk_size=2,
+                             finish=_Summarise(), pool=pool))  # fmt: skip
+    second = list(iter_trials(factory, trials, executor="processes", chunk_size=3,
+                              finish=_Summarise(), pool=pool))  # fmt: skip
+    workers = {p.pid for p in pool.pool._processes.values()}
     for got in (first, second):
         assert [r.trial_id for r in got] == [r.trial_id for r in sequential]
         for r, ref in zip(got, sequential, strict=True):
@@ -148,17 +155,19 @@ def test_one_pool_serves_several_runs_with_the_same_workers(sequential, factory,
     assert os.getpid() not in pids
     assert pids <= workers  # both runs ran in the pool's workers, none started anew
     assert len(workers) <= 2
+    with ProcessPool(1) as closed:
+        pass
     with pytest.raises(RuntimeError):  # closed: it takes no more work
-        pool.pool.submit(os.getpid)
+        closed.pool.submit(os.getpid)
     with pytest.raises(ReplayError, match=r"workers: expected ≥ 1, got 0"):
         ProcessPool(0)
 
 
-def test_closed_loop_through_processes_equals_sequential(factory):
+def test_closed_loop_through_processes_equals_sequential(factory, pool):
     trials = kit.closed_loop_trials(3, max_duration_s=1.0)
     kw = {"operator_factory": kit.proportional_operator_factory, "chunk_size": 2}
     seq = run_trials(factory, trials, **kw)
-    par = run_trials(factory, trials, executor="processes", workers=2, **kw)
+    par = run_trials(factory, trials, executor="processes", pool=pool, **kw)
     _same(par, seq)
     assert all(r.replay_mode == "closed-loop" and r.status == "ok" for r in seq)
     assert seq[0].events[0] == (0.0, "start", "knob")
@@ -203,7 +212,7 @@ def test_trial_seeds_are_spawned_from_the_study_seed():
         trial_seed_sequence(1, -1)
 
 
-def test_batches_are_drawn_only_as_the_run_needs_them(sequential, factory, trials):
+def test_batches_are_drawn_only_as_the_run_needs_them(sequential, factory, trials, pool):
     """A generator of batches (a study read from disk a part at a time) is advanced only when
     its next chunk is due; the results are those of one batch."""
     drawn: list[int] = []
@@ -218,7 +227,7 @@ def test_batches_are_drawn_only_as_the_run_needs_them(sequential, factory, trial
     assert drawn == [0]  # three results: the first batch only
     _same(first + list(it), sequential)
     assert drawn == list(range(0, len(trials), 3))
-    par = list(iter_trial_batches(factory, batches(), executor="processes", workers=2))
+    par = list(iter_trial_batches(factory, batches(), executor="processes", pool=pool))
     _same(par, sequential)
 
 
