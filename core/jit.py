@@ -1,6 +1,6 @@
 """numba's ``njit`` with the on-disk cache where one can be written: the one way every stage
 compiles its loops (the replay kernel, the operator's frame update, the log readers' and
-writers' byte gathers)."""
+writers' byte gathers), and the byte gather both of those share."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Any
 
 import numba
 
-__all__ = ["njit_cached"]
+__all__ = ["gather_bytes", "njit_cached"]
 
 
 def njit_cached(**options: Any) -> Callable[[Callable], Callable]:
@@ -27,3 +27,25 @@ def njit_cached(**options: Any) -> Callable[[Callable], Callable]:
             return numba.njit(cache=False, **options)(fn)
 
     return decorate
+
+
+@njit_cached(nogil=True)
+def gather_bytes(src, starts, lengths, out, pos0):  # pragma: no cover - compiled
+    """Copy the byte ranges ``src[starts[k] : starts[k] + lengths[k]]`` back to back into
+    ``out`` from ``pos0``; returns the position after the last one.
+
+    The MCAP writer's records (``datasets.recording``) and the readers' message bytes
+    (``ingest.readers.raws``) are gathered so. Each range is copied by a loop over two views,
+    not by a slice assignment: that brings in numba's shape-mismatch error and its message
+    formatting (2 s of every cold compile) and copies 5× slower here. The callers size
+    ``out`` to the bytes copied; a short view copies less, never past either array.
+    """
+    pos = pos0
+    for k in range(starts.shape[0]):
+        n = lengths[k]
+        a = out[pos : pos + n]
+        b = src[starts[k] : starts[k] + n]
+        for j in range(min(a.shape[0], b.shape[0])):
+            a[j] = b[j]
+        pos += n
+    return pos

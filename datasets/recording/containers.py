@@ -33,7 +33,7 @@ from preshape.datasets.recording.bag1_file import message_record_dtype as bag1_r
 from preshape.datasets.recording.mcap_file import McapFile
 from preshape.datasets.recording.mcap_file import message_record_dtype as mcap_record_dtype
 from preshape.datasets.recording.rosbag2_storage import Rosbag2Writer
-from preshape.jit import njit_cached
+from preshape.jit import gather_bytes
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
@@ -113,26 +113,6 @@ def _concat(batches: list[Batch]) -> tuple[NDArray[np.int64], NDArray[np.int64]]
     return t_all, keys
 
 
-@njit_cached(nogil=True)
-def _gather(src, starts, lengths, out):  # pragma: no cover - compiled
-    """Copy the byte ranges ``starts[k] : starts[k] + lengths[k]`` of ``src`` back to back.
-
-    Each range is copied by a loop over two views (:func:`preshape.ingest.readers.raws`'s
-    gathers do the same), not by a slice assignment: that brings in numba's shape-mismatch
-    error and its message formatting, 2 s of every cold compile, and copies 5× slower here.
-    The caller sizes ``out`` to the bytes copied (a short view copies less, never past
-    either array).
-    """
-    pos = 0
-    for k in range(starts.shape[0]):
-        n = lengths[k]
-        a = out[pos : pos + n]
-        b = src[starts[k] : starts[k] + n]
-        for j in range(min(a.shape[0], b.shape[0])):
-            a[j] = b[j]
-        pos += n
-
-
 def mcap_records(
     batches: list[Batch], order: NDArray[np.int64], channel_ids: list[int]
 ) -> tuple[NDArray[np.uint8], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
@@ -188,7 +168,7 @@ def mcap_records(
         pos += n * dtype.itemsize
     starts = np.cumsum(length) - length
     records = np.empty_like(src)
-    _gather(src, starts[order], length[order], records)
+    gather_bytes(src, starts[order], length[order], records, 0)
     del src
     t_all, keys = _concat(batches)
     channel_of_key = np.asarray(channel_ids, dtype=np.int64)

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, overload
 
 import numpy as np
 
-from preshape.jit import njit_cached
+from preshape.jit import gather_bytes, njit_cached
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
@@ -36,10 +36,8 @@ _PIN_RATIO = 4
 def _gather_rows(buf, offsets, index, length, out):  # pragma: no cover - compiled
     """Rows ``index`` of ``out`` get the ``length`` bytes of ``buf`` at ``offsets[index]``.
 
-    Both gathers copy with a loop over two views: a slice assignment brings in numba's
-    shape-mismatch error (2 s of a cold compile) and copies several times slower, and
-    indexing ``out[pos + j]`` directly is not turned into a block copy. The callers size
-    ``out`` to the bytes copied (a short view copies less, never past either array).
+    A loop over two views, as :func:`preshape.jit.gather_bytes` (which gathers the messages
+    of varying lengths) and for its reasons.
     """
     for k in range(index.shape[0]):
         i = index[k]
@@ -47,20 +45,6 @@ def _gather_rows(buf, offsets, index, length, out):  # pragma: no cover - compil
         b = buf[offsets[i] : offsets[i] + length]
         for j in range(min(a.shape[0], b.shape[0])):
             a[j] = b[j]
-
-
-@njit_cached(nogil=True)
-def _gather_flat(buf, offsets, lengths, out, pos0):  # pragma: no cover - compiled
-    """Copy the messages at ``offsets`` back to back into ``out`` from ``pos0``."""
-    pos = pos0
-    for k in range(offsets.shape[0]):
-        n = lengths[k]
-        a = out[pos : pos + n]
-        b = buf[offsets[k] : offsets[k] + n]
-        for j in range(min(a.shape[0], b.shape[0])):
-            a[j] = b[j]
-        pos += n
-    return pos
 
 
 _EMPTY = np.zeros(0, dtype=np.int64)
@@ -216,7 +200,7 @@ class Raws(Sequence[bytes]):
         for lo, hi in zip([0, *cuts.tolist()], [*cuts.tolist(), len(self._which)], strict=True):
             if hi > lo:
                 b = int(self._which[lo])
-                pos = _gather_flat(views[b], self._offsets[lo:hi], self._lengths[lo:hi], out, pos)
+                pos = gather_bytes(views[b], self._offsets[lo:hi], self._lengths[lo:hi], out, pos)
         return out
 
     def rows(self, index: NDArray[np.intp], length: int) -> NDArray[np.uint8]:
