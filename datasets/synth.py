@@ -208,11 +208,6 @@ class _ExecutorOptions(TypedDict):
     pool: ProcessPool | None
 
 
-def _n_workers(workers: int | None) -> int:
-    """The worker count of the parallel executors (default: the CPU count)."""
-    return int(workers) if workers is not None else (os.cpu_count() or 1)
-
-
 #: trials per lockstep batch at most: a batch's record is its trials' frames, so a large study
 #: runs in batches of bounded memory (a trial's numbers do not depend on its batch)
 _MAX_BATCH = 256
@@ -474,7 +469,7 @@ def simulate(
     # phase's workers (and the pipeline they imported) while the HMM is fitted here
     local = executor == "processes" and not scheduler
     with contextlib.ExitStack() as stack:
-        pool = stack.enter_context(ProcessPool(_n_workers(workers))) if local else None
+        pool = stack.enter_context(ProcessPool(workers)) if local else None
         opts: _ExecutorOptions = {
             "executor": "dask" if scheduler else executor, "workers": workers,
             "scheduler": scheduler, "chunk_size": chunk_size, "pool": pool,

@@ -365,13 +365,15 @@ class ProcessPool:
     :func:`iter_trials` with ``executor="processes"``.
 
     Args:
-        workers: the most worker processes (≥ 1).
+        workers: the most worker processes (≥ 1; default: the CPU count).
 
     Raises:
         ReplayError: the pool could not be made.
     """
 
-    def __init__(self, workers: int) -> None:
+    def __init__(self, workers: int | None = None) -> None:
+        if workers is None:
+            workers = os.cpu_count() or 1
         if int(workers) != workers or workers < 1:
             raise ReplayError(f"workers: expected ≥ 1, got {workers!r}")
         self.workers = int(workers)
