@@ -77,7 +77,7 @@ def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> 
 #: the order in which the test files are handed to the pytest-xdist workers (``--dist
 #: loadgroup --no-loadscope-reorder`` in the Makefile); the rest follow in collection order
 _FIRST = (
-    # compiles the frame kernel into numba's on-disk cache (~15 s): the others then load it
+    # compiles the frame kernel into numba's on-disk cache (~10-13 s): the others then load it
     "tests/replay/test_kernel.py",
     # meanwhile the other worker compiles the simulated operator's update (~2 s), before
     # any two tests could compile it at once, then runs tests that never compile the kernel
