@@ -16,6 +16,7 @@ import math
 import threading
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import NDArray
 
 __all__ = ["GaussianEmission"]
@@ -35,10 +36,6 @@ class GaussianEmission:
     """
 
     def __init__(self, means: Array, covars: Array) -> None:
-        # imported here: a process that reads logs or simulates without a model (ingest, synth's
-        # training phase) imports preshape.model but never builds an emission (~0.25 s saved)
-        import scipy.linalg
-
         n, d = means.shape
         self.n_states = n
         self.n_features = d
