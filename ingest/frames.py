@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pyarrow as pa
 
+from preshape.arrow import bool_column, float64_column, int64_column, repeated_string
 from preshape.model import GraspConfigurations
 from preshape.model.observations import observations
 from preshape.model.rotations import quat_to_matrix
@@ -136,7 +137,7 @@ def _float_column(column: _Aligned | None, n: int) -> pa.Array:
     if column is None:
         return pa.nulls(n, pa.float64())
     values, valid = column
-    return pa.array(np.asarray(values, dtype=np.float64), mask=~valid, type=pa.float64())
+    return float64_column(values, valid)
 
 
 def _bool_column(column: _Aligned | None, n: int, *, default: bool | None = None) -> pa.Array:
@@ -144,21 +145,21 @@ def _bool_column(column: _Aligned | None, n: int, *, default: bool | None = None
     if column is None:
         if default is None:
             return pa.nulls(n, pa.bool_())
-        return pa.array(np.full(n, default), type=pa.bool_())
+        return bool_column(np.full(n, default))
     values, valid = column
     truth = np.nan_to_num(np.asarray(values, dtype=np.float64)) != 0.0
     if default is None:
-        return pa.array(truth, mask=~valid, type=pa.bool_())
-    return pa.array(np.where(valid, truth, default), type=pa.bool_())
+        return bool_column(truth, valid)
+    return bool_column(np.where(valid, truth, default))
 
 
 def _int_column(column: _Aligned | None, n: int) -> pa.Array:
     if column is None:
-        return pa.array(np.full(n, -1, dtype=np.int64))
+        return int64_column(np.full(n, -1, dtype=np.int64))
     values, valid = column
     v = np.asarray(values, dtype=np.float64)
     ok = valid & np.isfinite(v)
-    return pa.array(np.where(ok, v, -1).astype(np.int64))
+    return int64_column(np.where(ok, v, -1).astype(np.int64))
 
 
 def iter_frames(
@@ -215,9 +216,9 @@ def _frame_columns(
 
     frame = start + np.arange(n, dtype=np.int64)
     cols: dict[str, pa.Array] = {
-        "trial_id": pa.array([trial_id] * n, type=pa.string()),
-        "frame": pa.array(frame),
-        "t_s": pa.array(frame / rate_hz if np.isfinite(rate_hz) else np.zeros(n)),
+        "trial_id": repeated_string(trial_id, n),
+        "frame": int64_column(frame),
+        "t_s": float64_column(frame / rate_hz if np.isfinite(rate_hz) else np.zeros(n)),
     }
     for c in ("px", "py", "pz", "qx", "qy", "qz", "qw"):
         cols[f"master_{c}"] = _float_column(get("master_pose", c), n)

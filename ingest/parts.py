@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import pyarrow as pa
 
+from preshape.arrow import table_from_rows
 from preshape.ingest.frames import estimate_rate_hz, iter_frames
 from preshape.tables import CONFIGURATIONS, EVENTS, TRIALS, design_fields
 
@@ -187,7 +188,7 @@ class PartWriter:
             ("events", self.events, EVENTS),
             ("configurations", self.configurations, CONFIGURATIONS),
         ):
-            _write_table(self.folder / f"{name}.arrow", pa.Table.from_pylist(rows, schema=schema))
+            _write_table(self.folder / f"{name}.arrow", table_from_rows(rows, schema))
         _write_table(self.folder / _REPORT, report)
 
     def abort(self) -> None:

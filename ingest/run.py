@@ -23,11 +23,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from preshape.arrow import int64_column, repeated_string, string_column, table_from_rows
 from preshape.ingest.detect import LogSource, Problem, discover
 from preshape.ingest.errors import IngestError
 from preshape.ingest.logfile import LogResult, ingest_log
@@ -205,7 +207,7 @@ def _ingest_one(
             return FileOutcome(rel, source.format, "failed", message)
         status, error = _reconcile(result)
         rows = _report_rows(rel, source.format, sha, result, error, status)
-        writer.close(pa.Table.from_pylist(rows, schema=INGEST_REPORT))
+        writer.close(table_from_rows(rows, INGEST_REPORT))
         with contextlib.suppress(FileNotFoundError):
             shutil.rmtree(final)
         os.replace(tmp, final)
@@ -227,7 +229,7 @@ def _conform_frames(table: pa.Table, schema: pa.Schema) -> pa.Table:
 def _without(table: pa.Table, dropped: set[str]) -> pa.Table:
     if not dropped or not len(table):
         return table
-    keep = pc.invert(pc.is_in(table.column("trial_id"), value_set=pa.array(sorted(dropped))))
+    keep = pc.invert(pc.is_in(table.column("trial_id"), value_set=string_column(sorted(dropped))))
     return table.filter(keep)
 
 
@@ -246,10 +248,16 @@ def _trial_order(trials: list[pa.Table]) -> list[tuple[int, str]]:
 
 def _in_order(tables: list[pa.Table], order: list[tuple[int, str]]) -> list[pa.Table]:
     """Rows of per-part tables regrouped by trial in ``order`` (row order kept within a trial)."""
+    rows_of: dict[int, dict[str, list[int]]] = {}
     out = []
     for part, trial_id in order:
-        table = tables[part]
-        out.append(table.filter(pc.equal(table.column("trial_id"), trial_id)))
+        if part not in rows_of:
+            index: dict[str, list[int]] = {}
+            for row, key in enumerate(tables[part].column("trial_id").to_pylist()):
+                index.setdefault(key, []).append(row)
+            rows_of[part] = index
+        rows = np.asarray(rows_of[part].get(trial_id, []), dtype=np.int64)
+        out.append(tables[part].take(int64_column(rows)))
     return out
 
 
@@ -431,7 +439,7 @@ def _drop_duplicates(
         if row["topic"] is None:
             row["error"] = outcome.error
             row["status"] = outcome.status
-    return pa.Table.from_pylist(rows, schema=INGEST_REPORT)
+    return table_from_rows(rows, INGEST_REPORT)
 
 
 def _part_key(source: LogSource, rel: str, topic_map: TopicMap, study: str) -> tuple[str, str]:
@@ -616,9 +624,8 @@ def _ingest_locked(
             if isinstance(entry, Problem):
                 outcome = FileOutcome(rel, "", "failed", entry.message)
                 reports.append(
-                    pa.Table.from_pylist(
-                        _report_rows(rel, "", "", None, entry.message, "failed"),
-                        schema=INGEST_REPORT,
+                    table_from_rows(
+                        _report_rows(rel, "", "", None, entry.message, "failed"), INGEST_REPORT
                     )
                 )
             else:
@@ -639,7 +646,7 @@ def _ingest_locked(
                         int(pc.sum(frames.column(0)).as_py() or 0),
                         cached_status=cached.get("status"),
                     )
-                    status_col = pa.array(["skipped"] * len(report), type=pa.string())
+                    status_col = repeated_string("skipped", len(report))
                     report = report.set_column(
                         report.schema.get_field_index("status"), "status", status_col
                     )
@@ -648,9 +655,9 @@ def _ingest_locked(
                     report = (
                         read_part_table(part, "report")
                         if outcome.status != "failed"
-                        else pa.Table.from_pylist(
+                        else table_from_rows(
                             _report_rows(rel, entry.format, sha, None, outcome.error, "failed"),
-                            schema=INGEST_REPORT,
+                            INGEST_REPORT,
                         )
                     )
                 # the manifest keeps the log's own result; clashes with other logs are per run
