@@ -7,6 +7,8 @@ arrays and use nothing else of pandas, so they build the columns here, with
 ``pyarrow.Array.from_buffers``: the same arrays (types, values and validity; a null slot's
 value is not part of an Arrow array's equality nor of a Parquet file), without that import.
 
+:func:`to_numpy` is the way back (``to_numpy`` of pyarrow imports pandas too).
+
 The data buffer of a column is the numpy array's own memory (kept alive by the Arrow buffer),
 so the caller must not change the array afterwards; the functions copy where they convert.
 """
@@ -26,6 +28,7 @@ __all__ = [
     "repeated_string",
     "string_column",
     "table_from_rows",
+    "to_numpy",
 ]
 
 
@@ -140,3 +143,68 @@ def table_from_rows(rows: list[dict[str, object]], schema: pa.Schema) -> pa.Tabl
             _checked(values, field.name, (bool, np.bool_), "a bool")
             columns.append(bool_column([bool(v) for v in values], valid))
     return pa.Table.from_arrays(columns, schema=schema)
+
+
+#: the numpy dtype of each primitive Arrow type :func:`to_numpy` reads from its buffers
+_NUMPY_OF = {
+    pa.int8(): np.int8,
+    pa.int16(): np.int16,
+    pa.int32(): np.int32,
+    pa.int64(): np.int64,
+    pa.uint8(): np.uint8,
+    pa.uint16(): np.uint16,
+    pa.uint32(): np.uint32,
+    pa.uint64(): np.uint64,
+    pa.float32(): np.float32,
+    pa.float64(): np.float64,
+}
+
+
+def _bits(buf: pa.Buffer | None, offset: int, n: int) -> NDArray[np.bool_] | None:
+    """A bitmap (least significant bit first) as n booleans from bit ``offset``."""
+    if buf is None:
+        return None
+    bits = np.unpackbits(np.frombuffer(buf, dtype=np.uint8), bitorder="little")
+    return bits[offset : offset + n].astype(bool)
+
+
+def _chunk_values(chunk: pa.Array) -> tuple[np.ndarray, NDArray[np.bool_] | None]:
+    """A primitive or boolean chunk's values and validity (None: no nulls), from its buffers."""
+    validity, data = chunk.buffers()[:2]
+    n, off = len(chunk), chunk.offset
+    valid = _bits(validity, off, n) if chunk.null_count else None
+    if chunk.type == pa.bool_():
+        values = _bits(data, off, n)
+        return (np.zeros(n, dtype=bool) if values is None else values), valid
+    dtype = np.dtype(_NUMPY_OF[chunk.type])
+    if data is None:
+        return np.zeros(n, dtype=dtype), valid
+    return np.frombuffer(data, dtype=dtype, count=off + n)[off:].copy(), valid
+
+
+def to_numpy(column: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    """``column.to_numpy(zero_copy_only=False)`` without pyarrow's pandas import, for numeric,
+    boolean and string columns (others go through pyarrow): the same dtype and values, so
+    nulls are NaN in a float column, make an integer column float64 with NaN, and are None in
+    a boolean (then object) or string column (object arrays of str). Always a new array."""
+    kind = column.type
+    if kind == pa.string() or kind == pa.large_string():
+        out = np.empty(len(column), dtype=object)
+        out[:] = column.to_pylist()
+        return out
+    if kind != pa.bool_() and kind not in _NUMPY_OF:
+        return np.asarray(column.to_numpy(zero_copy_only=False))
+    chunks = column.chunks if isinstance(column, pa.ChunkedArray) else [column]
+    parts = [_chunk_values(c) for c in chunks]
+    empty = np.dtype(bool if kind == pa.bool_() else _NUMPY_OF[kind])
+    values = np.concatenate([v for v, _ in parts]) if parts else np.zeros(0, dtype=empty)
+    if not column.null_count:
+        return values
+    valid = np.concatenate([np.ones(len(v), bool) if m is None else m for v, m in parts])
+    if kind == pa.bool_():
+        out = values.astype(object)
+        out[~valid] = None
+        return out
+    out = values.astype(np.float64) if values.dtype.kind in "iu" else values
+    out[~valid] = np.nan
+    return out

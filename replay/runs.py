@@ -23,6 +23,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from preshape import __version__
+from preshape.arrow import (
+    bool_column,
+    float64_column,
+    int64_column,
+    repeated_string,
+    table_from_rows,
+)
 from preshape.io import atomic_dir
 from preshape.replay.errors import ReplayError
 from preshape.replay.types import TrialResult
@@ -33,6 +40,12 @@ __all__ = ["RunSummary", "frames_table", "git_revision", "read_run_meta", "write
 _DIVERGENCE = ("max_q_divergence_rad", "max_gripper_divergence_rad", "intention_agreement")
 #: columns whose NaN means "not defined this frame" (no intention decided): written as null
 _NULL_WHEN_NAN = ("omega_d_x", "omega_d_y", "omega_d_z")
+#: per column type of the replay frames: the numpy kinds accepted and the column builder
+_COLUMN_BUILDERS = {
+    "double": ("fiu", float64_column),
+    "int64": ("iu", int64_column),
+    "bool": ("b", bool_column),
+}
 
 
 @dataclass(frozen=True)
@@ -72,7 +85,7 @@ def frames_table(result: TrialResult, n_configurations: int) -> pa.Table:
     columns: list[pa.Array] = []
     for fld in schema:
         if fld.name == "trial_id":
-            columns.append(pa.array([result.trial_id] * n, type=pa.string()))
+            columns.append(repeated_string(result.trial_id, n))
             continue
         values = result.frames.get(fld.name)
         if values is None or len(values) != n:
@@ -80,8 +93,14 @@ def frames_table(result: TrialResult, n_configurations: int) -> pa.Table:
                 f"trial {result.trial_id!r}: frame column {fld.name!r} missing or not {n} long"
             )
         arr = np.asarray(values)
-        mask = np.isnan(arr) if fld.name in _NULL_WHEN_NAN else None
-        columns.append(pa.array(arr, type=fld.type, mask=mask))
+        kinds, build = _COLUMN_BUILDERS[str(fld.type)]
+        if arr.dtype.kind not in kinds:
+            raise ReplayError(
+                f"trial {result.trial_id!r}: frame column {fld.name!r} holds {arr.dtype}, "
+                f"expected {fld.type}"
+            )
+        valid = ~np.isnan(arr) if fld.name in _NULL_WHEN_NAN else None
+        columns.append(build(arr, valid))
     return pa.Table.from_arrays(columns, schema=schema)
 
 
@@ -90,19 +109,22 @@ def _nan_to_none(x: float | None) -> float | None:
 
 
 def _trials_table(rows: list[TrialResult]) -> pa.Table:
-    data: dict[str, list[Any]] = {f.name: [] for f in REPLAY_TRIALS}
+    records: list[dict[str, object]] = []
     for r in rows:
-        data["trial_id"].append(r.trial_id)
-        data["replay_mode"].append(r.replay_mode)
-        data["status"].append(r.status)
-        data["error"].append(r.error)
-        data["n_frames"].append(int(r.n_frames))
-        data["duration_s"].append(float(r.duration_s))
-        data["completed"].append(r.completed)
+        record: dict[str, object] = {
+            "trial_id": r.trial_id,
+            "replay_mode": r.replay_mode,
+            "status": r.status,
+            "error": r.error,
+            "n_frames": int(r.n_frames),
+            "duration_s": float(r.duration_s),
+            "completed": None if r.completed is None else bool(r.completed),
+            "seed": None if r.seed is None else int(r.seed),
+        }
         for key in _DIVERGENCE:
-            data[key].append(_nan_to_none(r.divergence.get(key)))
-        data["seed"].append(None if r.seed is None else int(r.seed))
-    return pa.Table.from_pydict(data, schema=REPLAY_TRIALS)
+            record[key] = _nan_to_none(r.divergence.get(key))
+        records.append(record)
+    return table_from_rows(records, REPLAY_TRIALS)
 
 
 def git_revision(start: str | os.PathLike[str] | None = None) -> str | None:

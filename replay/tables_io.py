@@ -24,7 +24,9 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
+from preshape.arrow import to_numpy
 from preshape.model import GraspConfigurations, ModelError, quat_to_matrix
+from preshape.parquet import read_trial_rows
 from preshape.replay.errors import ReplayError
 from preshape.replay.types import LoggedTrial, OpenLoopTrial
 
@@ -89,9 +91,11 @@ def _table_path(tables_dir: str | os.PathLike[str], name: str) -> Path:
     return path
 
 
-def _read(path: Path, **kwargs: Any) -> pa.Table:
+def _read(
+    path: Path, trial_ids: Sequence[str] | None = None, columns: Sequence[str] | None = None
+) -> pa.Table:
     try:
-        return pq.read_table(path, **kwargs)
+        return read_trial_rows(path, trial_ids, columns)
     except (OSError, pa.ArrowInvalid) as exc:
         raise ReplayError(f"{path}: cannot read ({exc})") from exc
 
@@ -130,11 +134,11 @@ def load_configurations(
     path = Path(tables_dir) / "configurations.parquet"
     if not path.is_file():
         return {}
-    table = _read(path, filters=[("trial_id", "in", list(trial_ids))] if trial_ids else None)
+    table = _read(path, list(trial_ids) if trial_ids else None)
     if table.num_rows == 0:
         return {}
     table = table.sort_by([("trial_id", "ascending"), ("index", "ascending")])
-    cols = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
+    cols = {name: to_numpy(table.column(name)) for name in table.column_names}
     out: dict[str, GraspConfigurations] = {}
     ids = cols["trial_id"]
     for tid in dict.fromkeys(ids.tolist()):
@@ -300,10 +304,10 @@ def load_planned(
     missing = [c for c in _FRAME_COLUMNS if c not in available]
     if missing:
         raise ReplayError(f"{path}: missing column(s) {missing}")
-    frames = _read(path, columns=_FRAME_COLUMNS, filters=[("trial_id", "in", selected)])
+    frames = _read(path, selected, _FRAME_COLUMNS)
     order = pc.sort_indices(frames, [("trial_id", "ascending"), ("frame", "ascending")])
     frames = frames.take(order)
-    cols = {n: frames.column(n).to_numpy(zero_copy_only=False) for n in frames.column_names}
+    cols = {n: to_numpy(frames.column(n)) for n in frames.column_names}
     ids = cols["trial_id"]
     bounds = {}
     if len(ids):

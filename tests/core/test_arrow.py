@@ -1,5 +1,6 @@
-"""``preshape.arrow``: the buffer-built columns equal pyarrow's own conversions (values, nulls,
-types, and the Parquet file they make), and the ingest that uses them never imports pandas."""
+"""``preshape.arrow`` and ``preshape.parquet``: the buffer-built columns, the way back to numpy
+and the rows read by trial id equal pyarrow's own conversions and readers (values, nulls, types,
+the Parquet file they make), and the ingest and the replay that use them never import pandas."""
 
 from __future__ import annotations
 
@@ -23,7 +24,9 @@ from preshape.arrow import (
     repeated_string,
     string_column,
     table_from_rows,
+    to_numpy,
 )
+from preshape.parquet import read_trial_rows
 
 _n = st.integers(0, 70)
 
@@ -123,29 +126,102 @@ def test_a_mask_of_another_length_is_refused() -> None:
         int64_column(np.zeros((2, 2)))
 
 
-def test_the_ingest_of_a_log_never_imports_pandas(tmp_path: Path) -> None:
-    """pyarrow imports pandas (0.2-0.3 s, ~45 MB per process) the first time ``pa.array``
-    converts anything; the ingest builds its columns from buffers and must stay without it."""
+_TYPES = {
+    "int64": (pa.int64(), st.integers(-(2**63), 2**63 - 1)),
+    "int32": (pa.int32(), st.integers(-(2**31), 2**31 - 1)),
+    "float64": (pa.float64(), st.floats()),
+    "bool": (pa.bool_(), st.booleans()),
+    "string": (pa.string(), st.text(max_size=5)),
+}
+
+
+@settings(max_examples=80, deadline=None)
+@given(data=st.data(), kind=st.sampled_from(sorted(_TYPES)), nulls=st.booleans())
+def test_to_numpy_equals_pyarrows_for_chunks_slices_and_nulls(
+    data: st.DataObject, kind: str, nulls: bool
+) -> None:
+    arrow_type, values = _TYPES[kind]
+    element = (st.none() | values) if nulls else values
+    chunks = data.draw(st.lists(st.lists(element, max_size=20), max_size=4))
+    arrays = [pa.array(c, type=arrow_type) for c in chunks]
+    cut = data.draw(st.integers(0, 3))
+    arrays = [a.slice(min(cut, len(a))) for a in arrays]  # chunks that start at an offset
+    for column in (pa.chunked_array(arrays, type=arrow_type), *arrays):
+        ours, theirs = to_numpy(column), column.to_numpy(zero_copy_only=False)
+        assert ours.dtype == theirs.dtype
+        assert ours.shape == theirs.shape
+        if ours.dtype.kind == "f":
+            assert ours.tobytes() == theirs.tobytes() or np.array_equal(
+                ours, theirs, equal_nan=True
+            )
+        else:
+            assert ours.tolist() == theirs.tolist()
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    ids=st.lists(
+        st.sampled_from([f"S0{i}-t-{k:03d}" for i in range(3) for k in range(4)]),
+        min_size=1,
+        max_size=40,
+    ),
+    rows_per_group=st.integers(1, 9),
+    wanted=st.lists(
+        st.sampled_from(["S00-t-000", "S01-t-002", "S02-t-003", "none"]), min_size=1, max_size=3
+    ),
+    pick=st.sampled_from([None, ["x"], ["x", "trial_id"]]),
+)
+def test_reading_some_trials_equals_read_table_with_a_filter(
+    tmp_path_factory: pytest.TempPathFactory,
+    ids: list[str],
+    rows_per_group: int,
+    wanted: list[str],
+    pick: list[str] | None,
+) -> None:
+    """Row groups pruned by their statistics, then filtered: the rows, order, columns and
+    schema (metadata too) of ``read_table`` with the same filter."""
+    path = tmp_path_factory.mktemp("pq") / "t.parquet"
+    table = pa.table({"trial_id": ids, "x": np.arange(len(ids), dtype=np.float64)})
+    table = table.replace_schema_metadata({b"k": b"v"})
+    pq.write_table(table, path, row_group_size=rows_per_group)
+    ours = read_trial_rows(path, wanted, pick)
+    theirs = pq.read_table(path, columns=pick, filters=[("trial_id", "in", wanted)])
+    assert ours.schema.equals(theirs.schema, check_metadata=True)
+    assert ours.equals(theirs)
+    assert read_trial_rows(path).equals(pq.read_table(path))
+    assert read_trial_rows(path, [], pick).equals(theirs.slice(0, 0))  # read_table refuses []
+    with pytest.raises(pa.ArrowInvalid, match="nope"):
+        read_trial_rows(path, wanted, ["nope"])
+
+
+def test_the_ingest_and_the_replay_never_import_pandas(tmp_path: Path) -> None:
+    """pyarrow imports pandas (0.2-0.3 s, ~45 MB per process) the first time ``pa.array``,
+    ``to_numpy`` or ``pyarrow.dataset`` (``read_table`` with filters) is used: the ingest and
+    the replay, whose worker processes use nothing else of pandas, must stay without it."""
+    from preshape.cli import main
     from tests.ingest.fixtures import TrialSpec, write_log
 
     logs = tmp_path / "logs"
-    write_log(
-        logs / "a.mcap",
-        [
-            TrialSpec("S01-test-000"),
-            TrialSpec("S01-test-001", trial_index=1, t0_ns=1_700_000_010_000_000_000),
-        ],
-    )
-    write_log(logs / "b.mcap", [TrialSpec("S02-test-000", subject="S02")], "mcap")
+    second = TrialSpec("S01-test-001", trial_index=1, t0_ns=1_700_000_010_000_000_000)
+    write_log(logs / "a.mcap", [TrialSpec("S01-test-000"), second])
+    train = [
+        TrialSpec(f"S02-train-00{k}", subject="S02", phase="train", target=target, trial_index=k,
+                  t0_ns=1_700_000_000_000_000_000 + k * 10_000_000_000)
+        for k, target in enumerate(("knob", "plate"))
+    ]  # fmt: skip
+    write_log(logs / "b.mcap", train)
+    tables, model = tmp_path / "tables", tmp_path / "hmm.json"
+    assert main(["ingest", str(logs), "--out", str(tables), "--quiet"]) == 0
+    assert main(["train", "--tables", str(tables), "--out", str(model)]) == 0
     code = (
-        "import sys; from pathlib import Path\n"
-        "from preshape.ingest.run import ingest_paths\n"
-        "from preshape.ingest.topicmap import load_topic_map\n"
-        f"s = ingest_paths([Path({str(logs)!r})], Path({str(tmp_path / 'tables')!r}),"
-        " load_topic_map('default'), progress=False)\n"
-        "assert s.all_ingested and s.n_frames > 0, s\n"
+        "import sys\n"
+        "from preshape.cli import main\n"
+        f"assert main(['ingest', {str(logs)!r}, '--out', {str(tmp_path / 'again')!r},"
+        " '--quiet']) == 0\n"
+        f"assert main(['replay', '--all', '--tables', {str(tables)!r}, '--model', {str(model)!r},"
+        f" '--out', {str(tmp_path / 'replay')!r}, '--executor', 'sequential']) == 0\n"
         "print(sorted(m for m in sys.modules if m.split('.')[0] == 'pandas')[:3])\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == "[]"
+    assert done.stdout.strip().splitlines()[-1] == "[]"
