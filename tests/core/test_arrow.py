@@ -31,6 +31,21 @@ from preshape.parquet import read_trial_rows
 _n = st.integers(0, 70)
 
 
+def _same(ours: pa.Array | pa.ChunkedArray, theirs: pa.Array | pa.ChunkedArray) -> None:
+    """Equal type, validity and, bit for bit, the values in valid slots (``equals`` would
+    call two NaNs different)."""
+    assert ours.type == theirs.type
+    assert ours.null_count == theirs.null_count
+    assert ours.is_valid().equals(theirs.is_valid())
+    kept = np.asarray(ours.is_valid(), dtype=bool)
+    a, b = (np.asarray(x.to_numpy(zero_copy_only=False))[kept] for x in (ours, theirs))
+    assert a.dtype == b.dtype
+    if a.dtype.kind == "O":
+        assert a.tolist() == b.tolist()
+    else:
+        assert a.tobytes() == b.tobytes()
+
+
 def _parquet(table: pa.Table) -> bytes:
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="zstd")
@@ -52,13 +67,7 @@ def test_numeric_and_bool_columns_equal_pyarrows(data: st.DataObject, n: int, ma
     ]
     for ours, theirs in pairs:
         ours.validate(full=True)
-        assert ours.type == theirs.type
-        assert ours.null_count == theirs.null_count
-        assert ours.is_valid().equals(theirs.is_valid())
-        kept = np.asarray(ours.is_valid(), dtype=bool)
-        a, b = (np.asarray(x.to_numpy(zero_copy_only=False))[kept] for x in (ours, theirs))
-        assert a.dtype == b.dtype
-        assert a.tobytes() == b.tobytes()  # bit for bit: NaN is a value, not equal to itself
+        _same(ours, theirs)
     ours_t = pa.table({str(i): p[0] for i, p in enumerate(pairs)})
     theirs_t = pa.table({str(i): p[1] for i, p in enumerate(pairs)})
     assert _parquet(ours_t) == _parquet(theirs_t)
@@ -99,7 +108,8 @@ def test_a_table_from_rows_equals_from_pylist(rows: list[dict[str, object]]) -> 
     ours.validate(full=True)
     theirs = pa.Table.from_pylist(rows, schema=_SCHEMA)
     assert ours.schema.equals(theirs.schema, check_metadata=True)
-    assert ours.equals(theirs)
+    for name in _SCHEMA.names:
+        _same(ours.column(name), theirs.column(name))
     assert _parquet(ours) == _parquet(theirs)
 
 
