@@ -208,9 +208,11 @@ class PartWriter:
 class PartFrames:
     """The frames of several parts, found by (part, trial) and read one part at a time.
 
-    Scanning reads only the trial id of each record batch; a part's file is opened again when
-    its batches are wanted, and only the last one opened is kept open (the assembly reads the
-    parts mostly in order), so a study of thousands of logs never holds thousands of files.
+    Scanning reads only the trial id of each record batch: that column alone is read and
+    decompressed (reading the whole batches took 0.9-1.3 s of a 320-log ingest). A part's file
+    is opened again when its batches are wanted, and only the last one opened is kept open
+    (the assembly reads the parts mostly in order), so a study of thousands of logs never holds
+    thousands of files.
     A batch is read from the file, not memory-mapped: the pages of a mapped file stay resident
     while it is open, and the batches are LZ4-compressed (decompressed into new buffers
     anyway), so mapping only added the file's size to the process's memory (one 1 M-message
@@ -225,13 +227,15 @@ class PartFrames:
         self.n_configurations = 0
         for part, folder in enumerate(parts):
             for path in sorted(folder.glob("frames-*.arrow")):
-                with pa.ipc.open_file(pa.OSFile(str(path))) as reader:
+                with pa.ipc.open_file(pa.OSFile(str(path))) as reader:  # the schema only
                     names = reader.schema.names
-                    n_conf = sum(1 for n in names if n.startswith("obs_"))
-                    self.n_configurations = max(self.n_configurations, n_conf)
-                    column = names.index("trial_id")
+                n_conf = sum(1 for n in names if n.startswith("obs_"))
+                self.n_configurations = max(self.n_configurations, n_conf)
+                # each batch's trial id: only that column is read and decompressed
+                only_id = pa.ipc.IpcReadOptions(included_fields=[names.index("trial_id")])
+                with pa.ipc.open_file(pa.OSFile(str(path)), options=only_id) as reader:
                     for i in range(reader.num_record_batches):
-                        trial_id = reader.get_batch(i).column(column)[0].as_py()
+                        trial_id = reader.get_batch(i).column(0)[0].as_py()
                         self._where.setdefault((part, trial_id), []).append((path, i))
         self._open: tuple[Path, pa.ipc.RecordBatchFileReader] | None = None
 

@@ -219,9 +219,9 @@ def _ingest_one(
 
 def _conform_frames(table: pa.Table, schema: pa.Schema) -> pa.Table:
     """Add null observation columns a part lacks (it had fewer configurations)."""
+    names = set(table.column_names)  # once: column_names builds a new list at each call
     arrays = [
-        table.column(f.name) if f.name in table.column_names else pa.nulls(len(table), f.type)
-        for f in schema
+        table.column(f.name) if f.name in names else pa.nulls(len(table), f.type) for f in schema
     ]
     return pa.Table.from_arrays(arrays, schema=schema)
 
