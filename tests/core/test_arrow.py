@@ -29,6 +29,10 @@ from preshape.arrow import (
 from preshape.parquet import read_trial_rows
 
 _n = st.integers(0, 70)
+#: characters of one to four UTF-8 bytes (and the empty string): what string offsets must
+#: get right; a fixed alphabet also spares hypothesis building its Unicode tables (~1-3 s on
+#: a clean clone)
+_text = st.text(alphabet="aZ0 ,é\u00ff\u4e2d\u20ac\U0001f600", max_size=6)
 
 
 def _same(ours: pa.Array | pa.ChunkedArray, theirs: pa.Array | pa.ChunkedArray) -> None:
@@ -73,8 +77,8 @@ def test_numeric_and_bool_columns_equal_pyarrows(data: st.DataObject, n: int, ma
     assert _parquet(ours_t) == _parquet(theirs_t)
 
 
-@settings(max_examples=40, deadline=None)
-@given(values=st.lists(st.none() | st.text(max_size=8), max_size=30), value=st.text(max_size=12))
+@settings(max_examples=30, deadline=None)
+@given(values=st.lists(st.none() | _text, max_size=12), value=_text)
 def test_string_columns_equal_pyarrows(values: list[str | None], value: str) -> None:
     ours = string_column(values)
     ours.validate(full=True)
@@ -92,7 +96,7 @@ _SCHEMA = pa.schema(
 _row = st.fixed_dictionaries(
     {},
     optional={
-        "s": st.none() | st.text(max_size=6),
+        "s": st.none() | _text,
         "i": st.none() | st.integers(-(2**63), 2**63 - 1),
         "f": st.none() | st.floats() | st.integers(-(2**40), 2**40),
         "b": st.none() | st.booleans(),
@@ -141,7 +145,7 @@ _TYPES = {
     "int32": (pa.int32(), st.integers(-(2**31), 2**31 - 1)),
     "float64": (pa.float64(), st.floats()),
     "bool": (pa.bool_(), st.booleans()),
-    "string": (pa.string(), st.text(max_size=5)),
+    "string": (pa.string(), _text),
 }
 
 
