@@ -47,7 +47,14 @@ def read_trial_rows(
     ids)])``. Errors are pyarrow's (``OSError``, ``pyarrow.ArrowInvalid``); a column the file
     lacks is an ``ArrowInvalid`` that names it.
     """
-    pf = pq.ParquetFile(path)
+    with pq.ParquetFile(path) as pf:  # closed at once, not when collected
+        return _read(pf, trial_ids, columns)
+
+
+def _read(
+    pf: pq.ParquetFile, trial_ids: Iterable[str] | None, columns: Sequence[str] | None
+) -> pa.Table:
+    """:func:`read_trial_rows` of an open file."""
     names = pf.schema_arrow.names
     missing = [c for c in columns or () if c not in names]
     if missing:
