@@ -108,11 +108,16 @@ def string_column(values: Sequence[object], name: str = "") -> pa.Array:
     return pa.Array.from_buffers(pa.string(), len(values), buffers, null_count=nulls)
 
 
+_BOOLS = (bool, np.bool_)
+
+
 def _checked(values: list[object], name: str, kinds: tuple[type, ...], what: str) -> None:
-    """Every value is None or one of ``kinds`` (a bool is not a number here)."""
+    """Every value is None or one of ``kinds``; a bool only where ``kinds`` are the bools
+    (``bool`` is an ``int`` to Python, not a number of a column here)."""
     for v in values:
-        is_bool = isinstance(v, (bool, np.bool_))
-        if v is not None and (not isinstance(v, kinds) or (is_bool and what != "a bool")):
+        if v is None:
+            continue
+        if not isinstance(v, kinds) or (isinstance(v, _BOOLS) and kinds != _BOOLS):
             raise TypeError(f"column {name!r}: expected {what} or None, got {type(v).__name__}")
 
 
@@ -140,7 +145,7 @@ def table_from_rows(rows: list[dict[str, object]], schema: pa.Schema) -> pa.Tabl
             data = np.array([0 if v is None else v for v in values], dtype=np.int64)
             columns.append(int64_column(data, valid))
         else:
-            _checked(values, field.name, (bool, np.bool_), "a bool")
+            _checked(values, field.name, _BOOLS, "a bool")
             columns.append(bool_column([bool(v) for v in values], valid))
     return pa.Table.from_arrays(columns, schema=schema)
 
