@@ -28,8 +28,8 @@ def shared_data() -> Path:
 
 class _SharedCluster:
     """One Dask cluster for the tests that use :func:`dask_scheduler`, started by the first of
-    them and closed after the last (:func:`pytest_runtest_teardown`): an idle cluster's
-    processes still take CPU time from the tests that run after it."""
+    them and closed after the last test of their group (:func:`pytest_runtest_teardown`): an
+    idle cluster's processes still take CPU time from the tests that run after it."""
 
     def __init__(self) -> None:
         self._stack: contextlib.ExitStack | None = None
@@ -68,9 +68,14 @@ def dask_scheduler() -> str:
 
 
 def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> None:
-    """Close the shared cluster once the next test does not use it (the cluster's tests run
-    one after the other: a group of their own)."""
-    if nextitem is None or "dask_scheduler" not in nextitem.fixturenames:
+    """Close the shared cluster once the next test is not in the cluster's group (the files
+    with a test using it run one after the other, as a group of their own).
+
+    Not as soon as the next test does not use it: the group's files mix tests that use the
+    cluster with tests that do not, and a cluster closed at each switch was started six times
+    per run, ~7 s of CPU each (its two workers import the pipeline and load the kernel).
+    """
+    if nextitem is None or _unit(nextitem) != "dask":
         _CLUSTER.close()
 
 
