@@ -35,10 +35,17 @@ help: ## list the targets
 	@if [ -t 1 ] && [ -z "$${NO_COLOR:-}" ]; then on=$$'\033[36m'; off=$$'\033[0m'; else on=; off=; fi; \
 	grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -v on="$$on" -v off="$$off" 'BEGIN {FS = ":.*## "}; {printf "  %s%-14s%s %s\n", on, $$1, off, $$2}'
 
+# The project's own modules, byte-compiled as pip compiles an installed package's: an editable
+# install does not, and with PYTHONDONTWRITEBYTECODE set no process writes them, so each of the
+# pipeline's and the tests' processes would compile the sources again (5 s of `make test`).
+# Incremental: only what changed since is compiled again.
+BYTECODE = $(BIN)/python -m compileall -q -j 0 core $(STAGES)
+
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	@$(BYTECODE)
 	@touch $(STAMP)
 
 setup: $(STAMP) ## create .venv and install the project with its test extra (redone when pyproject.toml changes)
@@ -55,6 +62,7 @@ test: $(STAMP) browser ## run ruff, mypy and the test suite
 	$(BIN)/ruff check --quiet .
 	$(BIN)/ruff format --check --quiet .
 	@$(MAKE) --no-print-directory typecheck
+	@$(BYTECODE)
 	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=15
 
 lint: $(STAMP) ## ruff check and format check, then mypy
@@ -77,6 +85,7 @@ format: $(STAMP) ## apply ruff's fixes and formatter
 	$(BIN)/ruff format .
 
 bench: $(STAMP) ## run every benchmark in bench/ (prints `bench: name = value unit` lines)
+	@$(BYTECODE)
 	$(PRESHAPE) bench
 
 # ---- the pipeline -------------------------------------------------------------------------------
