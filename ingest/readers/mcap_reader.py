@@ -7,12 +7,19 @@ declares (statistics), when the footer is intact. The records are then walked in
 by a small loop of our own rather than the ``mcap`` package's non-seeking ``StreamReader``,
 because that one parses every message-index entry with one read call each (two million calls
 for a million messages) and builds a record object per message, which together cost more than
-decoding the messages. The walk reads each record's opcode and length, skips index records
-unparsed, decompresses chunks (zstd, lz4), checks their CRC when set, and splits their records
-into one batch per chunk with a compiled walk (:func:`_scan_chunk`) that gives the messages as
-offsets into the chunk (:class:`~ingest.readers.raws.Raws`), not one ``bytes`` each; small
-records (schema, channel, metadata, statistics) are parsed in Python with the ``mcap``
-package's layouts.
+decoding the messages. The walk reads each record's opcode and length, decompresses chunks
+(zstd, lz4), checks their CRC when set, and splits their records into one batch per chunk,
+the messages as offsets into the chunk (:class:`~ingest.readers.raws.Raws`), not one ``bytes``
+each; small records (schema, channel, metadata, statistics) are parsed in Python with the
+``mcap`` package's layouts.
+
+A chunk is split by its message index records (the ones after it; :func:`_scan_indexed`, numpy
+only) when they place every message record of the chunk exactly: each listed offset holds a
+message record, the records and the non-message records walked between them tile the chunk
+from its first byte to its last. Anything else (no index, an index that misses, repeats or
+misplaces a message, damage) goes to the compiled walk of every record
+(:func:`ingest.readers.mcap_walk.scan_chunk`), which decides as before. The two give the same
+arrays whenever the index is accepted: the tiling is the walk's own path through the chunk.
 
 Damage: a chunk that fails (CRC, compression, records that do not add up) is skipped and
 reported while the chunks after it are still read; a record stream that ends early (truncated
@@ -40,19 +47,20 @@ from mcap.records import Chunk, Metadata, Statistics
 
 from preshape.ingest.errors import IngestError
 from preshape.ingest.readers.base import BATCH, Batch, Channel, LogReader
-from preshape.ingest.readers.raws import Raws
+from preshape.ingest.readers.raws import Raws, rows_at
 from preshape.ingest.typestores import normalize_type
-from preshape.jit import njit_cached
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
     from pathlib import Path
 
+    from numpy.typing import NDArray
+
 __all__ = ["McapReader"]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
-_OP_STATISTICS, _OP_METADATA, _OP_DATA_END = 0x0B, 0x0C, 0x0F
+_OP_MESSAGE_INDEX, _OP_STATISTICS, _OP_METADATA, _OP_DATA_END = 0x07, 0x0B, 0x0C, 0x0F
 _HEAD = struct.Struct("<BQ")
 _MSG = struct.Struct("<HIQQ")
 _U16 = struct.Struct("<H")
@@ -140,18 +148,23 @@ class McapReader(LogReader):
             key, topic, msgtype, message_encoding, definition, def_encoding
         )
 
-    def _parse_chunk(self, data: bytes) -> Batch:
+    def _parse_chunk(self, data: bytes, indexes: list[bytes]) -> Batch:
         """Split decompressed chunk records; schemas and channels are registered on the way.
 
-        The records are walked by :func:`_scan_chunk` (compiled): messages come back as
-        arrays of channel, log time, offset and length into ``data``, never one ``bytes``
-        each; schema and channel records are parsed here, in order, before a walk error is
-        raised (as a record-by-record walk would have registered them).
+        Messages come back as arrays of channel, log time, offset and length into ``data``,
+        never one ``bytes`` each: from the chunk's message ``indexes`` where they place every
+        message exactly (:func:`_scan_indexed`), else from the compiled walk of every record.
+        Schema and channel records are parsed here, in order, before a walk error is raised
+        (as a record-by-record walk would have registered them).
         """
         buf = np.frombuffer(data, dtype=np.uint8)
-        n, m, err, cids, times, offsets, lengths, others, other_ops = _scan_chunk(
-            buf, self._file_index << 16
-        )
+        base = self._file_index << 16
+        scan = _scan_indexed(buf, base, indexes)
+        if scan is None:
+            from preshape.ingest.readers.mcap_walk import scan_chunk
+
+            scan = scan_chunk(buf, base)
+        n, m, err, cids, times, offsets, lengths, others, other_ops = scan
         try:
             for pos, op in zip(others[:m].tolist(), other_ops[:m].tolist(), strict=True):
                 if op == _OP_CHANNEL:
@@ -161,7 +174,9 @@ class McapReader(LogReader):
         except (struct.error, UnicodeDecodeError) as exc:
             raise _ChunkError(str(exc)) from exc
         if err:
-            raise _ChunkError(_SCAN_ERRORS[err])
+            from preshape.ingest.readers.mcap_walk import SCAN_ERRORS
+
+            raise _ChunkError(SCAN_ERRORS[err])
         return (
             cids[:n].copy(),
             times[:n].copy(),
@@ -219,8 +234,18 @@ class McapReader(LogReader):
             with open(file, "rb") as fh:
                 yield from self._file_batches(fh, file.stat().st_size)
 
+    def _chunk_batch(self, body: bytes, indexes: list[bytes]) -> Iterator[Batch]:
+        """The batch of one chunk record (none when the chunk is skipped as damaged)."""
+        try:
+            batch = self._parse_chunk(self._decompress(_chunk_record(body)), indexes)
+        except Exception as exc:  # zstd, lz4 and parse errors: skip this chunk
+            self.note_damage(f"a chunk was skipped ({type(exc).__name__}: {exc})", "corrupt_chunk")
+            return
+        yield batch
+
     def _file_batches(self, fh: io.BufferedReader, size: int) -> Iterator[Batch]:
-        """Walk the top-level records; message index records are skipped unparsed."""
+        """Walk the top-level records. A chunk is split once the message index records that
+        follow it are read (they are kept unparsed until then, and otherwise skipped)."""
         loose: tuple[list[int], list[int], list[bytes]] = ([], [], [])
         magic = fh.read(8)
         if magic != MCAP_MAGIC:
@@ -228,23 +253,27 @@ class McapReader(LogReader):
             return
         crc = zlib.crc32(magic)
         first = True
+        #: the last chunk record, not yet split, and the message index records after it
+        chunk: bytes | None = None
+        indexes: list[bytes] = []
         while True:
             head = fh.read(9)
+            damage = ""
             if len(head) < 9:
-                self.note_damage(
-                    "record stream ends without a footer (file truncated)", "truncated"
-                )
-                break
-            op, length = _HEAD.unpack(head)
-            if length > size - fh.tell():  # issue 12: never read (allocate) past the file
-                self.note_damage(
-                    f"record of {length} bytes runs past the end of the file (truncated?)",
-                    "truncated",
-                )
-                break
-            body = fh.read(length)
-            if len(body) < length:
-                self.note_damage("record cut short (file truncated)", "truncated")
+                damage = "record stream ends without a footer (file truncated)"
+            else:
+                op, length = _HEAD.unpack(head)
+                if length > size - fh.tell():  # issue 12: never read (allocate) past the file
+                    damage = f"record of {length} bytes runs past the end of the file (truncated?)"
+                else:
+                    body = fh.read(length)
+                    if len(body) < length:
+                        damage = "record cut short (file truncated)"
+            if chunk is not None and (damage or op != _OP_MESSAGE_INDEX):
+                yield from self._chunk_batch(chunk, indexes)
+                chunk, indexes = None, []
+            if damage:
+                self.note_damage(damage, "truncated")
                 break
             if first and op != _OP_HEADER:
                 self.note_damage(f"first record has opcode {op:#x}, expected a header", "truncated")
@@ -263,14 +292,10 @@ class McapReader(LogReader):
                 if loose[0]:
                     yield _batch(loose)
                     loose = ([], [], [])
-                try:
-                    batch = self._parse_chunk(self._decompress(_chunk_record(body)))
-                except Exception as exc:  # zstd, lz4 and parse errors: skip this chunk
-                    self.note_damage(
-                        f"a chunk was skipped ({type(exc).__name__}: {exc})", "corrupt_chunk"
-                    )
-                    continue
-                yield batch
+                chunk = body
+            elif op == _OP_MESSAGE_INDEX:
+                if chunk is not None:
+                    indexes.append(body)
             elif op == _OP_MESSAGE:
                 try:
                     cid, _seq, log_time, _pub = _MSG.unpack_from(body, 0)
@@ -377,67 +402,89 @@ def _batch(loose: tuple[list[int], list[int], list[bytes]]) -> Batch:
     )
 
 
-_INT64_END = np.uint64(2**63)
-#: what a non-zero code of :func:`_scan_chunk` means
-_SCAN_ERRORS = {
-    1: "a record header runs past the chunk end",
-    2: "a record runs past the chunk end",
-    3: "a message record shorter than its fixed fields",
-    4: "a message log time beyond the int64 range",
-}
+#: a message record's opcode, length, channel id, sequence, log time and publish time
+_MESSAGE_HEAD = 31
+_INT64_END = 2**63
+
+#: (n, m, err, cids, times, offsets, lengths, others, other_ops): the walk's result
+#: (:func:`ingest.readers.mcap_walk.scan_chunk`)
+Scan = tuple[int, int, int, "NDArray", "NDArray", "NDArray", "NDArray", "NDArray", "NDArray"]
 
 
-@njit_cached(nogil=True)
-def _scan_chunk(buf, base):  # pragma: no cover - compiled
-    """Walk the records of a decompressed chunk (opcode u8, length u64, body; little-endian).
+def _u64(columns: NDArray[np.uint8]) -> NDArray[np.uint64]:
+    """Little-endian u64 of each row of a (n, 8) byte array."""
+    return np.ascontiguousarray(columns).view("<u8").ravel()
 
-    Returns ``(n, m, err, cids, times, offsets, lengths, others, other_ops)``: the first ``n``
-    entries of the four message arrays (channel id ``base | id``, log time, offset and length
-    of the message data), the body positions and opcodes of the first ``m`` schema and channel
-    records, and an error code (``_SCAN_ERRORS``; 0 when every record fitted). Message index
-    and other records are skipped. The walk stops at the first error.
+
+def _scan_indexed(buf: NDArray[np.uint8], base: int, indexes: list[bytes]) -> Scan | None:
+    """The walk's result for a decompressed chunk, from its message index records, or None
+    when they do not place every message record of the chunk exactly.
+
+    Accepted only when each listed offset holds a message record (opcode 5, at least its fixed
+    fields, a log time within int64) and these records, with the other records walked here in
+    the gaps between them (schemas and channels, before the first message as a rule), tile the
+    chunk from its first byte to its last: that tiling is the path of the record-by-record
+    walk, so the arrays are the walk's. An index that misses a message (one found in a gap),
+    lists one twice or at a place no record starts, or a chunk without an index, is None.
+    Offsets are checked against the chunk before anything is gathered.
     """
     end = buf.shape[0]
-    cids = np.empty(end // 31 + 1, dtype=np.int64)  # a message record is at least 31 bytes
-    times = np.empty_like(cids)
-    offsets = np.empty_like(cids)
-    lengths = np.empty_like(cids)
-    others = np.empty(end // 9 + 1, dtype=np.int64)
-    other_ops = np.empty_like(others)
-    n = 0
-    m = 0
-    err = 0
-    pos = 0
-    while pos < end:
-        if end - pos < 9:
-            err = 1
-            break
-        op = buf[pos]
-        length = np.uint64(0)
-        for k in range(8):
-            length |= np.uint64(buf[pos + 1 + k]) << np.uint64(8 * k)
-        body = pos + 9
-        if length > np.uint64(end - body):
-            err = 2
-            break
-        if op == 5:
-            if length < np.uint64(22):
-                err = 3
-                break
-            t = np.uint64(0)
-            for k in range(8):
-                t |= np.uint64(buf[body + 6 + k]) << np.uint64(8 * k)
-            if t >= _INT64_END:
-                err = 4
-                break
-            cids[n] = base | (np.int64(buf[body]) | (np.int64(buf[body + 1]) << 8))
-            times[n] = np.int64(t)
-            offsets[n] = body + 22
-            lengths[n] = np.int64(length) - 22
-            n += 1
-        elif op == 3 or op == 4:
-            others[m] = body
-            other_ops[m] = np.int64(op)
-            m += 1
-        pos = int(body + np.int64(length))
-    return n, m, err, cids, times, offsets, lengths, others, other_ops
+    listed = []
+    for body in indexes:
+        if len(body) < 6:
+            return None
+        (nbytes,) = _U32.unpack_from(body, 2)
+        if nbytes % 16 or 6 + nbytes > len(body):
+            return None
+        # (log time, offset) pairs: the offsets are the odd u64s
+        listed.append(np.frombuffer(body, dtype="<u8", count=nbytes // 8, offset=6)[1::2])
+    if not listed:
+        return None
+    raw = np.sort(np.concatenate(listed))
+    if not raw.size or int(raw[-1]) > end - _MESSAGE_HEAD:
+        return None
+    offsets = raw.astype(np.int64)
+    head = rows_at(buf, offsets, _MESSAGE_HEAD)
+    lengths = _u64(head[:, 1:9])
+    times = _u64(head[:, 15:23])
+    if (
+        (head[:, 0] != _OP_MESSAGE).any()
+        or (lengths < 22).any()
+        or (lengths > end).any()
+        or (times >= np.uint64(_INT64_END)).any()
+    ):
+        return None
+    record_ends = offsets + 9 + lengths.astype(np.int64)
+    # gap k runs from the end of message record k-1 (the chunk's start for k = 0) to the
+    # start of record k (the chunk's end after the last)
+    gap_starts = np.concatenate(([0], record_ends))
+    gap_ends = np.concatenate((offsets, [end]))
+    if (gap_ends < gap_starts).any():
+        return None  # records that overlap, or one listed twice
+    others: list[int] = []
+    other_ops: list[int] = []
+    for k in np.flatnonzero(gap_ends > gap_starts).tolist():
+        pos, stop = int(gap_starts[k]), int(gap_ends[k])
+        while pos < stop:
+            if stop - pos < 9:
+                return None
+            op, length = _HEAD.unpack_from(buf.data, pos)
+            at = pos + 9
+            if length > stop - at or op == _OP_MESSAGE:
+                return None  # a record across the next listed one, or an unlisted message
+            if op in (_OP_SCHEMA, _OP_CHANNEL):
+                others.append(at)
+                other_ops.append(op)
+            pos = at + length
+    cids = (head[:, 9].astype(np.int64) | (head[:, 10].astype(np.int64) << 8)) | base
+    return (
+        len(offsets),
+        len(others),
+        0,
+        cids,
+        times.astype(np.int64),
+        offsets + 9 + 22,
+        lengths.astype(np.int64) - 22,
+        np.array(others, dtype=np.int64),
+        np.array(other_ops, dtype=np.int64),
+    )

@@ -5,8 +5,12 @@ A decompressed MCAP chunk holds thousands of messages back to back. Slicing each
 much as reading the whole file: a million small allocations per million messages. ``Raws``
 keeps the chunk buffers and, per message, which buffer, the offset and the length, so routing
 is numpy indexing and the fast path (:mod:`ingest.fastpath`) stacks messages of one length
-into a ``(k, length)`` array with one compiled copy per buffer. A single message is still
-available as ``bytes`` (``raws[i]``), for the messages the library decodes.
+into a ``(k, length)`` array, gathered from each buffer by one fancy index (:func:`rows_at`).
+A single message is still available as ``bytes`` (``raws[i]``), for the messages the library
+decodes.
+
+Nothing here is compiled: a process that ingests a well-formed MCAP never dispatches numba
+(its first dispatch sets up numba's registries, 0.3 s of every ingest process).
 
 A stream that keeps a few messages from many chunks would keep every chunk alive; ``extend``
 therefore copies the messages out into a buffer of their own once the buffers it holds are much
@@ -15,36 +19,73 @@ larger than the messages it refers to.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, overload
 
 import numpy as np
 
-from preshape.jit import gather_bytes, njit_cached
-
 if TYPE_CHECKING:
     from numpy.typing import NDArray
 
-__all__ = ["Raws", "as_raws"]
+__all__ = ["Raws", "as_raws", "gather_ranges", "rows_at"]
 
 #: buffers held beyond this many bytes, and this many times the bytes referred to, are compacted
 _PIN_BYTES = 8 << 20
 _PIN_RATIO = 4
+#: bytes gathered per block by :func:`gather_ranges` (its index takes 8 bytes per byte)
+_GATHER_BLOCK = 1 << 22
 
 
-@njit_cached(nogil=True)
-def _gather_rows(buf, offsets, index, length, out):  # pragma: no cover - compiled
-    """Rows ``index`` of ``out`` get the ``length`` bytes of ``buf`` at ``offsets[index]``.
+def gather_ranges(
+    src: NDArray[np.uint8], starts: NDArray[np.int64], lengths: NDArray[np.int64]
+) -> NDArray[np.uint8]:
+    """The byte ranges ``src[starts[k] : starts[k] + lengths[k]]``, back to back.
 
-    A loop over two views, as :func:`preshape.jit.gather_bytes` (which gathers the messages
-    of varying lengths) and for its reasons.
+    One fancy index per block of ranges holding about :data:`_GATHER_BLOCK` bytes (a range is
+    never split), so the index stays a few tens of MB whatever the total. Every range must lie
+    inside ``src`` (an ``IndexError`` otherwise, never a short copy).
     """
-    for k in range(index.shape[0]):
-        i = index[k]
-        a = out[i]
-        b = buf[offsets[i] : offsets[i] + length]
-        for j in range(min(a.shape[0], b.shape[0])):
-            a[j] = b[j]
+    lengths = np.asarray(lengths, dtype=np.int64)
+    starts = np.asarray(starts, dtype=np.int64)
+    out = np.empty(int(lengths.sum()), dtype=np.uint8)
+    if not out.size:
+        return out
+    if (starts < 0).any() or (starts + lengths > src.shape[0]).any():
+        raise IndexError("a byte range runs outside its buffer")
+    ends = np.cumsum(lengths)
+    marks = np.searchsorted(ends, np.arange(_GATHER_BLOCK, int(ends[-1]), _GATHER_BLOCK), "right")
+    bounds = [0, *np.unique(marks).tolist(), len(lengths)]
+    pos = 0
+    for lo, hi in itertools.pairwise(bounds):
+        if hi <= lo:
+            continue
+        n = lengths[lo:hi]
+        total = int(n.sum())
+        # each byte's source: its range's start, plus its place in the block, less the
+        # block bytes before its range
+        first = np.repeat(starts[lo:hi] - (np.cumsum(n) - n), n)
+        out[pos : pos + total] = src[first + np.arange(total)]
+        pos += total
+    return out
+
+
+def rows_at(src: NDArray[np.uint8], offsets: NDArray[np.int64], length: int) -> NDArray[np.uint8]:
+    """The ``length`` bytes at each of ``offsets`` in ``src``, stacked as ``(k, length)``.
+
+    ``src`` is seen as one ``length``-byte item starting at every byte (a stride-1 view of
+    ``V{length}`` items), and the items are gathered by one fancy index: a ``memcpy`` of
+    ``length`` bytes each, twice as fast here as rows of a 2-D sliding window. Every row must
+    lie inside ``src`` (an ``IndexError`` otherwise).
+    """
+    if length < 1 or not len(offsets):
+        return np.empty((len(offsets), max(length, 0)), dtype=np.uint8)
+    if src.shape[0] < length or int(offsets.min()) < 0:
+        raise IndexError("a row runs outside its buffer")
+    items = np.ndarray(
+        (src.shape[0] - length + 1,), dtype=np.dtype((np.void, length)), buffer=src, strides=(1,)
+    )
+    return items[offsets].view(np.uint8).reshape(len(offsets), length)
 
 
 _EMPTY = np.zeros(0, dtype=np.int64)
@@ -192,31 +233,30 @@ class Raws(Sequence[bytes]):
     def joined(self) -> NDArray[np.uint8]:
         """Every message back to back, as one uint8 array."""
         self._settle()
-        out = np.empty(int(self._lengths.sum()), dtype=np.uint8)
-        pos = 0
         views = self._views()
         # runs of messages from the same buffer, in order
         cuts = np.flatnonzero(np.diff(self._which)) + 1
-        for lo, hi in zip([0, *cuts.tolist()], [*cuts.tolist(), len(self._which)], strict=True):
-            if hi > lo:
-                b = int(self._which[lo])
-                pos = gather_bytes(views[b], self._offsets[lo:hi], self._lengths[lo:hi], out, pos)
-        return out
+        parts = [
+            gather_ranges(views[int(self._which[lo])], self._offsets[lo:hi], self._lengths[lo:hi])
+            for lo, hi in zip([0, *cuts.tolist()], [*cuts.tolist(), len(self._which)], strict=True)
+            if hi > lo
+        ]
+        return np.concatenate(parts) if parts else np.empty(0, dtype=np.uint8)
 
     def rows(self, index: NDArray[np.intp], length: int) -> NDArray[np.uint8]:
         """The messages at ``index`` (all ``length`` bytes long) stacked as ``(k, length)``."""
         self._settle()
-        out = np.empty((len(index), length), dtype=np.uint8)
         if not len(index) or not length:
-            return out
+            return np.empty((len(index), length), dtype=np.uint8)
         which = self._which[index]
         offsets = self._offsets[index]
         views = self._views()
         if len(self._buffers) == 1:
-            _gather_rows(views[0], offsets, np.arange(len(index)), length, out)
-            return out
+            return rows_at(views[0], offsets, length)
+        out = np.empty((len(index), length), dtype=np.uint8)
         for b in np.unique(which).tolist():
-            _gather_rows(views[b], offsets, np.flatnonzero(which == b), length, out)
+            at = np.flatnonzero(which == b)
+            out[at] = rows_at(views[b], offsets[at], length)
         return out
 
 
