@@ -35,6 +35,22 @@ def _may_hold(stats: pq.Statistics | None, wanted: list[str]) -> bool:
     return i < len(wanted) and wanted[i] <= mx
 
 
+def _leaf_index(meta: pq.FileMetaData, name: str) -> int:
+    """The index of the Parquet leaf column ``name`` (its path in the schema), in a file with
+    at least one row group.
+
+    Read from the first row group's column chunks, not from ``meta.schema``: that object and
+    the file's metadata refer to each other, so each file opened that way stays in memory
+    until the cycle collector runs (40 MB a time for a table of 1,280 trials, one row group
+    each: ``replay --all`` grew by that much per batch read, 2.9 GB at 5,120 trials).
+    """
+    group = meta.row_group(0)
+    for i in range(meta.num_columns):
+        if group.column(i).path_in_schema == name:
+            return i
+    raise pa.ArrowInvalid(f"no column {name!r} in the file")
+
+
 def read_trial_rows(
     path: str | os.PathLike[str],
     trial_ids: Iterable[str] | None = None,
@@ -68,12 +84,14 @@ def _read(
     if "trial_id" not in read:
         read.append("trial_id")
     meta = pf.metadata
-    col = [meta.schema.column(i).name for i in range(meta.num_columns)].index("trial_id")
-    groups = [
-        g
-        for g in range(meta.num_row_groups)
-        if wanted and _may_hold(meta.row_group(g).column(col).statistics, wanted)
-    ]
+    groups: list[int] = []
+    if wanted and meta.num_row_groups:
+        col = _leaf_index(meta, "trial_id")
+        groups = [
+            g
+            for g in range(meta.num_row_groups)
+            if _may_hold(meta.row_group(g).column(col).statistics, wanted)
+        ]
     table = pf.read_row_groups(groups, columns=read)
     if len(wanted) and table.num_rows:
         table = table.filter(pc.is_in(table.column("trial_id"), value_set=string_column(wanted)))

@@ -208,6 +208,30 @@ def test_reading_some_trials_equals_read_table_with_a_filter(
         read_trial_rows(path, wanted, ["nope"])
 
 
+def test_reading_leaves_no_file_metadata_to_the_cycle_collector(tmp_path: Path) -> None:
+    """Each file read is freed when the read returns, not at the next cycle collection:
+    ``FileMetaData.schema`` and the metadata refer to each other, and ``replay --all`` grew by
+    one file's metadata per batch read (2.9 GB at 5,120 trials) while it used that."""
+    import gc
+
+    path = tmp_path / "t.parquet"
+    ids = [f"S{k // 3:02d}-test-{k:03d}" for k in range(12)]
+    pq.write_table(pa.table({"x": np.arange(12.0), "trial_id": ids}), path, row_group_size=3)
+
+    def alive() -> int:
+        return sum(isinstance(o, pq.FileMetaData) for o in gc.get_objects())
+
+    gc.collect()
+    gc.disable()
+    try:
+        before = alive()
+        for k in range(5):
+            assert read_trial_rows(path, ids[k : k + 2], ["x"]).num_rows == 2
+        assert alive() == before
+    finally:
+        gc.enable()
+
+
 def test_the_ingest_and_the_replay_never_import_pandas(tmp_path: Path) -> None:
     """pyarrow imports pandas (0.2-0.3 s, ~45 MB per process) the first time ``pa.array``,
     ``to_numpy`` or ``pyarrow.dataset`` (``read_table`` with filters) is used: the ingest and
