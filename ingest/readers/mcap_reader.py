@@ -441,7 +441,8 @@ def _scan_indexed(buf: NDArray[np.uint8], base: int, indexes: list[bytes]) -> Sc
     if not listed:
         return None
     raw = np.sort(np.concatenate(listed))
-    if not raw.size or int(raw[-1]) > end - _MESSAGE_HEAD:
+    # more entries than the chunk has room for messages: refused before anything is gathered
+    if not raw.size or raw.size > end // _MESSAGE_HEAD or int(raw[-1]) > end - _MESSAGE_HEAD:
         return None
     offsets = raw.astype(np.int64)
     head = rows_at(buf, offsets, _MESSAGE_HEAD)

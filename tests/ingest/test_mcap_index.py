@@ -81,7 +81,7 @@ def test_an_exact_index_gives_the_walks_arrays(records, base) -> None:
     records=st.lists(_record, min_size=1, max_size=25).filter(
         lambda rs: sum(r[0] == 5 for r in rs) >= 2
     ),
-    how=st.sampled_from(["drop", "repeat", "shift", "past_end", "truncate", "bad_length"]),
+    how=st.sampled_from(["drop", "repeat", "flood", "shift", "past_end", "truncate", "bad_length"]),
     pick=st.integers(0, 1000),
 )
 def test_an_index_that_misplaces_a_message_is_refused(records, how, pick) -> None:
@@ -93,6 +93,8 @@ def test_an_index_that_misplaces_a_message_is_refused(records, how, pick) -> Non
         changed[cid].remove((t, o))
     elif how == "repeat":
         changed[cid].append((t, o))
+    elif how == "flood":  # more entries than the chunk has room for messages
+        changed[cid] += [(t, o)] * (len(data) // 31 + 1)
     elif how == "shift":
         changed[cid][changed[cid].index((t, o))] = (t, o + 1)
     elif how == "past_end":
@@ -102,7 +104,14 @@ def test_an_index_that_misplaces_a_message_is_refused(records, how, pick) -> Non
         bodies = [b[:-3] for b in bodies]
     elif how == "bad_length":
         bodies = [b[:2] + struct.pack("<I", 2**31) + b[6:] for b in bodies]
-    assert _scan_indexed(np.frombuffer(data, dtype=np.uint8), 0, bodies) is None
+    with pytest.MonkeyPatch.context() as m:
+        if how == "flood":  # refused before a row is gathered
+
+            def never(*args: object) -> None:
+                raise AssertionError("rows gathered for an index too long for its chunk")
+
+            m.setattr(mcap_reader, "rows_at", never)
+        assert _scan_indexed(np.frombuffer(data, dtype=np.uint8), 0, bodies) is None
 
 
 def test_a_damaged_record_under_an_exact_index_is_left_to_the_walk() -> None:
