@@ -73,7 +73,7 @@ def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> 
 
     Not as soon as the next test does not use it: the group's files mix tests that use the
     cluster with tests that do not, and a cluster closed at each switch was started six times
-    per run, ~7 s of CPU each (its two workers import the pipeline and load the kernel).
+    per run (its two workers importing the pipeline and loading the kernel each time).
     """
     if nextitem is None or _unit(nextitem) != "dask":
         _CLUSTER.close()
