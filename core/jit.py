@@ -1,6 +1,6 @@
 """numba's ``njit`` with the on-disk cache where one can be written: the one way every stage
-compiles its loops (the replay kernel, the operator's frame update, the log readers' and
-writers' byte gathers), and the byte gather both of those share."""
+compiles its loops (the replay kernel, the operator's frame update, the MCAP reader's fallback
+walk, the log writers' byte gather), and that byte gather."""
 
 from __future__ import annotations
 
@@ -34,8 +34,10 @@ def gather_bytes(src, starts, lengths, out, pos0):  # pragma: no cover - compile
     """Copy the byte ranges ``src[starts[k] : starts[k] + lengths[k]]`` back to back into
     ``out`` from ``pos0``; returns the position after the last one.
 
-    The MCAP writer's records (``datasets.recording``) and the readers' message bytes
-    (``ingest.readers.raws``) are gathered so. Each range is copied by a loop over two views,
+    The MCAP writer's records (``datasets.recording``) are gathered so. (The readers gather
+    with numpy, ``ingest.readers.raws.gather_ranges``, so that ingesting a well-formed log never
+    dispatches numba; that gather is much slower per byte and runs only when a stream's
+    messages are compacted.) Each range is copied by a loop over two views,
     not by a slice assignment: that brings in numba's shape-mismatch error and its message
     formatting (2 s of every cold compile) and copies 5× slower here. The callers size
     ``out`` to the bytes copied; a short view copies less, never past either array.
