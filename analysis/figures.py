@@ -422,7 +422,7 @@ def _study_tolerance(stats: dict[str, Any]) -> float | None:
     from preshape.datasets import DatasetError, load_study
 
     try:
-        return float(load_study(str(stats["study"]["name"])).tolerance_deg)
+        return float(load_study(str(stats["study"]["name"]), bundled=True).tolerance_deg)
     except DatasetError:  # a study not among datasets/studies: no tolerance line
         return None
 

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from preshape.datasets.errors import DatasetError
-from preshape.datasets.tomlfields import Fields, read_toml, resolve_named
+from preshape.datasets.tomlfields import Fields, builtin_named, read_toml, resolve_named
 from preshape.model import GraspConfigurations, ModelError
 from preshape.replay.urdf import rpy_to_matrix
 
@@ -125,11 +125,14 @@ class Scene:
         )
 
 
-def load_scene(name_or_path: str | Path) -> Scene:
+def load_scene(name_or_path: str | Path, *, bundled: bool = False) -> Scene:
     """Read and validate a scene file.
 
     Args:
-        name_or_path: a scene name in ``datasets/scenes`` (e.g. ``"tripod"``) or a file path.
+        name_or_path: a scene name in ``datasets/scenes`` (e.g. ``"tripod"``) or a file path
+            (a regular file of at most 1 MiB: a FIFO or a device is refused unread).
+        bundled: the name came from data (a study file's bare ``scene``): look it up among
+            the bundled scenes only, never as a path.
 
     Returns:
         The scene, with its configurations in file order.
@@ -138,7 +141,10 @@ def load_scene(name_or_path: str | Path) -> Scene:
         DatasetError: the file is missing, not TOML, or a field is missing or malformed; the
             message names the file and the field.
     """
-    path = resolve_named(name_or_path, SCENES_DIR, "scene")
+    if bundled:
+        path = builtin_named(str(name_or_path), SCENES_DIR, "scene")
+    else:
+        path = resolve_named(name_or_path, SCENES_DIR, "scene")
     where = str(path)
     top = Fields(read_toml(path, "scene"), where, {"name", "description", "objects"})
     name = top.str("name")

@@ -36,7 +36,7 @@ import numpy as np
 
 from preshape.datasets.errors import DatasetError
 from preshape.datasets.scene import Scene, load_scene
-from preshape.datasets.tomlfields import Fields, read_toml, resolve_named
+from preshape.datasets.tomlfields import Fields, builtin_named, read_toml, resolve_named
 from preshape.model import GraspConfigurations
 
 __all__ = [
@@ -156,11 +156,11 @@ class Study:
         return tuple(f"S{i + 1:02d}" for i in range(self.n_subjects))
 
     def scene(self) -> Scene:
-        """The study's scene (a name in ``datasets/scenes`` or a path relative to the file)."""
-        candidate = self.path.parent / self.scene_name
-        if self.scene_name.endswith(".toml") and candidate.exists():
-            return load_scene(candidate)
-        return load_scene(self.scene_name)
+        """The study's scene: a ``.toml`` path relative to the study file, else the name of a
+        bundled scene of ``datasets/scenes`` (never a path of the working folder)."""
+        if self.scene_name.endswith(".toml"):
+            return load_scene(self.path.parent / self.scene_name)
+        return load_scene(self.scene_name, bundled=True)
 
     def grasp_configurations(self) -> GraspConfigurations:
         """The HMM's states: the study's configurations of its scene, in the study's order."""
@@ -329,11 +329,14 @@ def _check_study_size(study: Study, path: Path | str) -> None:
         )
 
 
-def load_study(name_or_path: str | Path) -> Study:
+def load_study(name_or_path: str | Path, *, bundled: bool = False) -> Study:
     """Read and validate a study file.
 
     Args:
-        name_or_path: a study name in ``datasets/studies`` (``"paper"``, ``"smoke"``) or a path.
+        name_or_path: a study name in ``datasets/studies`` (``"paper"``, ``"smoke"``) or a path
+            (a regular file of at most 1 MiB: a FIFO or a device is refused unread).
+        bundled: the name came from data (a log's or a report's ``study``), not from the
+            user: look it up among the bundled studies only, never as a path.
 
     Returns:
         The study; its scene is checked to exist and to have the study's configurations.
@@ -341,7 +344,10 @@ def load_study(name_or_path: str | Path) -> Study:
     Raises:
         DatasetError: missing file, bad TOML, or a missing / malformed field (named).
     """
-    path = resolve_named(name_or_path, STUDIES_DIR, "study")
+    if bundled:
+        path = builtin_named(str(name_or_path), STUDIES_DIR, "study")
+    else:
+        path = resolve_named(name_or_path, STUDIES_DIR, "study")
     data = read_toml(path, "study")
     top = Fields(
         data,

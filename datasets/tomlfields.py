@@ -16,8 +16,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from preshape.datasets.errors import DatasetError
+from preshape.io import OutputPathError, safe_name
+from preshape.small_files import SmallFileError, read_small_text
 
-__all__ = ["Fields", "read_toml", "resolve_named"]
+__all__ = ["Fields", "builtin_named", "read_toml", "resolve_named"]
 
 
 def resolve_named(name_or_path: str | Path, folder: Path, kind: str) -> Path:
@@ -42,17 +44,45 @@ def resolve_named(name_or_path: str | Path, folder: Path, kind: str) -> Path:
     return candidate
 
 
+def builtin_named(name: str, folder: Path, kind: str) -> Path:
+    """The bundled file of a name that came from data (a log's study column, a report).
+
+    Unlike :func:`resolve_named`, the name is never taken as a path: it must be one safe path
+    component naming a ``.toml`` file of ``folder``, so a log cannot make preshape open a FIFO,
+    a device or a file outside the package.
+
+    Raises:
+        DatasetError: the name is not a safe component, or names no bundled file (the known
+            names listed).
+    """
+    try:
+        safe_name(name, f"{kind} name")
+    except OutputPathError as exc:
+        raise DatasetError(f"{exc}; expected the name of a bundled {kind}") from None
+    candidate = folder / f"{name}.toml"
+    if not candidate.is_file():
+        known = sorted(f.stem for f in folder.glob("*.toml"))
+        raise DatasetError(f"{kind} {name!r} is not one of the bundled {kind}s {known}")
+    return candidate
+
+
 def read_toml(path: Path, kind: str) -> dict[str, Any]:
     """Parse a TOML file, every failure a :class:`DatasetError` naming the file.
 
+    The file is read by :func:`preshape.small_files.read_small_text`: a regular file of at most
+    1 MiB (a FIFO, a device or a folder is refused before anything is read).
+
     Raises:
-        DatasetError: the file is missing, unreadable, not UTF-8 or not TOML.
+        DatasetError: the file is missing, not a regular file, too large, unreadable, not
+            UTF-8 or not TOML.
     """
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: {kind} file not found") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        text = read_small_text(path, f"{kind} file")
+    except SmallFileError as exc:
+        raise DatasetError(str(exc)) from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
         raise DatasetError(f"{path}: not a readable TOML file ({exc})") from None
 
 

@@ -106,8 +106,9 @@ def with_assist_toggle(tt: TableTrial, spec: str) -> TableTrial:
 def trial_study(tt: TableTrial, study_ref: str | None = None) -> Study:
     """The study that generated ``tt`` (its protocol and seed).
 
-    ``study_ref`` is a study name or file; by default the trial's own ``study`` column names a
-    study of ``datasets/studies``. The study's seed is the trial's.
+    ``study_ref`` (``--study``, the user's) is a study name or file; by default the trial's own
+    ``study`` column names a study of ``datasets/studies``, looked up there by name only (a
+    name from the tables is never opened as a path). The study's seed is the trial's.
 
     Raises:
         ReplayError: a recording of a person, or no study can be found.
@@ -126,7 +127,7 @@ def trial_study(tt: TableTrial, study_ref: str | None = None) -> Study:
     except ImportError as exc:  # the composition root's optional dependency
         raise ReplayError(f"--mode closed-loop needs the datasets package ({exc})") from None
     try:
-        study = load_study(str(ref))
+        study = load_study(str(ref), bundled=not study_ref)
     except Exception as exc:
         raise ReplayError(
             f"trial {tt.trial.trial_id!r}: its study {ref!r} cannot be loaded ({exc}); pass "
