@@ -91,7 +91,10 @@ def generate(path: Path) -> int:
             w.write_joy("/omni/buttons", t, rng.integers(0, 2, (n, 2)).astype(np.int32))
             w.write_bool("/assist/enabled", t, rng.random(n) < 0.5)
             w.write_joint_states(
-                "/wmra/joint_states", t, [f"j{i}" for i in range(7)], rng.uniform(0, 1, (n, 7))
+                "/wmra/joint_states",
+                t,
+                [f"wmra_joint{i}" for i in range(1, 8)],
+                rng.uniform(0, 1, (n, 7)),
             )
             w.write_pose_stamped(
                 "/wmra/gripper_pose",

@@ -30,6 +30,7 @@ from __future__ import annotations
 import os
 import re
 import tomllib
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, NotRequired, TypedDict, cast
 
@@ -186,17 +187,55 @@ class _Stream:
         self.times, self.raws = [], Raws()
 
     def _by_name(self, msg: object) -> list[FieldPath]:
-        """The joint fields of one message, picked by name (``names`` in the topic map)."""
+        """The joint fields of one message, picked by name (``names`` in the topic map).
+
+        ROS lets a JointState list its joints in any order, so the map's names, not the
+        positions, say which value is which joint (issue 29 class 8). A message without names
+        is taken by position, but only when it carries exactly the map's count of values.
+
+        Raises:
+            IngestError: names repeated, unknown to the map (more names than the map's are
+                unknown ones), missing, or not one per value; or no names and another count.
+        """
         spec = self.spec
         names = [str(n) for n in getattr(msg, spec.names_field)]
-        missing = [n for n in spec.joint_names if n not in names]
-        if missing:
+        values_attr = spec.columns["j0"].attrs
+        values: Any = msg
+        for attr in values_attr:
+            values = getattr(values, attr)
+        n_values = len(values)
+        where = f"{self.log.path}, topic {self.topic}"
+        expected = list(spec.joint_names)
+        if not names:
+            if n_values != len(expected):
+                raise IngestError(
+                    f"{where}: a message names no joints and carries {n_values} "
+                    f"{'.'.join(values_attr)} values; topic map {self.log.map.name!r} expects "
+                    f"{len(expected)} ({expected}) to take them by position"
+                )
+            paths = [FieldPath(values_attr, i) for i in range(len(expected))]
+            return paths + list(_STAMP) if self.has_stamp else paths
+        shown = _shown(names)
+        if repeated := sorted(n for n, k in Counter(names).items() if k > 1):
             raise IngestError(
-                f"{self.log.path}, topic {self.topic}: joint(s) {missing} named by topic map "
-                f"{self.log.map.name!r} are not in {spec.names_field} {names}"
+                f"{where}: joint name(s) {_shown(repeated)} repeat in {spec.names_field} {shown}"
             )
-        values = spec.columns["j0"].attrs
-        paths = [FieldPath(values, names.index(n)) for n in spec.joint_names]
+        missing = [n for n in expected if n not in names]
+        unknown = [n for n in names if n not in expected]
+        if missing or unknown:
+            said = [f"unknown {_shown(unknown)}"] if unknown else []
+            said += [f"missing {missing}"] if missing else []
+            raise IngestError(
+                f"{where}: joint names {shown} are not the {len(expected)} joints topic map "
+                f"{self.log.map.name!r} expects for stream {spec.name} ({expected}): "
+                f"{', '.join(said)}; a topic map with names = [...] in the log's terms reads them"
+            )
+        if n_values != len(names):
+            raise IngestError(
+                f"{where}: {len(names)} joint names {shown} but {n_values} "
+                f"{'.'.join(values_attr)} values (one per name expected)"
+            )
+        paths = [FieldPath(values_attr, names.index(n)) for n in spec.joint_names]
         return paths + list(_STAMP) if self.has_stamp else paths
 
     def take(self, t_lo: int, t_hi: int) -> tuple[np.ndarray, np.ndarray]:
@@ -219,6 +258,13 @@ class _Stream:
             v = np.concatenate(self.chunk_v)
             keep = t >= t0
             self.chunk_t, self.chunk_v = [t[keep]], [v[keep]]
+
+
+def _shown(names: list[str], most: int = 10) -> str:
+    """At most ``most`` names of a list, for a message (a hostile log may carry millions)."""
+    if len(names) <= most:
+        return repr(names)
+    return f"{names[:most]!r} and {len(names) - most} more"
 
 
 class _SidecarMeta(TypedDict):

@@ -18,7 +18,11 @@ A map binds the logical streams of the log contract to topics. Built-in maps liv
 
 Joint streams take ``values = "position"`` and ``count = n`` (or ``fields = {j0 = ...}``),
 optionally ``names = [...]`` to pick the joints by name from the message's ``name`` array (any
-order in the log) rather than by position, and optional limits ``lower_deg`` / ``upper_deg``;
+order in the log) rather than by position (the built-in maps state them: a log that publishes
+its joints in another order gives the same table; a message whose names are unknown, repeated
+or more than the map's is refused, naming the topic and the names; one with no names is taken
+by position only when it carries exactly ``count`` values), and optional limits ``lower_deg`` /
+``upper_deg``;
 boolean streams take ``value = "buttons[0]"``.
 ``scene`` and ``events`` carry the project's own message types and take only ``topic``.
 """
@@ -237,11 +241,12 @@ def _parse(text: str, where: str) -> TopicMap:
             or not isinstance(joint_names, list)
             or not all(isinstance(n, str) for n in joint_names)
             or len(joint_names) != _JOINT_COUNTS[name]
+            or len(set(joint_names)) != len(joint_names)
         ):
             raise _fail(
                 where,
-                f"streams.{name}.names: a list of {_JOINT_COUNTS.get(name, 'n')} joint names, "
-                "for a joint stream given with values = ...",
+                f"streams.{name}.names: a list of {_JOINT_COUNTS.get(name, 'n')} distinct joint "
+                "names, for a joint stream given with values = ...",
             )
         lower = _limits(where, name, body, "lower_deg")
         upper = _limits(where, name, body, "upper_deg")

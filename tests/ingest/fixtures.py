@@ -13,7 +13,9 @@ from scipy.spatial.transform import Rotation
 from preshape.datasets.recording import LogWriter
 from preshape.model import GraspConfigurations
 
-ARM_NAMES = [f"wmra_joint_{i}" for i in range(1, 8)]
+# the names the project's writer publishes (datasets.trial_log.ARM_JOINTS), which the default
+# topic map picks the joints by
+ARM_NAMES = [f"wmra_joint{i}" for i in range(1, 8)]
 OMNI_NAMES = ["waist", "shoulder", "elbow", "yaw", "pitch", "roll"]
 
 

@@ -381,7 +381,10 @@ def test_joints_picked_by_name_follow_the_names_not_the_positions(tmp_path: Path
     q = np.random.default_rng(5).uniform(0, 1, (40, 7))
     _arm_log(tmp_path / "logs" / "arm.mcap", q, names, names[::-1])
     text = (BUILTIN_DIR / "default.toml").read_text()
-    by_name = text.replace("count = 7\n", f"count = 7\nnames = {names!r}\n".replace("'", '"'))
+    builtin = 'names = ["wmra_joint1", "wmra_joint2", "wmra_joint3", "wmra_joint4", '
+    builtin += '"wmra_joint5", "wmra_joint6", "wmra_joint7"]\n'
+    assert builtin in text  # the default map picks the arm's joints by name (issue 29 class 8)
+    by_name = text.replace(builtin, f"names = {names!r}\n".replace("'", '"'))
     (tmp_path / "by_name.toml").write_text(by_name)
 
     out = tmp_path / "named"
@@ -392,10 +395,10 @@ def test_joints_picked_by_name_follow_the_names_not_the_positions(tmp_path: Path
     f = _frames(out)
     np.testing.assert_array_equal(f[[f"q_{i}" for i in range(7)]].to_numpy(), q)
 
-    positional = _frames(_ingest_out(tmp_path / "logs", tmp_path / "positional"))
-    got = positional[[f"q_{i}" for i in range(7)]].to_numpy()
-    np.testing.assert_array_equal(got[:20], q[:20])
-    np.testing.assert_array_equal(got[20:], q[20:, ::-1])  # by position: reversed halfway
+    # names the default map does not know are refused, not taken by position (issue 29 class 8)
+    unknown = _ingest([tmp_path / "logs"], tmp_path / "positional")
+    assert unknown.files[0].status == "failed"
+    assert "'wmra_joint_1'" in unknown.files[0].error
 
     missing = by_name.replace('"wmra_joint_7"', '"gripper"')
     (tmp_path / "missing.toml").write_text(missing)
