@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -31,6 +32,7 @@ __all__ = [
     "OpenLoopTrial",
     "OperatorView",
     "TrialResult",
+    "config_problem",
 ]
 
 REPLAY_MODES = ("fidelity", "counterfactual", "closed-loop")
@@ -45,6 +47,85 @@ MAX_SCALE = 100.0
 
 ReplayMode = Literal["fidelity", "counterfactual", "closed-loop"]
 Array = NDArray[np.float64]
+
+
+#: the largest control rate, intention window, WMRA joint rate and time-out accepted
+MAX_RATE_HZ = 10_000.0
+MAX_WINDOW = 1_000_000
+MAX_QDOT = 100.0
+MAX_DURATION_S = 3600.0
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
+
+
+def _number_in(v: Any, high: float, expected: str) -> str:
+    """``""`` if ``v`` is a finite number in (0, high], else ``expected ..., got v``."""
+    if _is_real(v) and math.isfinite(v) and 0.0 < v <= high:
+        return ""
+    return f"expected {expected}, got {v}"
+
+
+def _rate_problem(v: Any) -> str:
+    if not (_is_real(v) and math.isfinite(v) and v > 0.0):
+        return f"expected a positive rate, got {v}"
+    return "" if v <= MAX_RATE_HZ else f"expected at most {MAX_RATE_HZ:g} Hz, got {v}"
+
+
+def _window_problem(v: Any) -> str:
+    if not (_is_real(v) and math.isfinite(v) and int(v) == v and v >= 1):
+        return f"expected an integer ≥ 1, got {v}"
+    return "" if v <= MAX_WINDOW else f"expected an integer in [1, {MAX_WINDOW}], got {v}"
+
+
+def _qdot_problem(v: Any) -> str:
+    if not (_is_real(v) and math.isfinite(v) and v > 0.0):
+        return f"expected a positive rate, got {v}"
+    return "" if v <= MAX_QDOT else f"expected a rate in (0, {MAX_QDOT:g}] rad/s, got {v}"
+
+
+def _one_of(choices: tuple[str, ...]) -> Callable[[Any], str]:
+    return lambda v: "" if v in choices else f"expected one of {choices}, got {v!r}"
+
+
+#: every EngineConfig field's own range: ``field -> problem(value)`` ("" when valid)
+_FIELD_PROBLEMS: dict[str, Callable[[Any], str]] = {
+    "rate_hz": _rate_problem,
+    "window": _window_problem,
+    "rule": _one_of(RULES),
+    "decoder": _one_of(DECODERS),
+    "filter_threshold": lambda v: _number_in(v, 1.0, "a probability in (0, 1]"),
+    "s_up": lambda v: _number_in(v, MAX_SCALE, f"a factor in (0, {MAX_SCALE:g}]"),
+    "s_down": lambda v: _number_in(v, MAX_SCALE, f"a factor in (0, {MAX_SCALE:g}]"),
+    "scaling_mode": _one_of(SCALING_MODES),
+    "wmra_table": _one_of(WMRA_TABLES),
+    "max_duration_s": lambda v: _number_in(
+        v, MAX_DURATION_S, f"a duration in (0, {MAX_DURATION_S:g}] s"
+    ),
+    "wmra_rate_clamp": _one_of(WMRA_RATE_CLAMPS),
+    "wmra_qdot_max": _qdot_problem,
+}
+
+
+def config_problem(name: str, value: Any) -> str:
+    """What is wrong with ``value`` as the :class:`EngineConfig` field ``name`` on its own.
+
+    The one statement of every engine parameter's range: :class:`EngineConfig` checks each
+    field with it, and the sweep and sensitivity files check their values with it when they
+    are read, so a file cannot plan a run that replay would refuse. (The one rule between
+    fields, ``s_down <= s_up``, is checked by :class:`EngineConfig` itself.)
+
+    Returns:
+        ``""`` when valid, else ``"expected ..., got ..."``.
+
+    Raises:
+        ReplayError: ``name`` is not a field of :class:`EngineConfig`.
+    """
+    check = _FIELD_PROBLEMS.get(name)
+    if check is None:
+        raise ReplayError(f"EngineConfig: unknown field {name!r}; known: {sorted(_FIELD_PROBLEMS)}")
+    return check(value)
 
 
 @dataclass(frozen=True)
@@ -83,68 +164,15 @@ class EngineConfig:
     wmra_qdot_max: float = 0.9
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0.0):
-            raise ReplayError(f"EngineConfig.rate_hz: expected a positive rate, got {self.rate_hz}")
-        if int(self.window) != self.window or self.window < 1:
-            raise ReplayError(f"EngineConfig.window: expected an integer ≥ 1, got {self.window}")
-        if self.rule not in RULES:
-            raise ReplayError(f"EngineConfig.rule: expected one of {RULES}, got {self.rule!r}")
-        if not 0.0 < self.filter_threshold <= 1.0:
-            raise ReplayError(
-                f"EngineConfig.filter_threshold: expected a probability in (0, 1], "
-                f"got {self.filter_threshold}"
-            )
-        if self.decoder not in DECODERS:
-            raise ReplayError(
-                f"EngineConfig.decoder: expected one of {DECODERS}, got {self.decoder!r}"
-            )
-        if self.scaling_mode not in SCALING_MODES:
-            raise ReplayError(
-                f"EngineConfig.scaling_mode: expected one of {SCALING_MODES}, "
-                f"got {self.scaling_mode!r}"
-            )
-        if self.wmra_table not in WMRA_TABLES:
-            raise ReplayError(
-                f"EngineConfig.wmra_table: expected one of {WMRA_TABLES}, got {self.wmra_table!r}"
-            )
-        if self.wmra_rate_clamp not in WMRA_RATE_CLAMPS:
-            raise ReplayError(
-                f"EngineConfig.wmra_rate_clamp: expected one of {WMRA_RATE_CLAMPS}, "
-                f"got {self.wmra_rate_clamp!r}"
-            )
-        if not (math.isfinite(self.wmra_qdot_max) and self.wmra_qdot_max > 0.0):
-            raise ReplayError(
-                f"EngineConfig.wmra_qdot_max: expected a positive rate, got {self.wmra_qdot_max}"
-            )
-        for name in ("s_up", "s_down"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and 0.0 < value <= MAX_SCALE):
-                raise ReplayError(
-                    f"EngineConfig.{name}: expected a factor in (0, {MAX_SCALE:g}], got {value}"
-                )
+        for f in dataclasses.fields(self):
+            problem = config_problem(f.name, getattr(self, f.name))
+            if problem:
+                raise ReplayError(f"EngineConfig.{f.name}: {problem}")
         if self.s_down > self.s_up:
             # eq. 12 scales up along the intended direction and down across it
             raise ReplayError(
                 f"EngineConfig: s_down {self.s_down} is above s_up {self.s_up} "
                 "(eq. 12 needs s_down <= s_up)"
-            )
-        if not (math.isfinite(self.max_duration_s) and 0.0 < self.max_duration_s <= 3600.0):
-            raise ReplayError(
-                f"EngineConfig.max_duration_s: expected a duration in (0, 3600] s, "
-                f"got {self.max_duration_s}"
-            )
-        if self.rate_hz > 10_000.0:
-            raise ReplayError(
-                f"EngineConfig.rate_hz: expected at most 10000 Hz, got {self.rate_hz}"
-            )
-        if self.window > 1_000_000:
-            raise ReplayError(
-                f"EngineConfig.window: expected an integer in [1, 1000000], got {self.window}"
-            )
-        if self.wmra_qdot_max > 100.0:
-            raise ReplayError(
-                f"EngineConfig.wmra_qdot_max: expected a rate in (0, 100] rad/s, "
-                f"got {self.wmra_qdot_max}"
             )
 
     @property

@@ -73,7 +73,7 @@ from preshape.datasets.synth import (
 )
 from preshape.model.hmm import GaussianHMM
 from preshape.replay.engine import Engine
-from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
+from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult, config_problem
 from preshape.sweeps.closed_loop import (
     cached_study_hmm,
     study_ref,
@@ -86,6 +86,7 @@ from preshape.sweeps.execute import ExecSummary, execute
 from preshape.sweeps.metrics import closed_loop_metrics, target_per_frame
 from preshape.sweeps.points import Point, point_hash
 from preshape.sweeps.results import done_keys, drop_failed, load_results, rows_table, write_manifest
+from preshape.sweeps.spec import check_limit, check_name, read_spec_text
 from preshape.sweeps.tasks import Task, plan_tasks
 
 __all__ = [
@@ -251,15 +252,18 @@ def _get(table: Mapping[str, Any], key: str, kind: type, where: str, default: An
 def load_sensitivity(path: str | Path) -> SensitivitySpec:
     """Read and validate a prior file.
 
+    The file is held to the sweep files' rules (``sweeps.spec``): a regular file of at most
+    1 MiB, a name that is one safe path component, the same size limits (samples, subjects,
+    pairs, trials, resamples) and replay's own checks of the engine parameters it sets
+    (``max_duration_s``, ``arm.qdot_max``), all checked here, before anything is planned.
+
     Raises:
-        SweepError: unreadable TOML, or a missing / unknown / malformed key (named with the
-            file and the table).
+        SweepError: unreadable TOML, a missing / unknown / malformed key, or a value above a
+            limit or outside replay's range (named with the file and the table).
     """
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise SweepError(f"{path}: cannot read the prior file ({exc})") from None
+        data = tomllib.loads(read_spec_text(path, "prior file"))
     except tomllib.TOMLDecodeError as exc:
         raise SweepError(f"{path}: not valid TOML ({exc})") from None
     unknown = sorted(set(data) - {"sensitivity", "prior", "fixed"})
@@ -300,8 +304,24 @@ def load_sensitivity(path: str | Path) -> SensitivitySpec:
     max_d = top.get("max_duration_s")
     if max_d is not None:
         max_d = _get(top, "max_duration_s", float, where)
-        if not max_d > 0:
-            raise SweepError(f"{where}.max_duration_s: expected > 0, got {max_d}")
+        problem = config_problem("max_duration_s", max_d)  # replay's own rule
+        if problem:
+            raise SweepError(f"{where}.max_duration_s: {problem}")
+    name = _get(top, "name", str, where)
+    # the name becomes data/sensitivity/<name> and reports/sensitivity/<name>
+    check_name(name, path, "[sensitivity] name")
+    check_limit(
+        path, f"[sensitivity] subjects = {ints['subjects']}", ints["subjects"], "MAX_SUBJECTS"
+    )
+    check_limit(
+        path,
+        f"[sensitivity] pairs_per_task = {ints['pairs_per_task']}",
+        ints["pairs_per_task"],
+        "MAX_SUBJECTS",
+    )
+    check_limit(
+        path, f"[sensitivity] resamples = {ints['resamples']}", ints["resamples"], "MAX_RESAMPLES"
+    )
     priors: list[Prior] = []
     groups = data.get("prior", {})
     if not isinstance(groups, dict) or not groups:
@@ -312,9 +332,9 @@ def load_sensitivity(path: str | Path) -> SensitivitySpec:
             raise SweepError(f"{gw}: unknown group; expected one of {list(GROUPS)}")
         if not isinstance(fields, dict):
             raise SweepError(f"{gw}: expected tables [prior.{group}.<field>]")
-        for name, body in fields.items():
-            fw = f"{path}[prior.{group}.{name}]"
-            _check_field(group, name, fw)
+        for field_name, body in fields.items():
+            fw = f"{path}[prior.{group}.{field_name}]"
+            _check_field(group, field_name, fw)
             if not isinstance(body, dict):
                 raise SweepError(f"{fw}: expected a table with dist, low, high, source")
             extra = sorted(set(body) - {"dist", "low", "high", "source"})
@@ -331,12 +351,24 @@ def load_sensitivity(path: str | Path) -> SensitivitySpec:
             source = _get(body, "source", str, fw)
             if not source.strip():
                 raise SweepError(f"{fw}.source: every prior names its source (or 'assumption')")
-            priors.append(Prior(group, name, dist, low, high, source))
+            _check_engine_range(group, field_name, low, high, fw)
+            priors.append(Prior(group, field_name, dist, low, high, source))
     fixed = data.get("fixed", {})
     if not isinstance(fixed, dict) or any(not isinstance(v, str) for v in fixed.values()):
         raise SweepError(f'{path}[fixed]: expected name = "source" strings')
+    for method_name in METHODS:  # --method may choose either design: both are bounded
+        n = design_size(method_name, ints["trajectories"], ints["sobol_base"], len(priors))
+        check_limit(path, f"[sensitivity] the {method_name} design = {n} samples", n, "MAX_POINTS")
+        trials = n * ints["subjects"] * ints["pairs_per_task"] * 2
+        check_limit(
+            path,
+            f"{n} {method_name} samples x {ints['subjects']} subjects x "
+            f"{ints['pairs_per_task']} pairs x 2 = {trials} trials per task",
+            trials,
+            "MAX_TRIALS",
+        )
     return SensitivitySpec(
-        name=_get(top, "name", str, where),
+        name=name,
         study=_get(top, "study", str, where),
         method=method,
         trajectories=ints["trajectories"],
@@ -352,6 +384,26 @@ def load_sensitivity(path: str | Path) -> SensitivitySpec:
         fixed=dict(fixed),
         path=path,
     )
+
+
+def design_size(method: str, trajectories: int, sobol_base: int, k: int) -> int:
+    """Samples of a design over ``k`` priors: Morris r × (k + 1), Saltelli N × (k + 2)."""
+    return trajectories * (k + 1) if method == "morris" else sobol_base * (k + 2)
+
+
+#: the prior groups whose field is an EngineConfig field, checked by replay's own rule
+_ENGINE_PRIORS = {("arm", "qdot_max"): "wmra_qdot_max"}
+
+
+def _check_engine_range(group: str, name: str, low: float, high: float, where: str) -> None:
+    """Refuse a prior range that reaches values replay refuses (both ends checked)."""
+    engine_field = _ENGINE_PRIORS.get((group, name))
+    if engine_field is None:
+        return
+    for end, value in (("low", low), ("high", high)):
+        problem = config_problem(engine_field, value)
+        if problem:
+            raise SweepError(f"{where}.{end}: {problem} (EngineConfig.{engine_field})")
 
 
 def _check_field(group: str, name: str, where: str) -> None:
@@ -449,6 +501,16 @@ def plan_sensitivity(
         conf = study.grasp_configurations()
     except DatasetError as exc:
         raise SweepError(f"{spec.path}: [sensitivity] study {spec.study!r}: {exc}") from exc
+    n_tasks = len(task_list(conf.names, study.compare_changes > 0))
+    n = design_size(spec.method, spec.trajectories, spec.sobol_base, len(spec.priors))
+    trials = n * spec.subjects * n_tasks * spec.pairs_per_task * 2
+    check_limit(
+        spec.path,
+        f"{n} samples x {spec.subjects} subjects x {n_tasks} tasks x {spec.pairs_per_task} "
+        f"pairs x 2 = {trials} trials",
+        trials,
+        "MAX_TRIALS",
+    )
     hmm = cached_study_hmm(study, out, log)
     unit = unit_design(spec)
     values = np.column_stack([p.value(unit[:, j]) for j, p in enumerate(spec.priors)])

@@ -23,6 +23,7 @@ file, the table and the key, so a typo never silently sweeps the default. Exampl
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import tomllib
@@ -32,6 +33,9 @@ from pathlib import Path
 from typing import Any
 
 from preshape.io import OutputPathError, safe_name
+from preshape.replay.errors import ReplayError
+from preshape.replay.types import EngineConfig, config_problem
+from preshape.small_files import SmallFileError, read_small_text
 from preshape.sweeps.errors import SweepError
 
 __all__ = [
@@ -40,15 +44,29 @@ __all__ = [
     "Parameter",
     "RandomRange",
     "SweepSpec",
+    "check_limit",
+    "check_name",
+    "engine_problem",
+    "limit",
     "load_sweep",
     "parse_sweep",
+    "read_spec_text",
 ]
 
-#: size limits checked when a sweep file is read (environment variables of the same name
-#: with the PRESHAPE_SWEEP_ prefix override them)
+#: size limits checked when a sweep or a sensitivity file is read, the one place that states
+#: them (the environment variable PRESHAPE_SWEEP_<NAME> overrides each): points (or samples)
+#: of a run, subjects and trials per subject (or pairs per task), trials in all, bootstrap
+#: resamples
 MAX_POINTS = 100_000
 MAX_SUBJECTS = 10_000
 MAX_TRIALS = 10_000_000
+MAX_RESAMPLES = 100_000
+_LIMITS = {
+    "MAX_POINTS": MAX_POINTS,
+    "MAX_SUBJECTS": MAX_SUBJECTS,
+    "MAX_TRIALS": MAX_TRIALS,
+    "MAX_RESAMPLES": MAX_RESAMPLES,
+}
 
 
 @dataclass(frozen=True)
@@ -71,44 +89,40 @@ class Parameter:
 
 
 def _positive(v: float) -> str:
-    return "" if v > 0 else "must be > 0"
-
-
-def _non_negative(v: float) -> str:
-    return "" if v >= 0 else "must be >= 0"
+    return "" if v > 0 else f"value {v!r} must be > 0"
 
 
 def _open_unit(v: float) -> str:
-    return "" if 0 < v < 1 else "must be strictly between 0 and 1"
-
-
-def _half_open_unit(v: float) -> str:
-    return "" if 0 < v <= 1 else "must be in (0, 1]"
-
-
-def _at_least_one(v: int) -> str:
-    return "" if v >= 1 else "must be >= 1"
+    return "" if 0 < v < 1 else f"value {v!r} must be strictly between 0 and 1"
 
 
 def _always(_: Any) -> str:
     return ""
 
 
+def _engine(name: str) -> Callable[[Any], str]:
+    """The check of the engine parameter ``name``: replay's own (:func:`config_problem`)."""
+    return lambda v: config_problem(name, v)
+
+
 #: The parameters a sweep may vary, with the paper's values as defaults: s_up = 3, s_down = 0.2
-#: (eq. 12), A_ii = 0.9 (eq. 6), a 100-frame majority window, online Viterbi.
+#: (eq. 12), A_ii = 0.9 (eq. 6), a 100-frame majority window, online Viterbi. Every engine
+#: parameter is checked by replay's own rule (``replay.types.config_problem``).
 PARAMETERS: dict[str, Parameter] = {
     p.name: p
     for p in (
-        Parameter("s_up", float, 3.0, _positive),
-        Parameter("s_down", float, 0.2, _non_negative),
+        Parameter("s_up", float, 3.0, _engine("s_up")),
+        Parameter("s_down", float, 0.2, _engine("s_down")),
         Parameter("scaling_mode", str, "paper", _always, ("paper", "toward")),
         Parameter("transmat_diagonal", float, 0.9, _open_unit),
-        Parameter("window", int, 100, _at_least_one),
+        Parameter("window", int, 100, _engine("window")),
         Parameter("rule", str, "majority", _always, ("majority", "mean")),
         Parameter("decoder", str, "viterbi", _always, ("viterbi", "filter")),
-        Parameter("filter_threshold", float, 0.9, _half_open_unit),
+        Parameter("filter_threshold", float, 0.9, _engine("filter_threshold")),
     )
 }
+#: the swept parameters that are EngineConfig fields (checked together, point by point)
+_ENGINE_FIELDS = ("s_up", "s_down", "scaling_mode", "window", "rule", "decoder", "filter_threshold")
 
 #: The setting of the paper, marked on every figure of a sweep report.
 PAPER_SETTING: dict[str, float | int | str] = {p.name: p.default for p in PARAMETERS.values()}
@@ -231,10 +245,7 @@ def load_sweep(path: str | Path, *, population_fields: frozenset[str] | None = N
             message names the file, the table and the key.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise SweepError(f"{p}: cannot read the sweep file ({exc.strerror})") from exc
+    text = read_spec_text(p, "sweep file")
     return parse_sweep(text, path=str(p), default_name=p.stem, population_fields=population_fields)
 
 
@@ -265,10 +276,8 @@ def parse_sweep(
         )
 
     name = _get(sweep, "name", str, default_name, path)
-    try:  # the name becomes <out>/<name> and reports/sweeps/<name>: one safe path component
-        safe_name(name, "[sweep] name")
-    except OutputPathError as exc:
-        raise SweepError(f"{path}: {exc}") from None
+    # the name becomes <out>/<name> and reports/sweeps/<name>: one safe path component
+    check_name(name, path, "[sweep] name")
     study = _get(sweep, "study", str, None, path)
     tables = _get(sweep, "tables", str, None, path)
     if (study is None) == (tables is None):
@@ -292,8 +301,10 @@ def parse_sweep(
         if value < low:
             raise SweepError(f"{path}: [sweep] {key} must be >= {low}, got {value}")
     max_duration_s = _get(sweep, "max_duration_s", float, None, path)
-    if max_duration_s is not None and not (math.isfinite(max_duration_s) and max_duration_s > 0):
-        raise SweepError(f"{path}: [sweep] max_duration_s must be > 0, got {max_duration_s}")
+    if max_duration_s is not None:
+        problem = config_problem("max_duration_s", max_duration_s)
+        if problem:  # replay's own rule for the time-out
+            raise SweepError(f"{path}: [sweep] max_duration_s: {problem}")
     phases_raw = sweep.get("phases", ["test", "compare"])
     if not (
         isinstance(phases_raw, list) and phases_raw and all(isinstance(x, str) for x in phases_raw)
@@ -321,6 +332,7 @@ def parse_sweep(
         samples = samples_raw
     values = _parse_values(table, sampling, path, population_fields or frozenset())
     _check_size(path, sampling, samples, values, subjects, trials_per_subject)
+    _check_engine_points(path, sampling, values, max_duration_s)
     population = sorted(k for k in values if k.startswith("population."))
     if kind == "open-loop" and population:
         raise SweepError(
@@ -346,13 +358,108 @@ def parse_sweep(
     )
 
 
-def _env_limit(name: str, default: int) -> int:
-    raw = os.environ.get(name, "")
+def read_spec_text(path: Path, what: str) -> str:
+    """The text of a sweep or prior file: a regular file of at most 1 MiB.
+
+    Raises:
+        SweepError: missing, not a regular file (a FIFO, a device, a folder), too large, or
+            not UTF-8; the message names the file.
+    """
     try:
-        value = int(raw) if raw else default
+        return read_small_text(path, what)
+    except SmallFileError as exc:
+        raise SweepError(str(exc)) from None
+
+
+def check_name(name: str, path: str | Path, field: str) -> None:
+    """Refuse a run name that is not one safe path component (``..``, ``a/b``, ``.hidden``).
+
+    Raises:
+        SweepError: naming the file and the field.
+    """
+    try:
+        safe_name(name, field)
+    except OutputPathError as exc:
+        raise SweepError(f"{path}: {exc}") from None
+
+
+def limit(name: str) -> int:
+    """The size limit ``name`` (``MAX_POINTS``, ...): ``PRESHAPE_SWEEP_<name>`` or its default.
+
+    Raises:
+        SweepError: the variable is set to something other than a whole number >= 1.
+    """
+    var = f"PRESHAPE_SWEEP_{name}"
+    raw = os.environ.get(var, "")
+    if not raw:
+        return _LIMITS[name]
+    try:
+        value = int(raw)
     except ValueError:
-        raise SweepError(f"{name}={raw!r}: expected a whole number") from None
+        raise SweepError(f"{var}={raw!r}: expected a whole number") from None
+    if value < 1:
+        raise SweepError(f"{var}={raw!r}: expected a whole number >= 1")
     return value
+
+
+def check_limit(path: str | Path, what: str, value: int, name: str) -> None:
+    """Refuse ``value`` (``what`` says which field, e.g. ``subjects = 12``) above ``limit(name)``.
+
+    Raises:
+        SweepError: the file, the field and value, the limit and the variable that raises it.
+    """
+    most = limit(name)
+    if value > most:
+        raise SweepError(
+            f"{path}: {what}: more than {most} (set PRESHAPE_SWEEP_{name} to allow more)"
+        )
+
+
+def engine_problem(fields: Mapping[str, Any]) -> str:
+    """What replay would refuse in an engine configuration of these fields (``""``: none).
+
+    Raises nothing: the problem is returned, for the caller to name its file and field.
+    """
+    try:
+        EngineConfig(**fields)
+    except ReplayError as exc:
+        return str(exc)
+    return ""
+
+
+def _check_engine_points(
+    path: str,
+    sampling: str,
+    values: Mapping[str, tuple[Any, ...] | RandomRange],
+    max_duration_s: float | None,
+) -> None:
+    """Refuse a sweep with a point replay would refuse (``s_down`` above ``s_up``), before it runs.
+
+    Every grid combination of the engine parameters is checked (the grid's size is bounded
+    already); a random sweep's ranges are checked at their corners.
+
+    Raises:
+        SweepError: the file, the table and the point.
+    """
+    keys = [k for k in _ENGINE_FIELDS if k in values]
+    candidates = []
+    for k in keys:
+        v = values[k]
+        candidates.append(
+            (v.low, v.high) if isinstance(v, RandomRange) else tuple(dict.fromkeys(v))
+        )
+    extra = {} if max_duration_s is None else {"max_duration_s": max_duration_s}
+    for combo in itertools.product(*candidates):
+        point = {
+            k: (int(x) if PARAMETERS[k].kind is int else x)
+            for k, x in zip(keys, combo, strict=True)
+        }
+        problem = engine_problem({**point, **extra})
+        if problem:
+            shown = ", ".join(f"{k} = {x!r}" for k, x in point.items())
+            raise SweepError(
+                f"{path}: [{sampling}] the point {shown} is one replay refuses: {problem}"
+            )
 
 
 def _check_size(
@@ -375,26 +482,21 @@ def _check_size(
         )
     else:
         points, what = samples, "[random] samples"
-    most = _env_limit("PRESHAPE_SWEEP_MAX_POINTS", MAX_POINTS)
-    if points > most:
-        raise SweepError(
-            f"{path}: {what} = {points} points, more than {most} "
-            "(set PRESHAPE_SWEEP_MAX_POINTS to allow more)"
-        )
-    most = _env_limit("PRESHAPE_SWEEP_MAX_SUBJECTS", MAX_SUBJECTS)
-    if subjects > most or trials_per_subject > most:
-        raise SweepError(
-            f"{path}: [sweep] subjects = {subjects}, trials_per_subject = {trials_per_subject}: "
-            f"more than {most} (set PRESHAPE_SWEEP_MAX_SUBJECTS to allow more)"
-        )
+    check_limit(path, f"{what} = {points} points", points, "MAX_POINTS")
+    check_limit(
+        path,
+        f"[sweep] subjects = {subjects}, trials_per_subject = {trials_per_subject}",
+        max(subjects, trials_per_subject),
+        "MAX_SUBJECTS",
+    )
     trials = points * subjects * trials_per_subject
-    most = _env_limit("PRESHAPE_SWEEP_MAX_TRIALS", MAX_TRIALS)
-    if trials > most:
-        raise SweepError(
-            f"{path}: {points} points x {subjects} subjects x {trials_per_subject} trials = "
-            f"{trials} trials per phase, more than {most} "
-            "(set PRESHAPE_SWEEP_MAX_TRIALS to allow more)"
-        )
+    check_limit(
+        path,
+        f"{points} points x {subjects} subjects x {trials_per_subject} trials = "
+        f"{trials} trials per phase",
+        trials,
+        "MAX_TRIALS",
+    )
 
 
 def _get(table: Mapping[str, Any], key: str, kind: type, default: Any, path: str) -> Any:
@@ -467,7 +569,7 @@ def _coerce(v: Any, param: Parameter, where: str) -> Any:
         raise SweepError(f"{where}: value {v!r} is not one of {list(param.choices)}")
     problem = param.check(v)
     if problem:
-        raise SweepError(f"{where}: value {v!r} {problem}")
+        raise SweepError(f"{where}: {problem}")
     return v
 
 

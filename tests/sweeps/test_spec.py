@@ -57,7 +57,8 @@ def test_unknown_population_field_is_named():
 @pytest.mark.parametrize(
     ("body", "message"),
     [
-        ("s_up = [0.0]", r"s_up: value 0.0 must be > 0"),
+        # replay's own rule (replay.types.config_problem), not a second statement of it
+        ("s_up = [0.0]", r"s_up: expected a factor in \(0, 100\], got 0.0"),
         ("transmat_diagonal = [1.0]", r"transmat_diagonal: value 1.0 must be strictly between"),
         ("window = [2.5]", r"window: expected a int"),
         ("decoder = ['hmm']", r"decoder: value 'hmm' is not one of \['viterbi', 'filter'\]"),
