@@ -26,6 +26,7 @@ from tqdm import tqdm
 from preshape.analysis import completion as comp
 from preshape.analysis import detection as det
 from preshape.analysis import influence as infl
+from preshape.analysis.csv_tables import csv_text
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.loading import (
     ReplayRun,
@@ -86,8 +87,8 @@ def json_ready(obj: Any) -> Any:
 
 
 def write_csv(df: pd.DataFrame, path: Path) -> None:
-    """Write ``df`` as CSV atomically with a fixed float format (equal data, equal bytes)."""
-    atomic_write_text(path, df.to_csv(index=False, lineterminator="\n", float_format="%.12g"))
+    """Write ``df`` as CSV (:func:`csv_text`) atomically."""
+    atomic_write_text(path, csv_text(df))
 
 
 def train_report_path(model_path: Path) -> Path:

@@ -14,16 +14,18 @@ The script makes tables marked ``interactive`` sortable (click a column heading)
 from __future__ import annotations
 
 import base64
-import html
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from preshape.text import for_html, for_markdown
+
 __all__ = [
     "Banner",
     "Block",
     "Cell",
+    "Code",
     "Contents",
     "Figure",
     "Heading",
@@ -43,8 +45,16 @@ class Link:
     href: str
 
 
+@dataclass(frozen=True)
+class Code:
+    """A code span of the report's own text (a command, a path pattern), never a name from a
+    log: Markdown shows it as code, HTML as the text between backticks."""
+
+    text: str
+
+
 #: a table cell or a piece of a paragraph
-Cell = str | Link
+Cell = str | Link | Code
 
 
 @dataclass(frozen=True)
@@ -109,43 +119,71 @@ class Figure:
 Block = Heading | Paragraph | Banner | Contents | Table | Figure
 
 
-def _md_inline(part: Cell) -> str:
+def _md_href(href: str) -> str:
+    """A link target that cannot end the link early (spaces, parentheses, angle brackets)."""
+    return (
+        href.replace(" ", "%20").replace("(", "%28").replace(")", "%29")
+        .replace("<", "%3C").replace(">", "%3E")
+    )  # fmt: skip
+
+
+def _md_inline(part: Cell, line_start: bool = False) -> str:
+    """One piece of text as Markdown: text and link texts literal (:func:`for_markdown`)."""
     if isinstance(part, Link):
-        return f"[{part.text}]({part.href})"
-    return part
+        return f"[{for_markdown(part.text, line_start=False)}]({_md_href(part.href)})"
+    if isinstance(part, Code):
+        return f"`{part.text}`"
+    return for_markdown(part, line_start=line_start)
 
 
-def _md_text(text: str | Sequence[Cell]) -> str:
-    return text if isinstance(text, str) else "".join(_md_inline(p) for p in text)
+def _md_text(text: str | Sequence[Cell], line_start: bool = True) -> str:
+    if isinstance(text, str):
+        return for_markdown(text, line_start=line_start)
+    return "".join(_md_inline(p, line_start and i == 0) for i, p in enumerate(text))
 
 
 def _md_cell(cell: Cell) -> str:
-    return _md_inline(cell).replace("|", "\\|").replace("\n", " ")
+    return _md_inline(cell).replace("|", "\\|")
+
+
+def _md_heading(b: Heading) -> str:
+    # a trailing run of # would be read as the heading's closing sequence and dropped
+    text = for_markdown(b.text)
+    if text.endswith("#"):
+        text = text[:-1] + "\\#"
+    return f"{'#' * b.level} {text}"
 
 
 def to_markdown(blocks: Sequence[Block]) -> str:
-    """Render ``blocks`` as GitHub-flavoured Markdown."""
+    """Render ``blocks`` as GitHub-flavoured Markdown.
+
+    Every text is literal (:func:`preshape.text.for_markdown`): names from logs cannot add
+    markup, HTML, links or lines; only :class:`Code` pieces (the report's own text) and the
+    block structure make Markdown.
+    """
     out: list[str] = []
     for b in blocks:
         if isinstance(b, Heading):
-            out.append(f"{'#' * b.level} {b.text}")
+            out.append(_md_heading(b))
         elif isinstance(b, Paragraph):
             out.append(_md_text(b.text))
         elif isinstance(b, Banner):
-            out.append(f"> **{b.text}**")
+            out.append(f"> **{for_markdown(b.text, line_start=False)}**")
         elif isinstance(b, Contents):
-            out.append("\n".join(f"- {e.text}" for e in b.entries))
+            out.append("\n".join(f"- {for_markdown(e.text, line_start=False)}" for e in b.entries))
         elif isinstance(b, Table):
             lines = ["| " + " | ".join(_md_cell(h) for h in b.header) + " |"]
             lines.append("|" + "|".join("---" for _ in b.header) + "|")
             lines += ["| " + " | ".join(_md_cell(c) for c in row) + " |" for row in b.rows]
             if b.note:
-                lines += ["", f"*{b.note}*"]
+                lines += ["", f"*{for_markdown(b.note, line_start=False)}*"]
             out.append("\n".join(lines))
         else:
             links = " · ".join(_md_inline(x) for x in b.links)
+            title = for_markdown(b.title, line_start=False)
             out.append(
-                f"![{b.title}]({b.path})\n\n*{b.title}.* {b.caption}"
+                f"![{title}]({_md_href(b.path)})\n\n*{title}.* "
+                + for_markdown(b.caption, line_start=False)
                 + (f" ({links})" if links else "")
             )
     return "\n\n".join(out) + "\n"
@@ -238,22 +276,24 @@ def _png_size(data: bytes) -> tuple[int, int] | None:
 
 def _html_inline(part: Cell) -> str:
     if isinstance(part, Link):
-        return f'<a href="{html.escape(part.href)}">{html.escape(part.text)}</a>'
-    return html.escape(part)
+        return f'<a href="{for_html(part.href)}">{for_html(part.text)}</a>'
+    if isinstance(part, Code):
+        return for_html(f"`{part.text}`")
+    return for_html(part)
 
 
 def _html_text(text: str | Sequence[Cell]) -> str:
-    return html.escape(text) if isinstance(text, str) else "".join(_html_inline(p) for p in text)
+    return for_html(text) if isinstance(text, str) else "".join(_html_inline(p) for p in text)
 
 
 def _html_table(b: Table) -> list[str]:
     out = []
     classes = " ".join(c for c in (b.css_class, "interactive" if b.interactive else "") if c)
-    attrs = (f' id="{html.escape(b.interactive)}"' if b.interactive else "") + (
+    attrs = (f' id="{for_html(b.interactive)}"' if b.interactive else "") + (
         f' class="{classes}"' if classes else ""
     )
     if b.interactive:
-        tid = html.escape(b.interactive)
+        tid = for_html(b.interactive)
         out.append(
             f'<div class="filter"><label>Filter: <input type="search" id="{tid}-filter" '
             f'placeholder="e.g. S03 assisted knob"></label> <output id="{tid}-count"></output>'
@@ -261,20 +301,18 @@ def _html_table(b: Table) -> list[str]:
         )
     if b.interactive:
         out.append('<div class="scroll">')
-    out.append(
-        f"<table{attrs}><thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in b.header)
-    )
+    out.append(f"<table{attrs}><thead><tr>" + "".join(f"<th>{for_html(h)}</th>" for h in b.header))
     out.append("</tr></thead><tbody>")
     for i, row in enumerate(b.rows):
         keys = b.sort_keys[i] if i < len(b.sort_keys) else ()
         cells = []
         for j, c in enumerate(row):
-            k = f' data-k="{html.escape(keys[j])}"' if j < len(keys) else ""
+            k = f' data-k="{for_html(keys[j])}"' if j < len(keys) else ""
             cells.append(f"<td{k}>{_html_inline(c)}</td>")
         out.append("<tr>" + "".join(cells) + "</tr>")
     out.append("</tbody></table>" + ("</div>" if b.interactive else ""))
     if b.note:
-        out.append(f'<p class="note">{html.escape(b.note)}</p>')
+        out.append(f'<p class="note">{for_html(b.note)}</p>')
     return out
 
 
@@ -284,7 +322,7 @@ def to_html(blocks: Sequence[Block], title: str, root: Path) -> str:
     PNGs are drawn at 2× their CSS size (their pixel width over two), so they are sharp on
     HiDPI screens and the usual size elsewhere.
     """
-    esc = html.escape
+    esc = for_html
     out = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 
+from preshape.analysis.csv_tables import csv_text, read_csv
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.loading import read_frames
 from preshape.analysis.manifest import FigureInfo, read_manifest, trial_figure_name
@@ -172,7 +173,10 @@ def _fig_task(
     ax.legend(uniq.values(), uniq.keys(), frameon=False, loc="lower center",
               bbox_to_anchor=(0.5, 1.08), ncol=3)  # fmt: skip
     fig.tight_layout()
-    stem = contained(out, f"fig{number}_{safe_component(task)}")  # task names come from logs
+    # task names come from logs: one path component, cut (with a hash) so the stem, its
+    # ".png" and ".pdf" stay within safe_name's 128 characters
+    prefix = f"fig{number}_"
+    stem = contained(out, prefix + safe_component(task, max_len=128 - len(prefix) - len(".png")))
     files = save_figure(fig, stem, mark)
     caption = (
         f"Completion time of task {task_label(task)}, unassisted vs intention-based "
@@ -230,7 +234,7 @@ def _fig_forest(stats: dict[str, Any], out: Path, mark: str | None) -> FigureInf
     data = _forest_rows(stats)
     csv_path = out / "forest_savings.csv"
     with atomic_path(csv_path) as tmp:
-        data.to_csv(tmp, index=False, lineterminator="\n", float_format="%.12g")
+        tmp.write_text(csv_text(data), encoding="utf-8")
     tasks = [*stats["study"]["tasks"], "overall"]
     fig, ax = plt.subplots(figsize=(5.6, 0.5 * len(tasks) + 1.2))
     styles = {
@@ -340,7 +344,7 @@ def _fig_example(
     if f.empty:
         raise AnalysisError(f"{replay_frames}: no frames for the example trial {ex['trial_id']}")
     with atomic_path(out / "example_trial.csv") as tmp:
-        f[["trial_id", *cols]].to_csv(tmp, index=False, lineterminator="\n", float_format="%.12g")
+        tmp.write_text(csv_text(f[["trial_id", *cols]]), encoding="utf-8")
     t = f["t_s"].to_numpy(float)
     fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(6.0, 3.6), sharex=True)
     for j, name in enumerate(names):
@@ -387,8 +391,8 @@ def select_trials(stats: dict[str, Any], out_dir: Path, which: str) -> list[str]
     list of trial ids. The result is sorted and deterministic.
     """
     tables = out_dir / "tables"
-    comp = pd.read_csv(tables / "completion_times.csv", dtype={"subject": str, "trial_id": str})
-    det = pd.read_csv(tables / "detection.csv", dtype={"subject": str, "trial_id": str})
+    comp = read_csv(tables / "completion_times.csv")
+    det = read_csv(tables / "detection.csv")
     known = sorted(set(comp["trial_id"]) | set(det["trial_id"]))
     if which == "none":
         return []
@@ -608,7 +612,7 @@ def draw_figures(out_dir: str | Path, replay_dir: str | Path) -> list[FigureInfo
         path = tables / f"{name}.csv"
         if not path.is_file():
             raise AnalysisError(f"{path}: not found (run `preshape analyze` first)")
-        return pd.read_csv(path, dtype={"subject": str, "trial_id": str})
+        return read_csv(path)
 
     fig_dir = contained(out_dir, "figures")
     fig_dir.mkdir(parents=True, exist_ok=True)

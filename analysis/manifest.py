@@ -8,12 +8,12 @@ figures stage drew without importing a plotting library.
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from preshape.analysis.errors import AnalysisError
+from preshape.io import safe_component
 
 __all__ = ["MANIFEST", "FigureInfo", "read_manifest", "trial_figure_name"]
 
@@ -35,9 +35,10 @@ class FigureInfo:
 
 def trial_figure_name(trial_id: str) -> str:
     """The file name of a trial's figure under ``figures/trials/``: trial ids come from logs,
-    so anything but ``[A-Za-z0-9_.-]`` (and a leading dot or dash) becomes ``_``."""
-    name = re.sub(r"[^A-Za-z0-9_.-]", "_", trial_id)[:128] or "_"
-    return ("_" + name[1:] if name[0] in ".-" else name) + ".png"
+    so anything but ``[A-Za-z0-9_.-]`` (and a leading dot or dash) becomes ``_``, and an id
+    too long for a file name is cut with a hash of the whole id (:func:`safe_component`), so
+    two ids that differ after the cut get two figures."""
+    return safe_component(trial_id) + ".png"
 
 
 def read_manifest(out_dir: str | Path) -> Sequence[FigureInfo]:

@@ -22,6 +22,7 @@ from typing import Any
 
 import pandas as pd
 
+from preshape.analysis.csv_tables import read_csv
 from preshape.analysis.document import (
     Banner,
     Block,
@@ -800,7 +801,7 @@ def _data_files(out_dir: Path) -> list[Block]:
 def _read_csv(path: Path) -> pd.DataFrame:
     if not path.is_file():
         raise AnalysisError(f"{path}: not found (run `preshape analyze` first)")
-    return pd.read_csv(path, dtype={"subject": str, "trial_id": str})
+    return read_csv(path)
 
 
 def _trials_table(tables_dir: Path | None) -> pd.DataFrame | None:

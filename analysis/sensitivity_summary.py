@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from preshape.analysis.document import Block, Heading, Link, Paragraph, Table
+from preshape.analysis.document import Block, Code, Heading, Link, Paragraph, Table
 from preshape.analysis.labels import task_label
 
 __all__ = ["SensitivityView", "design_blocks", "find_sensitivity", "sensitivity_blocks"]
@@ -164,9 +164,12 @@ def sensitivity_blocks(stats: Mapping[str, Any], out_dir: str | Path) -> list[Bl
         return [
             *head,
             Paragraph(
-                "No sensitivity analysis of this study was found next to this report: run "
-                "`make sensitivity` (reports/sensitivity/<name>/) to see the interval each "
-                "saving takes over the priors of the operator model."
+                [
+                    "No sensitivity analysis of this study was found next to this report: run ",
+                    Code("make sensitivity"),
+                    " (reports/sensitivity/<name>/) to see the interval each saving takes over "
+                    "the priors of the operator model.",
+                ]
             ),
         ]
     comp = stats["completion"]

@@ -73,6 +73,9 @@ RC: dict[RcKeyType, Any] = {
     "svg.hashsalt": "preshape",
     "path.simplify": False,
     "axes.prop_cycle": cycler(color=list(COLORS)),
+    # names from logs are drawn as written: a "$" pair must not start mathtext (issue 29)
+    "text.parse_math": False,
+    "text.usetex": False,
 }
 
 

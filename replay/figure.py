@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from preshape.model import matrix_to_quat, quat_to_matrix, rotation_vector
 from preshape.replay.frame_math import quat_angle, rotation_increment_rows
+from preshape.text import literal_figure_text
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -105,6 +106,7 @@ def _end_time(result: TrialResult, info: dict[str, Any]) -> float | None:
     return None
 
 
+@literal_figure_text  # names from logs are drawn as written (no mathtext)
 def trial_figure(
     result: TrialResult,
     configurations: GraspConfigurations,
@@ -296,6 +298,7 @@ def omega_i_speed(t_s: NDArray[np.float64], quat: NDArray[np.float64]) -> NDArra
     return out
 
 
+@literal_figure_text
 def master_estimate_figure(
     t_src: NDArray[np.float64],
     quat_src: NDArray[np.float64],

@@ -49,6 +49,7 @@ from numpy.typing import ArrayLike
 
 from preshape.io import atomic_path, atomic_write_text, contained
 from preshape.sweeps.errors import SweepError
+from preshape.text import csv_safe_frame, literal_figure_text
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -242,6 +243,7 @@ def _savefig(fig: Figure, path: Path) -> None:
         fig.savefig(tmp, format="png", dpi=120, metadata={"Software": None})
 
 
+@literal_figure_text  # names from logs are drawn as written (no mathtext)
 def _heatmap(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> str:
     paper = _paper(sweep)
     closed = sweep.get("kind") == "closed-loop"
@@ -283,6 +285,7 @@ def _heatmap(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> str:
     return how
 
 
+@literal_figure_text
 def _scatter_map(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path, metric: str) -> str:
     """The heat map of a random sweep: one dot per point at its (s_down, s_up), coloured."""
     paper = _paper(sweep)
@@ -323,6 +326,7 @@ def _scatter_map(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path, metric
     return how
 
 
+@literal_figure_text
 def _latency(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> str:
     paper = _paper(sweep)
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
@@ -362,6 +366,7 @@ def _latency(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> str:
     return how
 
 
+@literal_figure_text
 def _tradeoff(est: pd.DataFrame, sweep: Mapping[str, Any], path: Path) -> None:
     closed = sweep.get("kind") == "closed-loop"
     ycol = "saving" if closed else "median_frames_to_detection"
@@ -544,7 +549,7 @@ def write_sweep_report(sweep_dir: str | Path, out_dir: str | Path) -> Path:
     _tradeoff(est, sweep, contained(out, "figures", "tradeoff.png"))
     csv_path = contained(out, "tables", "points.csv")
     with atomic_path(csv_path, suffix=".csv") as tmp:
-        est.to_csv(tmp, index=False, float_format="%.6g")
+        csv_safe_frame(est).to_csv(tmp, index=False, float_format="%.6g")
     report = contained(out, "report.md")
     atomic_write_text(report, _markdown(sweep, est, hows))
     return report

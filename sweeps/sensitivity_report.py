@@ -51,6 +51,7 @@ from preshape.analysis.paper_reported import (
 from preshape.analysis.style import COLORS, figure_style, save_figure, task_label
 from preshape.io import atomic_write_json, atomic_write_parquet, atomic_write_text, contained
 from preshape.sweeps.sensitivity import SensitivityPlan
+from preshape.text import csv_safe_frame
 
 __all__ = [
     "INDEX_COLUMNS",
@@ -421,7 +422,7 @@ def write_sensitivity_report(
     indices = compute_indices(plan, samples)
     atomic_write_text(
         contained(out, "indices.csv"),
-        indices.to_csv(index=False, lineterminator="\n", float_format="%.12g"),
+        csv_safe_frame(indices).to_csv(index=False, lineterminator="\n", float_format="%.12g"),
     )
     summary = summarise(plan, samples)
     ranked = _ranked(indices, "saving_paired_overall").head(3)
