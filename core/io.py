@@ -89,17 +89,25 @@ def safe_name(text: str, what: str) -> str:
     return text
 
 
-def safe_component(text: str, fallback: str = "_") -> str:
+def safe_component(text: str, fallback: str = "_", max_len: int = 128) -> str:
     """``text`` made into a path component that :func:`safe_name` accepts.
 
     Characters outside ``[A-Za-z0-9_.-]`` become ``_``, and so does a leading ``.`` or ``-``
-    (``..`` becomes ``_.``); an empty result becomes ``fallback``; the result is cut to 128
-    characters. Used where names come from log content (trial ids), so they are sanitised
-    rather than refused.
+    (``..`` becomes ``_.``); an empty result becomes ``fallback``. Used where names come from
+    log content (trial ids, task names), so they are sanitised rather than refused.
+
+    A result longer than ``max_len`` is cut to ``max_len - 18`` characters plus ``-`` and the
+    first 12 hex digits of the SHA-256 of the whole ``text`` (issue 29): names that differ
+    only after the cut stay apart, the same name always gives the same component, and 5
+    characters are left for a suffix (``.png``, ``.json``) within ``max_len``. A name that
+    fits is returned as before (the outputs of ordinary names keep their bytes).
     """
-    out = _NAME_BAD_CHAR.sub("_", text)[:128]
+    out = _NAME_BAD_CHAR.sub("_", text)
     if out and out[0] in ".-":
         out = "_" + out[1:]
+    if len(out) > max_len:
+        digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:12]
+        out = f"{out[: max(1, max_len - 18)]}-{digest}"
     return out or fallback
 
 
