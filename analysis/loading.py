@@ -8,7 +8,6 @@ so they are read column-selectively and, where possible, for a subset of trials.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from preshape.analysis.errors import AnalysisError
+from preshape.jsonio import loads_strict
 
 __all__ = [
     "ReplayRun",
@@ -151,7 +151,7 @@ def load_replay(root: str | Path) -> ReplayRun:
     run_path = root / "run.json"
     if run_path.is_file():
         try:
-            loaded = json.loads(run_path.read_text(encoding="utf-8"))
+            loaded = loads_strict(run_path.read_text(encoding="utf-8"))  # no repeated key
         except (OSError, ValueError) as exc:
             raise AnalysisError(f"{run_path}: not valid JSON ({exc})") from None
         if not isinstance(loaded, dict):

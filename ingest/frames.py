@@ -254,7 +254,10 @@ def _observations(
         return None
     q = np.stack([values for values, _ in parts], axis=1)
     valid = np.logical_and.reduce([ok for _, ok in parts])
-    norm = np.linalg.norm(q, axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        # components of 1e155 and more overflow in the squares: no rotation from them here
+        # (quat_to_matrix squares them too); the stream is flagged non_unit_quaternion
+        norm = np.linalg.norm(q, axis=1)
     valid = valid & np.isfinite(norm) & (norm > 0)
     q_safe = np.where(valid[:, None], q, np.array([0.0, 0.0, 0.0, 1.0]))
     z = quat_to_matrix(q_safe)[:, :, 2]

@@ -12,10 +12,12 @@ file name). Stream data outside every trial is not tabled (it is counted in the 
 
 Storage order (issue 12): MCAP allows messages in any order, and the trials must not depend
 on it. Streaming is exact whenever no message arrives after the trial it belongs to was
-written, trial events come in log-time order, and the scene in hand when a trial is finished
-is not a later trial's; otherwise the log is read again, every message held in memory
-(:data:`MAX_SORT_BYTES`, ``PRESHAPE_MAX_SORT_BYTES``) and sorted by log time (stable), and the
-file is flagged ``storage_not_in_time_order``. Logs stored trial by trial, as recorders and
+written, trial events come in log-time order, a required stream has been seen when the first
+trial is finished (events stored ahead of the data, topic by topic, are not: issue 29 class
+15), and the scene in hand when a trial is finished is not a later trial's; otherwise the
+log is read again, every message held in memory (:data:`MAX_SORT_BYTES`,
+``PRESHAPE_MAX_SORT_BYTES``) and sorted by log time (stable), and the file is flagged
+``storage_not_in_time_order``. Logs stored trial by trial, as recorders and
 the synthetic writer store them, take the one pass.
 
 Clocks that make no sense are not quietly wrong trials: negative log times fail the log;
@@ -39,7 +41,7 @@ import numpy as np
 from preshape.ingest.errors import IngestError
 from preshape.ingest.fastpath import FieldPath, decode_fields, is_string_array, resolve_path
 from preshape.ingest.frames import AlignedStream
-from preshape.ingest.quality import index_flags, order_and_flag, value_flags
+from preshape.ingest.quality import index_flags, order_and_flag, quaternion_norm, value_flags
 from preshape.ingest.readers.base import library_errors
 from preshape.ingest.readers.mcap_reader import McapReader
 from preshape.ingest.readers.raws import Raws
@@ -457,6 +459,10 @@ class _LogIngest:
                     dtype=float,
                 )
                 R = quat_to_matrix(q) if len(q) else np.zeros((0, 3, 3))
+                norm = quaternion_norm(q)
+                if (~(np.abs(norm - 1.0) <= self.map.quality.quaternion_tolerance)).any():
+                    # normalised for the desired frames, but not what a unit check passes
+                    self.topic_flags.setdefault(channel.topic, set()).add("non_unit_quaternion")
                 self.scene = GraspConfigurations(names, C, R, p)
                 self.scene_t = t
                 self.scene_quats = q
@@ -549,7 +555,14 @@ class _LogIngest:
     def _finish(self) -> None:
         trial = self.open_trial
         assert trial is not None
-        self._check_required()
+        try:
+            self._check_required()
+        except IngestError as exc:
+            if self.in_time_order:
+                raise
+            # trial events stored ahead of the data (topic-block order): the stream may come
+            # later in the file, so the order, not the log, is what streaming cannot take
+            raise _UnorderedError(exc) from None
         t_end = trial.t_end_ns if trial.t_end_ns is not None else (self.last_t or trial.t_start_ns)
         if not self.in_time_order and self.scene_t is not None and self.scene_t > t_end:
             raise _UnorderedError  # the scene in hand is a later trial's: stored ahead of time
@@ -678,6 +691,21 @@ class _LogIngest:
                 self._finish()
             lo = cut
 
+    def _flag_empty_streams(self, read: dict[str, int]) -> None:
+        """A mapped topic the log declares but holds no message of (issue 29 class 13): its
+        columns are null in every trial; say so (``empty_stream`` on the topic and the file,
+        and the log is partial) rather than pass it as a log without that stream."""
+        for topic in sorted(t for t, n in read.items() if n == 0):
+            spec = self.by_topic.get("/" + topic.lstrip("/"))
+            if spec is None or spec.kind == "events":  # no events: one whole-log trial
+                continue
+            self.topic_flags.setdefault(topic, set()).add("empty_stream")
+            self.flags.append(f"empty_stream:{topic}")
+            self.problems.append(
+                f"topic {topic} (stream {spec.name}) is in the log but holds no message: "
+                "its columns are null"
+            )
+
     def _late(self, t: int) -> bool:
         """Whether a message at ``t`` arrives after the trial it would belong to was written
         (the storage is then not in an order streaming can segment: read it sorted)."""
@@ -695,6 +723,8 @@ class _LogIngest:
         counts: dict[int, int] = {}
         with open_reader(self.source) as reader:
             self.reader = reader
+            # bodies of topics the map does not bind may be skipped unread (issue 29 class 17)
+            reader.wanted = lambda channel: "/" + channel.topic.lstrip("/") in self.by_topic
             routes = self.routes
             first: int | None = None
             last: int | None = None
@@ -790,6 +820,7 @@ class _LogIngest:
             for cid, n in counts.items():
                 if cid not in reader.channels:
                     read[f"<channel {cid}>"] = read.get(f"<channel {cid}>", 0) + n
+            self._flag_empty_streams(read)
             return LogResult(
                 read=read,
                 declared=reader.declared,
@@ -817,14 +848,33 @@ def ingest_log(
     """
     try:
         return _LogIngest(source, topic_map, writer, rel_source, study).run()
-    except _UnorderedError:
+    except _UnorderedError as unordered:
         # MCAP allows any storage order: segment the messages sorted by log time instead
         writer.reset()
-        return _LogIngest(source, topic_map, writer, rel_source, study, in_time_order=True).run()
+        try:
+            return _LogIngest(
+                source, topic_map, writer, rel_source, study, in_time_order=True
+            ).run()
+        except _SortLimitError as exc:
+            if unordered.missing is None:
+                raise
+            # the stream was missing when the first trial ended; whether it comes later
+            # cannot be known without the sort: say both
+            raise IngestError(f"{unordered.missing} (by the first trial's end; {exc})") from None
 
 
 class _UnorderedError(Exception):
-    """Streaming segmentation met a message of a trial it already wrote."""
+    """Streaming segmentation met a message of a trial it already wrote, or a trial ended
+    before any message of a required stream (``missing``: that error), as when trial events
+    are stored ahead of the data."""
+
+    def __init__(self, missing: IngestError | None = None) -> None:
+        super().__init__(str(missing or "storage not in log-time order"))
+        self.missing = missing
+
+
+class _SortLimitError(IngestError):
+    """The messages of a log not stored in log-time order exceed the memory to sort them."""
 
 
 def _max_sort_bytes() -> int:
@@ -851,7 +901,7 @@ def _in_time_order(reader: LogReader) -> Iterator[Batch]:
     for c, t, d in reader.batches():
         size += int(d.lengths.sum()) if len(d) else 0
         if size > limit:
-            raise IngestError(
+            raise _SortLimitError(
                 f"{reader.path}: messages are not stored in log-time order and hold more than "
                 f"{limit} bytes, too many to sort in memory; set PRESHAPE_MAX_SORT_BYTES to "
                 "allow more"

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
     from preshape.ingest.topicmap import QualitySettings, StreamSpec
 
-__all__ = ["index_flags", "order_and_flag", "value_flags"]
+__all__ = ["index_flags", "order_and_flag", "quaternion_norm", "value_flags"]
 
 #: positions beyond this many times ``max_position_m`` are no unit mix-up: impossible
 _IMPOSSIBLE_FACTOR = 1000.0
@@ -76,9 +76,9 @@ def value_flags(
         flags.append("infinite")
     if all(c in columns for c in ("qx", "qy", "qz", "qw")):
         q = np.stack([columns[c] for c in ("qx", "qy", "qz", "qw")], axis=1)
-        norm = np.linalg.norm(q, axis=1)
-        finite = np.isfinite(norm)
-        if (np.abs(norm[finite] - 1.0) > quality.quaternion_tolerance).any():
+        finite = np.isfinite(q).all(axis=1)  # nan / inf components are flagged above
+        norm = quaternion_norm(q[finite])
+        if (~(np.abs(norm - 1.0) <= quality.quaternion_tolerance)).any():
             flags.append("non_unit_quaternion")
     if all(c in columns for c in ("px", "py", "pz")) and spec.units == "m":
         p = np.stack([columns[c] for c in ("px", "py", "pz")], axis=1)
@@ -96,6 +96,23 @@ def value_flags(
         if outside.any():
             flags.append("joint_limits")
     return flags
+
+
+def quaternion_norm(q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """|q| of each row of ``q`` (n, 4) without overflow in the squares (issue 29 class 13).
+
+    ``np.linalg.norm`` of components of 1e300 overflows to inf, which a check that skips
+    non-finite norms would pass as unit. Scaled by the largest component first, the norm is
+    exact up to rounding and inf only when the norm itself exceeds the float range (then it is
+    far from 1 anyway). Rows with a non-finite component give nan.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    if not len(q):
+        return np.zeros(0)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        scale = np.abs(q).max(axis=1)
+        unit = np.where(scale[:, None] > 0, q / np.where(scale > 0, scale, 1.0)[:, None], 0.0)
+        return scale * np.sqrt((unit * unit).sum(axis=1))
 
 
 def index_flags(columns: dict[str, NDArray[np.float64]], n_configurations: int) -> list[str]:

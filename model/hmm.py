@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from preshape.jsonio import DuplicateKeyError, loads_strict
 from preshape.model.arrays import as_float_array
 from preshape.model.emission import GaussianEmission
 from preshape.model.errors import ModelError
@@ -627,11 +628,17 @@ class GaussianHMM:
     def from_json(cls, text: str | bytes, *, source: str = "model") -> GaussianHMM:
         """Parse a model file's text (no pickle, no eval).
 
+        A key given twice (two ``"means"``) is refused, not the last one taken: the file
+        does not say which model it is (issue 29 class 13).
+
         Raises:
-            ModelError: invalid JSON or any problem :meth:`from_dict` finds.
+            ModelError: invalid JSON, a repeated key (named), or any problem
+                :meth:`from_dict` finds.
         """
         try:
-            d = json.loads(text)
+            d = loads_strict(text)
+        except DuplicateKeyError as exc:
+            raise ModelError(f"{source}: {exc}") from None
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ModelError(f"{source}: not valid JSON ({exc})") from None
         return cls.from_dict(d, source=source)

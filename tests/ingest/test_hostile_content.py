@@ -19,7 +19,7 @@ from preshape.datasets.recording import LogWriter
 from preshape.ingest.run import ingest_paths
 from preshape.ingest.topicmap import load_topic_map
 from tests.ingest import fixtures
-from tests.ingest.fixtures import TrialSpec, write_log
+from tests.ingest.fixtures import TrialSpec, read_mcap_messages, write_log, write_mcap
 
 _TABLES = ("trials", "frames", "events", "configurations")
 _T0 = 1_700_000_000_000_000_000
@@ -124,3 +124,154 @@ def test_joints_without_names_are_taken_by_position_when_the_count_matches(
     assert _ingest(tmp_path / "arm.mcap", tmp_path / "out").files[0].status == "ok"
     frames = pd.read_parquet(tmp_path / "out" / "frames.parquet")
     np.testing.assert_array_equal(frames[[f"q_{i}" for i in range(7)]].to_numpy(), q)
+
+
+# ---- class 15: trial events stored ahead of the data ----------------------------------------
+
+
+def _in_topic_blocks(src: Path, dst: Path) -> None:
+    """Rewrite an MCAP with one chunk per topic, the trial events' chunk first: every event
+    is stored before the data of the trials it delimits (as a recorder flushing per topic
+    may store them)."""
+    from mcap.writer import Writer
+
+    messages = read_mcap_messages(src)
+    topics = sorted({m.topic for m in messages}, key=lambda t: (t != "/trial/event", t))
+    assert topics[0] == "/trial/event"
+    with open(dst, "wb") as fh:
+        writer = Writer(fh, chunk_size=1 << 30)
+        writer.start(profile="ros2", library="tests")
+        for seq, topic in enumerate(topics):
+            block = [m for m in messages if m.topic == topic]
+            m0 = block[0]
+            schema = writer.register_schema(m0.schema_name, m0.schema_encoding, m0.schema_data)
+            channel = writer.register_channel(topic, m0.message_encoding, schema)
+            for m in block:
+                writer.add_message(channel, m.log_time, m.data, m.publish_time, seq)
+            writer.flush()  # one chunk per topic
+        writer.finish()
+
+
+_BLOCK_TRIALS = [
+    TrialSpec("S01-test-000", n_frames=40, change_to="plate", change_frame=15),
+    TrialSpec("S01-test-001", n_frames=35, t0_ns=_T0 + 10_000_000_000, completed=False),
+    TrialSpec("S01-test-002", n_frames=30, t0_ns=_T0 + 20_000_000_000, target="plate"),
+]
+
+
+def _block_trials() -> list[TrialSpec]:
+    return [TrialSpec(**vars(t) | {"arrays": {}}) for t in _BLOCK_TRIALS]
+
+
+def test_events_stored_before_the_data_read_in_log_time_order_mcap(tmp_path: Path) -> None:
+    """Issue 29 class 15: an MCAP in topic-block order (one chunk per topic, the trial events
+    first) is not refused as missing a required stream: it is read in log-time order and gives
+    the tables of the time-ordered file, flagged storage_not_in_time_order."""
+    write_log(tmp_path / "a" / "log.mcap", _block_trials())
+    (tmp_path / "b").mkdir()
+    _in_topic_blocks(tmp_path / "a" / "log.mcap", tmp_path / "b" / "log.mcap")
+    normal = _ingest(tmp_path / "a" / "log.mcap", tmp_path / "out_a").files[0]
+    blocks = _ingest(tmp_path / "b" / "log.mcap", tmp_path / "out_b").files[0]
+    assert (normal.status, blocks.status) == ("ok", "ok"), blocks.error
+    _same_tables(tmp_path / "out_a", tmp_path / "out_b")
+    assert len(pd.read_parquet(tmp_path / "out_b" / "trials.parquet")) == 3
+    report = pd.read_parquet(tmp_path / "out_b" / "ingest_report.parquet")
+    assert "storage_not_in_time_order" in report[report.topic.isna()]["flags"].iloc[0]
+
+
+def test_events_stored_before_the_data_read_in_log_time_order_ros2_mcap(tmp_path: Path) -> None:
+    """Issue 29 class 15: the same in a ROS 2 bag with mcap storage: its storage file in
+    topic-block order gives the tables of the bag as written."""
+    write_log(tmp_path / "a" / "bag", _block_trials(), fmt="ros2-mcap")
+    storage = sorted((tmp_path / "a" / "bag").glob("*.mcap"))
+    assert len(storage) == 1
+    (tmp_path / "b" / "bag").mkdir(parents=True)
+    (tmp_path / "b" / "bag" / "metadata.yaml").write_bytes(
+        (tmp_path / "a" / "bag" / "metadata.yaml").read_bytes()
+    )
+    _in_topic_blocks(storage[0], tmp_path / "b" / "bag" / storage[0].name)
+    normal = _ingest(tmp_path / "a" / "bag", tmp_path / "out_a").files[0]
+    blocks = _ingest(tmp_path / "b" / "bag", tmp_path / "out_b").files[0]
+    assert (normal.status, blocks.status) == ("ok", "ok"), blocks.error
+    _same_tables(tmp_path / "out_a", tmp_path / "out_b")
+
+
+@pytest.mark.parametrize("sort_limit", ["", "1000"], ids=["sorted", "too-big-to-sort"])
+def test_a_log_without_the_required_stream_still_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, sort_limit: str
+) -> None:
+    """Issue 29 class 15: deferring the check to the log-time pass keeps the refusal of a log
+    that has no required stream at all, in its own words (also when the log is too big to
+    sort: then both are said)."""
+    monkeypatch.setenv("PRESHAPE_MAX_SORT_BYTES", sort_limit)
+    messages = [
+        m for m in _written(tmp_path) if m.topic not in ("/omni/pose", "/omni/joint_states")
+    ]
+    write_mcap(tmp_path / "log.mcap", messages)
+    outcome = _ingest(tmp_path / "log.mcap", tmp_path / "out").files[0]
+    assert outcome.status == "failed"
+    assert "missing required stream" in outcome.error
+    assert ("PRESHAPE_MAX_SORT_BYTES" in outcome.error) == bool(sort_limit)
+
+
+def _written(tmp_path: Path) -> list[fixtures.RawMessage]:
+    write_log(tmp_path / "src.mcap", _block_trials())
+    return read_mcap_messages(tmp_path / "src.mcap")
+
+
+# ---- class 13: an empty declared stream, overflowing quaternions ----------------------------
+
+
+def test_an_arm_topic_declared_with_no_message_is_said(tmp_path: Path) -> None:
+    """Issue 29 class 13: an arm topic the log declares (a channel) but holds no message of
+    does not give status ok with all joints silently null: the topic row and the file carry
+    empty_stream, and the file is partial naming the topic."""
+    from mcap.writer import Writer
+
+    messages = _written(tmp_path)
+    arm = next(m for m in messages if m.topic == "/wmra/joint_states")
+    kept = [m for m in messages if m.topic != "/wmra/joint_states"]
+    with open(tmp_path / "log.mcap", "wb") as fh:
+        writer = Writer(fh)
+        writer.start(profile="ros2", library="tests")
+        schema = writer.register_schema(arm.schema_name, arm.schema_encoding, arm.schema_data)
+        writer.register_channel("/wmra/joint_states", arm.message_encoding, schema)
+        channels: dict[str, int] = {}
+        for seq, m in enumerate(kept):
+            if m.topic not in channels:
+                sid = writer.register_schema(m.schema_name, m.schema_encoding, m.schema_data)
+                channels[m.topic] = writer.register_channel(m.topic, m.message_encoding, sid)
+            writer.add_message(channels[m.topic], m.log_time, m.data, m.publish_time, seq)
+        writer.finish()
+    outcome = _ingest(tmp_path / "log.mcap", tmp_path / "out").files[0]
+    assert outcome.status == "partial"
+    assert "topic /wmra/joint_states (stream arm_joints) is in the log but holds no message" in (
+        outcome.error
+    )
+    report = pd.read_parquet(tmp_path / "out" / "ingest_report.parquet").set_index("topic")
+    assert report.loc["/wmra/joint_states", "read"] == 0
+    assert "empty_stream" in report.loc["/wmra/joint_states", "flags"]
+
+
+@pytest.mark.parametrize("component", [1e300, 1e155, 0.0], ids=["1e300", "1e155", "zero"])
+def test_a_quaternion_of_huge_components_is_not_unit(tmp_path: Path, component: float) -> None:
+    """Issue 29 class 13: a gripper quaternion with components of 1e300 (its norm overflows
+    to inf in a plain norm, which the unit check skipped) is flagged non_unit_quaternion, as
+    are 1e155 (squares overflow) and zero."""
+
+    def huge(a: dict[str, np.ndarray]) -> None:
+        a["gripper_q"][5] = component
+
+    write_log(tmp_path / "log.mcap", [TrialSpec("S01-test-000", n_frames=30)], mutate=huge)
+    outcome = _ingest(tmp_path / "log.mcap", tmp_path / "out").files[0]
+    assert outcome.status == "ok", outcome.error
+    trials = pd.read_parquet(tmp_path / "out" / "trials.parquet")
+    assert "non_unit_quaternion:/wmra/gripper_pose" in trials.quality_flags.iloc[0]
+
+
+def test_a_unit_quaternion_log_has_no_quaternion_flag(tmp_path: Path) -> None:
+    """Issue 29 class 13: the overflow-free norm does not flag unit quaternions."""
+    write_log(tmp_path / "log.mcap", [TrialSpec("S01-test-000", n_frames=30)])
+    assert _ingest(tmp_path / "log.mcap", tmp_path / "out").files[0].status == "ok"
+    flags = pd.read_parquet(tmp_path / "out" / "trials.parquet").quality_flags.iloc[0]
+    assert "non_unit_quaternion" not in flags
