@@ -51,6 +51,7 @@ from preshape.io import safe_component
 from preshape.model import GraspConfigurations
 from preshape.model.errors import ModelError
 from preshape.model.rotations import quat_to_matrix
+from preshape.tables import MODES, PHASES, START_KINDS
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator
@@ -122,6 +123,8 @@ class TrialMeta:
     events: list[tuple[int, str, str, str]] = field(default_factory=list)
     flags: list[str] = field(default_factory=list)
     whole_log: bool = False
+    #: events of a kind outside ``tables.EVENT_KINDS``: kind -> count (kept in the events table)
+    unknown_kinds: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -262,6 +265,29 @@ class _Stream:
             self.chunk_t, self.chunk_v = [t[keep]], [v[keep]]
 
 
+def _flag_value(value: str) -> str:
+    """A value from the log as part of a flag: one safe component (no comma, the flags'
+    separator; no control character), as :func:`safe_id` makes trial ids."""
+    return safe_component(value, "value")
+
+
+def _vocabulary_flags(trial: TrialMeta) -> list[str]:
+    """``unknown_phase:<value>``, ``unknown_mode:<value>``, ``unknown_start_kind:<value>``
+    for trial metadata outside the schema's vocabulary (:mod:`preshape.tables`, DESIGN §5), and
+    ``unknown_event_kind:<kind>`` per event kind outside it (issue 29 class 11): such a trial is
+    still tabled, but no stage can place it without being told."""
+    flags = [
+        f"unknown_{name}:{_flag_value(value)}"
+        for name, value, vocabulary in (
+            ("phase", trial.phase, PHASES),
+            ("mode", trial.mode, MODES),
+            ("start_kind", trial.start_kind, START_KINDS),
+        )
+        if value is not None and value not in vocabulary
+    ]
+    return flags + [f"unknown_event_kind:{_flag_value(k)}" for k in sorted(trial.unknown_kinds)]
+
+
 def _shown(names: list[str], most: int = 10) -> str:
     """At most ``most`` names of a list, for a message (a hostile log may carry millions)."""
     if len(names) <= most:
@@ -361,6 +387,8 @@ class _LogIngest:
         self.problems: list[str] = []
         self.sentinel_messages = 0
         self.reader: LogReader | None = None
+        #: (events topic, event kind outside tables.EVENT_KINDS) -> events of it in the log
+        self.unknown_kinds: dict[tuple[str, str], int] = {}
 
     # ---- binding -------------------------------------------------------------------------
     def _bind(self, cid: int) -> _Stream | Callable[[int, bytes], None] | None:
@@ -536,7 +564,10 @@ class _LogIngest:
             trial.completed = kind == "complete"
             self.closing = t
         else:
-            trial.flags.append("unknown_event")
+            # kept in the events table, but no stage reads it: said on the trial and topic
+            trial.unknown_kinds[kind] = trial.unknown_kinds.get(kind, 0) + 1
+            key = (topic, kind)
+            self.unknown_kinds[key] = self.unknown_kinds.get(key, 0) + 1
 
     # ---- finishing a trial ----------------------------------------------------------------
     def _check_required(self) -> None:
@@ -567,7 +598,7 @@ class _LogIngest:
         if not self.in_time_order and self.scene_t is not None and self.scene_t > t_end:
             raise _UnorderedError  # the scene in hand is a later trial's: stored ahead of time
         streams: dict[str, tuple[str, AlignedStream]] = {}
-        flags = list(trial.flags)
+        flags = list(trial.flags) + _vocabulary_flags(trial)
         q = self.map.quality
         for name, stream in self.streams.items():
             t, v = stream.take(trial.t_start_ns, t_end)
@@ -821,6 +852,10 @@ class _LogIngest:
                 if cid not in reader.channels:
                     read[f"<channel {cid}>"] = read.get(f"<channel {cid}>", 0) + n
             self._flag_empty_streams(read)
+            for (topic, kind), n in sorted(self.unknown_kinds.items()):
+                self.topic_flags.setdefault(topic, set()).add(
+                    f"unknown_event_kind:{_flag_value(kind)}:{n}"
+                )
             return LogResult(
                 read=read,
                 declared=reader.declared,

@@ -275,3 +275,68 @@ def test_a_unit_quaternion_log_has_no_quaternion_flag(tmp_path: Path) -> None:
     assert _ingest(tmp_path / "log.mcap", tmp_path / "out").files[0].status == "ok"
     flags = pd.read_parquet(tmp_path / "out" / "trials.parquet").quality_flags.iloc[0]
     assert "non_unit_quaternion" not in flags
+
+
+# ---- class 11: metadata and event kinds outside the vocabulary -------------------------------
+
+
+def _trial_log(path: Path, *, phase: str, mode: str, start_kind: str, extra: list[str]) -> None:
+    """One trial: master pose at 100 Hz, start / extra events / complete with the metadata."""
+    n = 30
+    t = _T0 + np.arange(n) * 10_000_000
+    meta = {
+        "trial_id": "S01-x-000",
+        "study": "t",
+        "subject": "S01",
+        "phase": phase,
+        "mode": mode,
+        "target": "knob",
+        "start_kind": start_kind,
+    }
+    with LogWriter(path, "mcap") as w:
+        w.write_trial_event("/trial/event", int(t[0]), event="start", **meta)
+        for k, kind in enumerate(extra):
+            w.write_trial_event("/trial/event", int(t[5 + k]), event=kind, **meta)
+        w.write_trial_event("/trial/event", int(t[-1]), event="complete", **meta)
+        w.write_pose_stamped(
+            "/omni/pose", t, "omni_base", np.zeros((n, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+        )
+
+
+def test_trial_metadata_outside_the_vocabulary_is_flagged(tmp_path: Path) -> None:
+    """Issue 29 class 11: a trial whose phase, mode or start kind is not one of the schema's
+    (phase holiday) is tabled with flags naming the field and the value, not passed as a
+    study trial that a later stage drops without a word."""
+    _trial_log(tmp_path / "log.mcap", phase="holiday", mode="hover", start_kind="a,b", extra=[])
+    assert _ingest(tmp_path / "log.mcap", tmp_path / "out").files[0].status == "ok"
+    trial = pd.read_parquet(tmp_path / "out" / "trials.parquet").iloc[0]
+    assert trial.phase == "holiday"
+    flags = trial.quality_flags.split(",")
+    assert "unknown_phase:holiday" in flags
+    assert "unknown_mode:hover" in flags
+    assert "unknown_start_kind:a_b" in flags  # the comma would split the flag list
+
+
+def test_unknown_event_kinds_are_flagged_with_their_count(tmp_path: Path) -> None:
+    """Issue 29 class 11: events of a kind outside the schema's (pause, pause, wave) are kept
+    in the events table and said: the trial flags name each kind, the events topic's report
+    row names each kind with its count; a study trial's metadata gives no flag."""
+    _trial_log(
+        tmp_path / "log.mcap",
+        phase="test",
+        mode="assisted",
+        start_kind="near",
+        extra=["pause", "wave", "pause"],
+    )
+    assert _ingest(tmp_path / "log.mcap", tmp_path / "out").files[0].status == "ok"
+    flags = pd.read_parquet(tmp_path / "out" / "trials.parquet").quality_flags.iloc[0]
+    assert sorted(f for f in flags.split(",") if f.startswith("unknown")) == [
+        "unknown_event_kind:pause",
+        "unknown_event_kind:wave",
+    ]
+    events = pd.read_parquet(tmp_path / "out" / "events.parquet")
+    assert (events.event == "pause").sum() == 2
+    report = pd.read_parquet(tmp_path / "out" / "ingest_report.parquet").set_index("topic")
+    row = report.loc["/trial/event", "flags"].split(",")
+    assert "unknown_event_kind:pause:2" in row
+    assert "unknown_event_kind:wave:1" in row
