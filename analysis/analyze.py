@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NotRequired
@@ -48,6 +49,7 @@ from preshape.analysis.paired import (
 )
 from preshape.analysis.provenance import provenance
 from preshape.io import atomic_write_json, atomic_write_text, contained, relative_to
+from preshape.tables import MODES, PHASES, START_KINDS
 
 __all__ = [
     "RECOGNITION_STEP_S",
@@ -104,12 +106,14 @@ _REPLAY_USE = {
 }
 
 
-def _exclusions(tables: StudyTables, replay: ReplayRun) -> tuple[list[dict[str, object]], set[str]]:
+def _exclusions(
+    trials: pd.DataFrame, replay: ReplayRun
+) -> tuple[list[dict[str, object]], set[str]]:
     """Trials excluded from the replay-based estimands, and the flagged/failed inputs."""
     status = replay.trials.set_index("trial_id")
     rows: list[dict[str, object]] = []
     usable: set[str] = set()
-    for tr in tables.trials.itertuples(index=False):
+    for tr in trials.itertuples(index=False):
         tid = str(tr.trial_id)
         if tid not in status.index:
             rows.append(
@@ -129,6 +133,103 @@ def _exclusions(tables: StudyTables, replay: ReplayRun) -> tuple[list[dict[str, 
             continue
         usable.add(tid)
     return rows, usable
+
+
+def _allowed(names: Sequence[str]) -> dict[str, tuple[tuple[str, ...], bool]]:
+    """Per trials column, the values of the study's design and whether null is allowed."""
+    return {
+        "phase": (PHASES, False),
+        "mode": (MODES, False),
+        "start_kind": (START_KINDS, True),
+        "target": (tuple(names), False),
+        "change_to": (tuple(names), True),
+    }
+
+
+def _is_null(value: object) -> bool:
+    return value is None or value == "" or (isinstance(value, float) and math.isnan(value))
+
+
+def _out_of_design(
+    trials: pd.DataFrame, names: Sequence[str]
+) -> tuple[pd.DataFrame, list[dict[str, object]]]:
+    """The trials whose phase, mode, start kind, target or change target is a value the study
+    does not have (a ``holiday`` phase, a target that is not a configuration), left out of
+    every estimand; one row per trial and field, naming the field and the value.
+
+    Such a trial used to vanish without a word (a phase no estimand selects) or make the whole
+    analysis refuse (a target with no state index): now it is left out and said so.
+    """
+    rows: list[dict[str, object]] = []
+    bad: set[str] = set()
+    allowed = _allowed(names)
+    for tr in trials.itertuples(index=False):
+        for column, (values, nullable) in allowed.items():
+            value = getattr(tr, column)
+            if (nullable and _is_null(value)) or (isinstance(value, str) and value in values):
+                continue
+            shown = None if _is_null(value) else str(value)
+            tid = str(tr.trial_id)
+            bad.add(tid)
+            rows.append(
+                {"trial_id": tid, "phase": str(tr.phase), "field": column, "value": shown,
+                 "excluded_from": "every estimand",
+                 "reason": f"{column} {shown!r} is not one of the study's ({', '.join(values)})"}
+            )  # fmt: skip
+    return trials[~trials["trial_id"].astype(str).isin(bad)].reset_index(drop=True), rows
+
+
+def _run_studies(run: Mapping[str, object]) -> set[str]:
+    """The studies a replay's ``run.json`` says it replayed (empty when it does not say)."""
+    study = run.get("study")
+    if isinstance(study, str) and study:
+        return {study}
+    if isinstance(study, list):
+        return {str(s) for s in study if s}
+    return set()
+
+
+def _check_replay(tables: StudyTables, replay: ReplayRun) -> dict[str, object]:
+    """The replay run checked against the tables given; what it covers of them.
+
+    A replay of another study (``run.json``'s study, or trials the tables do not hold) is
+    refused, naming both. A replay that covers only some of the tables' trials (a phase
+    subset, one trial, trials that failed) is analysed with what it has, and the count of the
+    trials it lacks is returned for stats.json, the report and the terminal: completion times
+    come from the logs, only the replay-based estimands (detection, recognition, damping)
+    lose those trials, and a replay of the test and comparison phases alone is a normal run.
+
+    Raises:
+        AnalysisError: the replay is of another study or of other tables.
+    """
+    studies = set(tables.trials["study"].dropna().astype(str))
+    claimed = _run_studies(replay.run)
+    if claimed and not claimed <= studies:
+        raise AnalysisError(
+            f"{replay.root / 'run.json'}: a replay of study {', '.join(sorted(claimed))}, but "
+            f"the tables {tables.root} hold study {', '.join(sorted(studies)) or '(none)'}: "
+            "give the replay of these tables"
+        )
+    ids = set(tables.trials["trial_id"].astype(str))
+    replayed = set(replay.trials["trial_id"].astype(str))
+    foreign = sorted(replayed - ids)
+    if foreign:
+        raise AnalysisError(
+            f"{replay.root / 'trials.parquet'}: {len(foreign)} of the replay's "
+            f"{len(replayed)} trials are not in the tables {tables.root} (e.g. {foreign[:3]}): "
+            "a replay of other tables; give the replay of these tables"
+        )
+    missing = tables.trials[~tables.trials["trial_id"].astype(str).isin(replayed)]
+    by_phase = missing["phase"].astype(str).value_counts().sort_index()
+    return {
+        "n_trials_in_tables": len(ids),
+        "n_trials_replayed": len(replayed),
+        "n_trials_missing": len(missing),
+        "missing_per_phase": {str(k): int(v) for k, v in by_phase.items()},
+        "run_trial_ids": replay.run.get("trial_ids"),
+        "run_phases": replay.run.get("phases"),
+        "run_tables": replay.run.get("tables"),
+    }
 
 
 def _incomplete(completion: pd.DataFrame) -> list[dict[str, object]]:
@@ -168,10 +269,28 @@ def _failed_files(tables: StudyTables) -> list[dict[str, object]]:
         {
             "file": str(r.file),
             "status": str(r.status),
-            "error": None if not isinstance(getattr(r, "error", None), str) else r.error,
+            "error": _relative_error(getattr(r, "error", None), str(r.file)),
         }
         for r in bad.sort_values("file").itertuples(index=False)
     ]
+
+
+def _relative_error(error: object, file: str) -> str | None:
+    """An ingest error with the log's absolute path shown relative to the input root.
+
+    The ingest report's ``file`` is relative to the folder ingest read, but its messages name
+    the log by its absolute path (``/home/me/study/S01.mcap: ...``): in the report (and in
+    stats.json, whose paths are relative) the path reads as ``S01.mcap``, whatever folder the
+    logs were in on the machine that ingested them.
+    """
+    if not isinstance(error, str):
+        return None
+    marker = "/" + file
+    if error.startswith("/") and marker in error:  # the usual "<path>: what was wrong"
+        root = error[: error.index(marker) + 1]
+        error = error.replace(root, "")
+    pattern = r"(?<![^\s'\"(])/[^\s'\"()]*/" + re.escape(file)
+    return re.sub(pattern, lambda m: file, error)
 
 
 def _recognition(
@@ -413,9 +532,11 @@ def analyze(
             f"{tables_dir / 'trials.parquet'}: expected one rate_hz for the study, got {rates}"
         )
     rate = rates[0]
+    coverage = _check_replay(tables, replay)
+    trials, out_of_design = _out_of_design(trials, names)
     steps.update()
 
-    excluded, usable = _exclusions(tables, replay)
+    excluded, usable = _exclusions(trials, replay)
     is_change = trials["change_to"].fillna("").astype(str) != ""
     test = trials[(trials["phase"] == "test") & trials["trial_id"].isin(usable)]
     change = trials[(trials["phase"] == "compare") & is_change & trials["trial_id"].isin(usable)]
@@ -575,8 +696,10 @@ def analyze(
             "wilcoxon_p_floor": wilcoxon_floor(n_subjects_compare) if n_subjects_compare else None,
         },
         "example_trial": _example_trial(trials, usable),
+        "replay_coverage": coverage,
+        "out_of_design_trials": out_of_design,
         "excluded_trials": sorted(
-            excluded + _incomplete(completion), key=lambda r: str(r["trial_id"])
+            excluded + _incomplete(completion) + out_of_design, key=lambda r: str(r["trial_id"])
         ),
         "flagged_trials": _flagged(tables),
         "failed_files": _failed_files(tables),

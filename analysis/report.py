@@ -681,6 +681,13 @@ def _exclusions(stats: dict[str, Any]) -> list[Block]:
         )
     else:
         blocks.append(Paragraph("No trial was excluded."))
+    odd = stats.get("out_of_design_trials") or []
+    if odd:
+        rows: list[list[Cell]] = [
+            [r["trial_id"], r["field"], "(null)" if r["value"] is None else r["value"]] for r in odd
+        ]
+        header = ["trial", "field", "value outside the study's design (trial left out)"]
+        blocks.append(Table(header, rows))
     if stats["flagged_trials"]:
         blocks.append(
             Table(
@@ -693,6 +700,37 @@ def _exclusions(stats: dict[str, Any]) -> list[Block]:
             Table(
                 ["log file", "ingest status", "error"],
                 [[r["file"], r["status"], r["error"] or ""] for r in stats["failed_files"]],
+            )
+        )
+    return blocks
+
+
+def _left_out(stats: Mapping[str, Any]) -> list[Block]:
+    """Notices on top: trials left out of every estimand for a value outside the study's
+    design, and a replay that lacks trials of the tables (issue 29: never silently)."""
+    blocks: list[Block] = []
+    odd = stats.get("out_of_design_trials") or []
+    if odd:
+        ids = sorted({str(r["trial_id"]) for r in odd})
+        what = "; ".join(f"{r['trial_id']}: {r['field']} {r['value']!r}" for r in odd[:5])
+        more = f"; and {len(odd) - 5} more" if len(odd) > 5 else ""
+        blocks.append(
+            Banner(
+                f"{len(ids)} trial(s) left out of every estimand: a phase, mode, start kind or "
+                f"target that is not one of the study's ({what}{more}). See Failed, excluded "
+                "and flagged trials."
+            )
+        )
+    cov = stats.get("replay_coverage") or {}
+    missing = {p: n for p, n in (cov.get("missing_per_phase") or {}).items() if p != "train"}
+    if missing:
+        per = ", ".join(f"{n} {p}" for p, n in sorted(missing.items()))
+        blocks.append(
+            Banner(
+                f"The replay holds {cov['n_trials_replayed']} of the tables' "
+                f"{cov['n_trials_in_tables']} trials; missing from it: {per}. Detection, "
+                "recognition and damped time use only the replayed trials; completion times "
+                "come from the logs."
             )
         )
     return blocks
@@ -1012,6 +1050,7 @@ def build_blocks(
                 "The numbers test the pipeline; they are not evidence about human users."
             )
         )
+    blocks += _left_out(stats)
     blocks += _summary(stats)
     sections = [
         ("savings", "Time savings beside the paper's"),

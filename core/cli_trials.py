@@ -12,6 +12,8 @@ import math
 import sys
 from pathlib import Path
 
+from preshape.text import for_terminal
+
 __all__ = ["add_arguments", "run"]
 
 _COLUMNS = ("trial_id", "phase", "subject", "task", "mode", "duration_s", "completed")
@@ -26,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _task(task: object) -> str:
-    text = "" if task is None else str(task)
+    text = "" if task is None else for_terminal(str(task))  # names from logs, made visible
     start, sep, final = text.partition("_to_")
     return f"{start} → {final}" if sep and start and final else (text or "-")
 
@@ -38,7 +40,7 @@ def _cell(value: object) -> str:
         return "yes" if value else "no"
     if isinstance(value, float):
         return f"{value:.2f} s"
-    return str(value)
+    return for_terminal(str(value))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         table = pq.read_table(path, columns=[c for c in _COLUMNS if c in schema.names])
     except (OSError, ValueError) as exc:
         reason = "not found (run `preshape ingest` first)" if not path.is_file() else str(exc)
-        print(f"preshape trials: {path}: {reason}", file=sys.stderr)
+        print(f"preshape trials: {for_terminal(f'{path}: {reason}')}", file=sys.stderr)
         return 1
     rows = table.to_pylist()
     if args.phase:
@@ -69,5 +71,5 @@ def run(args: argparse.Namespace) -> int:
     print("  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)).rstrip())
     for x in lines:
         print("  ".join(c.ljust(w) for c, w in zip(x, widths, strict=True)).rstrip())
-    print(f"{len(lines)} trials in {path}", file=sys.stderr)
+    print(f"{len(lines)} trials in {for_terminal(str(path))}", file=sys.stderr)
     return 0
