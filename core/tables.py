@@ -32,6 +32,8 @@ __all__ = [
     "replay_frames_schema",
 ]
 
+# The vocabularies of the trials and events columns (DESIGN.md §5). Ingest tables a value outside
+# them but flags it (unknown_phase:<value>, ..., unknown_event_kind:<kind>; issue 29 class 11).
 PHASES = ("train", "test", "compare")
 MODES = ("unassisted", "assisted")
 START_KINDS = ("near", "far", "random")

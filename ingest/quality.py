@@ -7,7 +7,14 @@ row): ``duplicate_times`` (equal log times; the first is kept), ``stamp_backward
 map's limits), ``mm_units`` (positions declared in m whose magnitude exceeds
 ``max_position_m``: they look like mm), ``impossible_position`` (beyond 1000 × that, e.g.
 1e308: no unit makes it a position), ``index_out_of_range`` (a logged state or intention that
-names no grasp configuration).
+names no grasp configuration). ``non_unit_quaternion`` takes the norm scaled by the largest
+component (:func:`quaternion_norm`), so components of 1e300 are not unit (issue 29 class 13).
+
+Flags the log ingest adds beside these (``ingest.logfile``): ``empty_stream`` (a mapped topic
+the log declares but holds no message of; the file is partial), ``unknown_phase:<value>``,
+``unknown_mode:<value>``, ``unknown_start_kind:<value>`` (trial metadata outside
+:mod:`preshape.tables`' vocabularies) and ``unknown_event_kind:<kind>`` (on the events topic's
+report row with ``:<count>``), issue 29 classes 11 and 13.
 """
 
 from __future__ import annotations
