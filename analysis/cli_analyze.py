@@ -6,9 +6,11 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 from preshape.analysis.errors import AnalysisError
 from preshape.io import OutputPathError, output_dir
+from preshape.text import for_terminal
 
 __all__ = ["add_arguments", "run"]
 
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
                 progress=not args.no_progress,
             )
     except (AnalysisError, OutputPathError) as exc:
-        print(f"preshape analyze: {exc}", file=sys.stderr)
+        print(f"preshape analyze: {for_terminal(str(exc))}", file=sys.stderr)
         return 1
     overall = stats["completion"]["primary"]["savings"]["overall"]["mean"]
     mm = stats["completion"]["primary"]["mixed_model"]
@@ -58,6 +60,33 @@ def run(args: argparse.Namespace) -> int:
         + (f"{100 * overall:.1f} %" if overall is not None else "n/a")
         + " (mixed model "
         + (f"{100 * mm_overall:.1f} %" if mm_overall is not None else "n/a")
-        + f", random effects: {mm.get('random_effects')}) -> {args.out / 'stats.json'}"
+        + f", random effects: {mm.get('random_effects')}) -> "
+        + for_terminal(str(args.out / "stats.json"))
     )
+    for line in left_out_lines(stats):
+        print(f"analyze: {line}")
     return 0
+
+
+def left_out_lines(stats: dict[str, Any]) -> list[str]:
+    """What the analysis left out, one terminal line each (names from logs made visible):
+    trials whose phase, mode, start kind or target is not one of the study's, and the
+    trials of the tables the replay lacks (issue 29: never silently)."""
+    lines = []
+    odd = stats.get("out_of_design_trials") or []
+    if odd:
+        what = "; ".join(f"{r['trial_id']} ({r['field']} {r['value']!r})" for r in odd[:5])
+        more = f"; and {len(odd) - 5} more" if len(odd) > 5 else ""
+        lines.append(
+            f"left out {len({r['trial_id'] for r in odd})} trial(s) whose phase, mode, start "
+            f"kind or target is not one of the study's: {what}{more}"
+        )
+    cov = stats.get("replay_coverage") or {}
+    if cov.get("n_trials_missing"):
+        per = ", ".join(f"{n} {p}" for p, n in sorted(cov["missing_per_phase"].items()))
+        lines.append(
+            f"the replay holds {cov['n_trials_replayed']} of the tables' "
+            f"{cov['n_trials_in_tables']} trials (missing: {per}); replay-based estimands use "
+            "only those"
+        )
+    return [for_terminal(line) for line in lines]

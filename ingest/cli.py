@@ -15,6 +15,7 @@ import argparse
 import sys
 
 from preshape.ingest.errors import IngestError
+from preshape.text import for_terminal
 
 __all__ = ["add_arguments", "run"]
 
@@ -58,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         topic_map = load_topic_map(args.topic_map)
     except IngestError as exc:
-        print(f"preshape ingest: {exc}", file=sys.stderr)
+        print(f"preshape ingest: {for_terminal(str(exc))}", file=sys.stderr)
         return 2
     try:
         summary = ingest_paths(
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
             scheduler=args.scheduler,
         )
     except IngestError as exc:
-        print(f"preshape ingest: {exc}", file=sys.stderr)
+        print(f"preshape ingest: {for_terminal(str(exc))}", file=sys.stderr)
         return 1
     counts: dict[str, int] = {}
     for f in summary.files:
@@ -86,12 +87,13 @@ def run(args: argparse.Namespace) -> int:
             named = sep and (head == f.file or head.endswith(f"/{f.file}"))
             error = rest if named else f.error
             line += f"  {error}"
-        print(line)
+        print(for_terminal(line))  # names from logs, made visible
         for topic_line in f.topic_lines:
-            print(f"           {topic_line}")
+            print(f"           {for_terminal(topic_line)}")
     detail = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
     print(
         f"ingest: {len(summary.files)} logs ({detail}), {summary.n_trials} trials, "
-        f"{summary.n_frames} frames -> {summary.out} (topic map {topic_map.name})"
+        f"{summary.n_frames} frames -> {for_terminal(str(summary.out))} "
+        f"(topic map {for_terminal(topic_map.name)})"
     )
     return 0 if summary.all_ingested else 1

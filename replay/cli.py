@@ -37,6 +37,7 @@ from preshape.replay.errors import ReplayError
 from preshape.replay.executors import EXECUTORS, EngineFactory
 from preshape.replay.resample import MASTER_ESTIMATORS
 from preshape.replay.types import DECODERS, MAX_SCALE, SCALING_MODES, EngineConfig, TrialResult
+from preshape.text import for_terminal
 
 if TYPE_CHECKING:
     from preshape.model import GaussianHMM, GraspConfigurations
@@ -271,19 +272,20 @@ def _print_summary(
         )
     elif estimator != "slerp":
         rate_note = f", master orientation estimated by {estimator}"
-    print(f"{res.trial_id}: {what}, {res.n_frames} frames = {res.duration_s:.2f} s{rate_note}")
+    head = f"{res.trial_id}: {what}, {res.n_frames} frames = {res.duration_s:.2f} s{rate_note}"
+    print(for_terminal(head))  # names from logs, made visible (issue 29)
     if res.status != "ok":
-        print(f"  failed: {res.error}")
+        print(for_terminal(f"  failed: {res.error}"))
         return
     truth = target_index_over_time(info, tt.configurations, res.frames["t_s"])
     if (truth < 0).all():
         shares = [float(np.mean(res.frames["intention"] == j)) for j in range(len(names))]
         spent = ", ".join(f"{n} {100 * v:.0f} %" for n, v in zip(names, shares, strict=True))
-        print(f"  no true target in the log; windowed intention over time: {spent}")
+        print(for_terminal(f"  no true target in the log; windowed intention over time: {spent}"))
     for target, start, first, stable in detection_summary(res.frames["intention"], truth):
         if target < 0:
             continue
-        name = names[target]
+        name = for_terminal(names[target])
         if first is None:
             print(f"  detection of {name}: never (censored after {res.n_frames - start} frames)")
             continue
@@ -660,5 +662,5 @@ def run(args: argparse.Namespace) -> int:
     try:
         return _replay(args)
     except (ReplayError, OutputPathError) as exc:
-        print(f"preshape replay: {exc}", file=sys.stderr)
+        print(f"preshape replay: {for_terminal(str(exc))}", file=sys.stderr)
         return 2
