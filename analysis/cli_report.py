@@ -8,8 +8,8 @@ from pathlib import Path
 
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.manifest import FigureInfo
-from preshape.cli import worker_count
 from preshape.io import OutputPathError, output_dir
+from preshape.text import for_terminal
 
 __all__ = ["add_arguments", "run"]
 
@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--workers",
-        type=worker_count,
+        type=int,
         default=1,
         metavar="N",
         help="processes drawing the figures (this one and N-1 more; the files do not depend on N)",
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
             if args.figures_only:
                 print(
                     f"report: {len(drawn)} figures and {len(trials)} trial figures -> "
-                    f"{args.out / 'figures'}"
+                    f"{for_terminal(str(args.out / 'figures'))}"
                 )
                 return 0
             # the page's module (scipy.stats through the tables it shows) only when it is written
@@ -67,8 +67,8 @@ def run(args: argparse.Namespace) -> int:
 
             md, page = write_report(args.out, args.tables)
     except (AnalysisError, OutputPathError) as exc:
-        print(f"preshape report: {exc}", file=sys.stderr)
+        print(f"preshape report: {for_terminal(str(exc))}", file=sys.stderr)
         return 1
     figures = f"{len(drawn)} figures drawn" if drawn else "figures as drawn before"
-    print(f"report: {md} and {page} written ({figures})")
+    print(f"report: {for_terminal(f'{md} and {page}')} written ({figures})")
     return 0
