@@ -8,6 +8,7 @@ from pathlib import Path
 
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.manifest import FigureInfo
+from preshape.cli import worker_count
 from preshape.io import OutputPathError, output_dir
 from preshape.text import for_terminal
 
@@ -34,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--workers",
-        type=int,
+        type=worker_count,
         default=1,
         metavar="N",
         help="processes drawing the figures (this one and N-1 more; the files do not depend on N)",

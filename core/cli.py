@@ -13,6 +13,10 @@ What every subcommand shares, set up here once:
   ``--no-progress`` switches keep working.
 - A mistyped option (``preshape replay --sup 3``) is named with the closest options of that
   subcommand (``did you mean --s-up?``) and the subcommand's usage, not the top-level one.
+- One rule for the values every command shares, as argparse ``type=`` functions: a bad value
+  is a usage error (exit 2) whichever command it is given to. ``--chunk-size`` is
+  :func:`positive_int` (``0`` and ``-1`` alike refused), ``--workers`` is :func:`worker_count`
+  (at least 1, at most :func:`preshape.dask_client.max_workers`).
 """
 
 from __future__ import annotations
@@ -26,6 +30,36 @@ from collections.abc import Sequence
 from typing import ClassVar, NoReturn
 
 from preshape import __version__
+
+
+def positive_int(text: str) -> int:
+    """argparse ``type=`` of a count that must be a whole number >= 1 (``--chunk-size``).
+
+    Raises:
+        argparse.ArgumentTypeError: not a whole number, or below 1 (argparse names the option
+            and exits 2).
+    """
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer ≥ 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer ≥ 1, got {value}")
+    return value
+
+
+def worker_count(text: str) -> int:
+    """argparse ``type=`` of ``--workers``: a whole number from 1 to
+    :func:`preshape.dask_client.max_workers` (``PRESHAPE_MAX_WORKERS`` raises it).
+
+    Raises:
+        argparse.ArgumentTypeError: not a whole number, below 1, or above the limit.
+    """
+    from preshape.dask_client import bounded_workers  # imports no Dask until a cluster is made
+
+    value = positive_int(text)
+    return bounded_workers(value, error=argparse.ArgumentTypeError, name="")
+
 
 #: subcommand -> (module, one-line help). The module provides add_arguments() and run().
 SUBCOMMANDS: dict[str, tuple[str, str]] = {

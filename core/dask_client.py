@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import traceback
 import warnings
@@ -32,7 +33,15 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from dask.distributed import Client
 
-__all__ = ["CONNECT_TIMEOUT_S", "PINNED_ENV", "dask_client", "error_text"]
+__all__ = [
+    "CONNECT_TIMEOUT_S",
+    "PINNED_ENV",
+    "bounded_workers",
+    "connect_timeout_s",
+    "dask_client",
+    "error_text",
+    "max_workers",
+]
 
 #: the thread pools of a worker process, each pinned to one thread (see the module docstring)
 PINNED_ENV: dict[str, str] = {
@@ -48,8 +57,92 @@ PINNED_ENV: dict[str, str] = {
     "NUMBA_NUM_THREADS": "1",
 }
 
-#: how long to wait for an existing scheduler before giving up
-CONNECT_TIMEOUT_S = 30.0
+#: how long to wait for an existing scheduler before giving up (a scheduler on the same network
+#: answers in milliseconds; PRESHAPE_DASK_CONNECT_TIMEOUT_S sets another)
+CONNECT_TIMEOUT_S = 5.0
+#: the environment variable that sets the connect time-out (seconds)
+CONNECT_TIMEOUT_ENV = "PRESHAPE_DASK_CONNECT_TIMEOUT_S"
+#: worker processes per CPU a run may ask for (more only wait for a core and cost memory)
+WORKERS_PER_CPU = 4
+#: the environment variable that sets another most worker processes
+MAX_WORKERS_ENV = "PRESHAPE_MAX_WORKERS"
+
+
+def _env_number(name: str, kind: type[int] | type[float], error: type[Exception]) -> float | None:
+    """The positive finite number in the environment variable ``name``, or None when unset."""
+    raw = os.environ.get(name, "").strip()
+    if not raw:
+        return None
+    try:
+        value = kind(raw)
+    except ValueError:
+        value = None
+    if value is None or not (math.isfinite(value) and value > 0):
+        what = "a whole number >= 1" if kind is int else "a number of seconds > 0"
+        raise error(f"{name}={raw!r}: expected {what}")
+    return value
+
+
+def max_workers(error: type[Exception] = ValueError) -> int:
+    """The most worker processes one run may ask for: ``PRESHAPE_MAX_WORKERS``, else
+    :data:`WORKERS_PER_CPU` × the CPU count.
+
+    Raises:
+        error: the variable is set to something other than a whole number >= 1.
+    """
+    value = _env_number(MAX_WORKERS_ENV, int, error)
+    return int(value) if value is not None else WORKERS_PER_CPU * (os.cpu_count() or 1)
+
+
+def bounded_workers(
+    workers: int | None,
+    tasks: int | None = None,
+    *,
+    error: type[Exception],
+    name: str = "workers",
+    below_one: str = ">= 1",
+) -> int:
+    """The worker processes to start: ``workers`` (default: one per CPU) checked, then no more
+    than ``tasks`` (a pool larger than the work only starts idle processes).
+
+    The one rule of every executor (ingest, replay, sweeps): at least one worker, and at most
+    :func:`max_workers`, so ``--workers 100000`` is refused instead of starting a process per
+    task.
+
+    Args:
+        workers: the count asked for, or None.
+        tasks: the number of tasks (chunks, logs, batches) the pool will run, if known.
+        error: the caller's error type.
+        name: how the caller names the count in messages (``--workers``; ``""``: not named,
+            as argparse names the option itself).
+        below_one: the words of the lower bound in the caller's message (``>= 1``).
+
+    Raises:
+        error: fewer than 1, or more than :func:`max_workers`.
+    """
+    prefix = f"{name}: " if name else ""
+    n = (os.cpu_count() or 1) if workers is None else workers
+    if int(n) != n or n < 1:
+        raise error(f"{prefix}expected {below_one}, got {workers!r}")
+    most = max_workers(error)
+    if n > most:
+        raise error(
+            f"{prefix}{n} worker processes is more than the {most} this machine runs "
+            f"({WORKERS_PER_CPU} per CPU; set {MAX_WORKERS_ENV} to allow more)"
+        )
+    n = int(n)
+    return max(1, min(n, tasks)) if tasks is not None else n
+
+
+def connect_timeout_s(error: type[Exception] = ValueError) -> float:
+    """The time-out for connecting to a scheduler: ``PRESHAPE_DASK_CONNECT_TIMEOUT_S``, else
+    :data:`CONNECT_TIMEOUT_S`.
+
+    Raises:
+        error: the variable is set to something other than a positive number of seconds.
+    """
+    value = _env_number(CONNECT_TIMEOUT_ENV, float, error)
+    return float(value) if value is not None else CONNECT_TIMEOUT_S
 
 
 def error_text(exc: BaseException) -> str:
@@ -93,7 +186,7 @@ def dask_client(
     scheduler: str | None,
     *,
     error: type[Exception],
-    timeout_s: float = CONNECT_TIMEOUT_S,
+    timeout_s: float | None = None,
 ) -> Iterator[Client]:
     """A Dask client: of a new ``LocalCluster``, or of the scheduler at ``scheduler``.
 
@@ -105,14 +198,17 @@ def dask_client(
         workers: ``LocalCluster`` worker processes (ignored with ``scheduler``).
         scheduler: address of an existing scheduler (``tcp://HOST:PORT``), or None.
         error: the caller's error type, raised when the cluster cannot be started or reached.
-        timeout_s: how long to wait for the scheduler at ``scheduler``.
+        timeout_s: how long to wait for the scheduler at ``scheduler`` (default:
+            :func:`connect_timeout_s`); Dask's own ``distributed.comm.timeouts.connect`` is
+            set to it while the client connects.
 
     Yields:
         The connected client.
 
     Raises:
-        error: ``workers`` < 1, the cluster could not start, or no scheduler answered at
-            ``scheduler`` within ``timeout_s`` (the message names the address and the cause).
+        error: ``workers`` < 1 or above :func:`max_workers`, the cluster could not start, or
+            no scheduler answered at ``scheduler`` within ``timeout_s`` (the message names the
+            address and the cause).
             Errors raised inside the block are not wrapped.
     """
     # dask.distributed takes a good fraction of a second to import: paid only when a cluster is
@@ -121,11 +217,13 @@ def dask_client(
     from dask.distributed import Client, LocalCluster
 
     if scheduler is not None:
+        timeout_s = connect_timeout_s(error) if timeout_s is None else timeout_s
         try:
             # in a thread of its own, whether or not this one runs an event loop
             with ThreadPoolExecutor(max_workers=1) as pool:
                 pool.submit(asyncio.run, _handshake(scheduler, timeout_s)).result()
-            client = Client(scheduler, timeout=f"{timeout_s:g}s")
+            with dask.config.set({"distributed.comm.timeouts.connect": f"{timeout_s:g}s"}):
+                client = Client(scheduler, timeout=f"{timeout_s:g}s")
         except Exception as exc:
             where = f"the Dask scheduler at {scheduler} (time-out {timeout_s:g} s)"
             raise error(f"could not connect to {where}: {error_text(exc)}") from exc
@@ -135,9 +233,7 @@ def dask_client(
             client.close()
         return
 
-    if workers is not None and workers < 1:
-        raise error(f"workers: expected >= 1, got {workers}")
-    n = workers or os.cpu_count() or 1
+    n = bounded_workers(workers, error=error)
     pre_spawn = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **PINNED_ENV}
     cluster = None
     try:

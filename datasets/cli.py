@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from preshape.cli import positive_int, worker_count
+
 __all__ = ["add_arguments", "run"]
 
 
@@ -35,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--workers",
-        type=int,
+        type=worker_count,
         default=None,
         help="workers of processes / dask (processes: each writes the logs of its trials); "
         "sequentially, 2+ writes the logs in a second process",
@@ -47,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--chunk-size",
-        type=int,
+        type=positive_int,
         default=None,
         help="trials per lockstep batch (default: 64 sequentially, else 2 batches per worker)",
     )

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from preshape.cli import worker_count
 from preshape.ingest.errors import IngestError
 from preshape.text import for_terminal
 
@@ -42,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="how logs are read (default: processes with --workers > 1, dask with --scheduler)",
     )
     parser.add_argument(
-        "--workers", type=int, default=None, help="logs read at once (worker processes)"
+        "--workers", type=worker_count, default=None, help="logs read at once (worker processes)"
     )
     parser.add_argument(
         "--scheduler",

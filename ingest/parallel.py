@@ -20,6 +20,7 @@ import multiprocessing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import TYPE_CHECKING
 
+from preshape.dask_client import bounded_workers
 from preshape.ingest.errors import IngestError
 
 if TYPE_CHECKING:
@@ -44,13 +45,14 @@ def choose_executor(executor: str | None, workers: int | None, scheduler: str | 
     else ``processes`` for more than one worker and ``sequential`` otherwise.
 
     Raises:
-        IngestError: an unknown executor, a worker count below 1, or a scheduler address
-            with an executor other than ``dask``.
+        IngestError: an unknown executor, a worker count below 1 or above
+            :func:`preshape.dask_client.max_workers`, or a scheduler address with an executor
+            other than ``dask``.
     """
     if executor is not None and executor not in EXECUTORS:
         raise IngestError(f"--executor: expected one of {list(EXECUTORS)}, got {executor!r}")
-    if workers is not None and workers < 1:
-        raise IngestError(f"--workers: expected >= 1, got {workers}")
+    if workers is not None:
+        bounded_workers(workers, error=IngestError, name="--workers")
     if scheduler is not None:
         if executor not in (None, "dask"):
             raise IngestError(f"--scheduler needs --executor dask (got --executor {executor})")
@@ -125,7 +127,7 @@ def iter_jobs(
             yield i, _run(job)
         return
     if executor == "processes":
-        n = min(workers or multiprocessing.cpu_count(), len(jobs))
+        n = bounded_workers(workers, len(jobs), error=IngestError, name="--workers")
         with ProcessPoolExecutor(max_workers=n, mp_context=_context()) as pool:
             futures = {pool.submit(_run, job): i for i, job in enumerate(jobs)}
             try:
@@ -153,7 +155,8 @@ def _dask(
 
     from preshape.dask_client import dask_client
 
-    with dask_client(workers, scheduler, error=IngestError) as client:
+    n = None if scheduler else bounded_workers(workers, len(jobs), error=IngestError)
+    with dask_client(n, scheduler, error=IngestError) as client:
         # pure=False: two runs over the same logs are two computations, not a cached result
         futures = client.map(_run, list(jobs), pure=False)
         index = {future.key: i for i, future in enumerate(futures)}

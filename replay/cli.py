@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from preshape.cli import positive_int, worker_count
 from preshape.io import (
     OutputPathError,
     adopt_legacy_output,
@@ -73,9 +74,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True, type=Path, help="the HMM (hmm.json)")
     parser.add_argument("--out", required=True, type=Path, help="run directory to write")
     parser.add_argument("--executor", choices=EXECUTORS, default="sequential")
-    parser.add_argument("--workers", type=int, default=None, help="worker processes")
+    parser.add_argument("--workers", type=worker_count, default=None, help="worker processes")
     parser.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://…)")
-    parser.add_argument("--chunk-size", type=int, default=32, help="trials per lockstep task")
+    parser.add_argument(
+        "--chunk-size", type=positive_int, default=32, help="trials per lockstep task"
+    )
     parser.add_argument(
         "--phase", default=None, help="comma-separated phases to replay (train,test,compare)"
     )

@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import itertools
 import multiprocessing
-import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from preshape.dask_client import dask_client, error_text
+from preshape.dask_client import bounded_workers, dask_client, error_text
 from preshape.replay.errors import ReplayError
 from preshape.replay.types import (
     BatchOperator,
@@ -305,10 +304,8 @@ def iter_trial_batches(
         executor = "dask"
     checked = _Checked(executor, chunk_size, replay_mode, operator_factory)
     chunks = checked.chunks(batches)
-    # 0 is refused, not read as "the default" (None)
-    n_workers = int(workers) if workers is not None else (os.cpu_count() or 1)
-    if n_workers < 1:
-        raise ReplayError(f"workers: expected ≥ 1, got {workers!r}")
+    # 0 is refused, not read as "the default" (None); so is more than the machine runs
+    n_workers = bounded_workers(workers, error=ReplayError, below_one="≥ 1")
     args = (replay_mode, operator_factory, finish)
     if executor == "sequential":
         for chunk in chunks:
@@ -326,7 +323,8 @@ def iter_trial_batches(
         size = min(n_workers, len(first))
         yield from _iter_processes(engine_factory, todo, args, size, progress, pool)
         return
-    yield from _iter_dask(engine_factory, todo, args, n_workers, scheduler, progress)
+    size = min(n_workers, len(first))
+    yield from _iter_dask(engine_factory, todo, args, size, scheduler, progress)
 
 
 def _iter_in_order(
@@ -365,18 +363,15 @@ class ProcessPool:
     :func:`iter_trials` with ``executor="processes"``.
 
     Args:
-        workers: the most worker processes (≥ 1; default: the CPU count).
+        workers: the most worker processes (≥ 1 and at most
+            :func:`preshape.dask_client.max_workers`; default: the CPU count).
 
     Raises:
-        ReplayError: the pool could not be made.
+        ReplayError: a worker count out of range, or the pool could not be made.
     """
 
     def __init__(self, workers: int | None = None) -> None:
-        if workers is None:
-            workers = os.cpu_count() or 1
-        if int(workers) != workers or workers < 1:
-            raise ReplayError(f"workers: expected ≥ 1, got {workers!r}")
-        self.workers = int(workers)
+        self.workers = bounded_workers(workers, error=ReplayError, below_one="≥ 1")
         method = (
             "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
         )

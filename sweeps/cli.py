@@ -23,6 +23,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from preshape.cli import worker_count
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.results import sweep_status
 from preshape.sweeps.spec import load_sweep
@@ -48,7 +49,10 @@ def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
         help="dask (default: a LocalCluster, or --scheduler) or sequential (one process)",
     )
     parser.add_argument(
-        "--workers", type=int, default=None, help="LocalCluster workers (default: one per CPU)"
+        "--workers",
+        type=worker_count,
+        default=None,
+        help="LocalCluster workers (default: one per CPU)",
     )
     parser.add_argument(
         "--scheduler", default=None, help="address of an existing Dask scheduler, tcp://HOST:PORT"

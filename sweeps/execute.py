@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 import pyarrow as pa
 from tqdm import tqdm
 
-from preshape.dask_client import dask_client, error_text
+from preshape.dask_client import bounded_workers, dask_client, error_text
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.results import failed_rows, write_task_result
 from preshape.sweeps.tasks import Task
@@ -147,7 +147,8 @@ def execute(
         name: the sweep's name, for the bar and the summary.
 
     Raises:
-        SweepError: unknown executor, ``workers`` < 1, or the Dask cluster could not be
+        SweepError: unknown executor, ``workers`` < 1 or above
+            :func:`preshape.dask_client.max_workers`, or the Dask cluster could not be
             started or reached (names the scheduler's address).
     """
     if executor not in EXECUTORS:
@@ -178,7 +179,9 @@ def execute(
                 written, ok, failed = written + 1, ok + a, failed + b
                 bar.update(len(task.trials))
         elif tasks:
-            with dask_client(workers, scheduler, error=SweepError) as client:
+            # no more local workers than tasks, and none beyond what the machine runs
+            n = None if scheduler else bounded_workers(workers, len(tasks), error=SweepError)
+            with dask_client(n, scheduler, error=SweepError) as client:
                 # lazy, as in preshape.dask_client: only the dask executor needs the library
                 from dask.distributed import as_completed
 

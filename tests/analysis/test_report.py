@@ -306,6 +306,8 @@ def test_fewer_than_one_figure_worker_is_refused_naming_the_option(
     before = sorted(p.name for p in (mine / "figures").iterdir())
     tables, replay = mine.parent / "tables", mine.parent / "replay"
     argv = ["report", "--tables", str(tables), "--replay", str(replay), "--out", str(mine)]
-    assert main([*argv, "--figures-only", "--workers", "0"]) == 1
-    assert "--workers: expected at least 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # issue 29 class 21: a usage error, as everywhere
+        main([*argv, "--figures-only", "--workers", "0"])
+    assert exc.value.code == 2
+    assert "argument --workers: expected an integer ≥ 1, got 0" in capsys.readouterr().err
     assert sorted(p.name for p in (mine / "figures").iterdir()) == before

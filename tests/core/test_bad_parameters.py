@@ -3,7 +3,9 @@ in the message, and no command prints a traceback."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -54,3 +56,120 @@ def test_a_model_json_nested_too_deep_is_a_clean_error(
     err = capsys.readouterr().err
     assert "nested too deeply" in err
     assert "RecursionError" not in err
+
+
+# ---- issue 29 class 21: one rule for --workers and --chunk-size, bounded worker pools ----------
+
+_COMMANDS = {
+    "synth": ["synth", "--study", "smoke", "--out", "o"],
+    "ingest": ["ingest", "logs", "--out", "o"],
+    "replay": ["replay", "--all", "--tables", "t", "--model", "m", "--out", "o"],
+    "sweep": ["sweep", "s.toml"],
+    "sensitivity": ["sensitivity", "p.toml"],
+    "report": ["report", "--tables", "t", "--replay", "r", "--out", "o"],
+}
+
+
+@pytest.mark.parametrize("command", sorted(_COMMANDS))
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ("0", "argument --workers: expected an integer ≥ 1, got 0"),
+        ("-1", "argument --workers: expected an integer ≥ 1, got -1"),
+        ("two", "argument --workers: expected an integer ≥ 1, got 'two'"),
+        ("100000", "argument --workers: 100000 worker processes is more than the"),
+    ],
+)
+def test_issue_29_class_21_bad_workers_are_a_usage_error_in_every_command(
+    command: str, value: str, message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 29 class 21: ``--workers`` exited 1 or 2 by command and 100000 started a process
+    per batch; now every command refuses a bad count the same way, as a usage error (exit 2),
+    before reading anything."""
+    with pytest.raises(SystemExit) as exc:
+        main([*_COMMANDS[command], "--workers", value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"preshape {command}: error: {message}" in err
+    if value == "100000":
+        assert "set PRESHAPE_MAX_WORKERS to allow more" in err
+
+
+@pytest.mark.parametrize("command", ["synth", "replay"])
+@pytest.mark.parametrize("value", ["0", "-1", "1.5"])
+def test_issue_29_class_21_a_chunk_size_below_one_is_refused_alike(
+    command: str, value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 29 class 21: ``--chunk-size 0`` was accepted (read as "the default") where -1 was
+    refused; one rule now, a positive integer, for every command that has it."""
+    with pytest.raises(SystemExit) as exc:
+        main([*_COMMANDS[command], "--chunk-size", value])
+    assert exc.value.code == 2
+    assert "argument --chunk-size: expected an integer ≥ 1, got" in capsys.readouterr().err
+
+
+def test_issue_29_class_21_workers_are_bounded_by_one_helper_raised_by_its_variable(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Issue 29 class 21: one helper bounds every executor's pool: at most the stated limit
+    (``PRESHAPE_MAX_WORKERS`` raises it) and no larger than the work."""
+    from preshape.dask_client import WORKERS_PER_CPU, bounded_workers, max_workers
+
+    monkeypatch.delenv("PRESHAPE_MAX_WORKERS", raising=False)
+    assert max_workers() == WORKERS_PER_CPU * (os.cpu_count() or 1)
+    assert bounded_workers(3, 2, error=ValueError) == 2  # two tasks: two processes
+    assert bounded_workers(None, 1, error=ValueError) == 1
+    with pytest.raises(KeyError, match="--workers: 100000 worker processes is more than"):
+        bounded_workers(100_000, 5, error=KeyError, name="--workers")
+    monkeypatch.setenv("PRESHAPE_MAX_WORKERS", "200000")
+    assert bounded_workers(100_000, error=ValueError) == 100_000
+    monkeypatch.setenv("PRESHAPE_MAX_WORKERS", "lots")
+    with pytest.raises(ValueError, match="PRESHAPE_MAX_WORKERS='lots': expected a whole number"):
+        max_workers()
+
+
+def test_issue_29_class_21_every_executor_refuses_100000_workers_before_starting_any(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """Issue 29 class 21: ingest, replay and the sweeps refuse 100000 workers through the same
+    helper, before a pool or cluster is made (none is: the stand-ins below would record it)."""
+    import importlib
+
+    parallel = importlib.import_module("preshape.ingest.parallel")
+    executors = importlib.import_module("preshape.replay.executors")
+    # the module, not the function preshape.sweeps exports under the same name
+    sweep_execute = importlib.import_module("preshape.sweeps.execute")
+    from preshape.ingest.errors import IngestError
+    from preshape.replay.errors import ReplayError
+    from preshape.sweeps.errors import SweepError
+    from preshape.sweeps.points import Point
+    from preshape.sweeps.tasks import Task
+    from tests.replay import kit
+
+    started: list[str] = []
+    monkeypatch.delenv("PRESHAPE_MAX_WORKERS", raising=False)
+    monkeypatch.setattr(parallel, "ProcessPoolExecutor", lambda **kw: started.append("ingest"))
+    monkeypatch.setattr(executors, "ProcessPoolExecutor", lambda **kw: started.append("replay"))
+    monkeypatch.setattr(sweep_execute, "dask_client", lambda *a, **kw: started.append("sweep"))
+    with pytest.raises(IngestError, match="--workers: 100000 worker processes"):
+        parallel.choose_executor(None, 100_000, None)
+    jobs: Any = [("a", "a.mcap")] * 3
+    with pytest.raises(IngestError, match="--workers: 100000 worker processes"):
+        list(parallel.iter_jobs(jobs, "processes", 100_000))
+    conf = kit.configurations()
+    factory = executors.EngineFactory.from_parts(kit.hmm(conf), conf)
+    with pytest.raises(ReplayError, match="workers: 100000 worker processes"):
+        executors.run_trials(
+            factory,
+            kit.closed_loop_trials(2),
+            executor="processes",
+            workers=100_000,
+            operator_factory=kit.proportional_operator_factory,
+        )
+    with pytest.raises(ReplayError, match="workers: 100000 worker processes"):
+        executors.ProcessPool(100_000)
+    task = Task(Point(0, {}, {}, "h"), (0,))
+    fn: Any = lambda context, task: None  # noqa: E731  (never called)
+    with pytest.raises(SweepError, match="workers: 100000 worker processes"):
+        sweep_execute.execute([task], fn, {}, tmp_path, executor="dask", workers=100_000)
+    assert started == []

@@ -17,7 +17,15 @@ import dask
 import dask.distributed
 import pytest
 
-from preshape.dask_client import PINNED_ENV, dask_client, error_text
+from preshape import dask_client as dask_client_module
+from preshape.dask_client import (
+    CONNECT_TIMEOUT_ENV,
+    CONNECT_TIMEOUT_S,
+    PINNED_ENV,
+    connect_timeout_s,
+    dask_client,
+    error_text,
+)
 
 
 class CallerError(Exception):
@@ -147,3 +155,92 @@ def test_error_text_is_type_message_and_where_it_was_raised() -> None:
         _raise_here()
     assert error_text(info.value) == f"ValueError: bad value (at test_dask_client.py:{line})"
     assert error_text(KeyError("never raised")) == "KeyError: 'never raised'"
+
+
+# ---- issue 29 class 21: short, configurable connect time-outs ---------------------------------
+
+
+def test_issue_29_class_21_a_refused_port_fails_within_the_configured_time_out(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Issue 29 class 21: a refused connection waited Dask's 30 s; the time-out is now short by
+    default and set by ``PRESHAPE_DASK_CONNECT_TIMEOUT_S``, and the error names the address and
+    the time-out it used (asserted on the message, not on the clock)."""
+    monkeypatch.setenv(CONNECT_TIMEOUT_ENV, "0.2")
+    assert connect_timeout_s() == 0.2
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"  # bound, then closed: nobody listens, refused
+    with (
+        pytest.raises(CallerError) as info,
+        dask_client(None, address, error=CallerError),
+    ):
+        pytest.fail("connected to a closed port")
+    assert f"could not connect to the Dask scheduler at {address} (time-out 0.2 s)" in str(
+        info.value
+    )
+
+
+def test_issue_29_class_21_a_silent_port_fails_within_the_configured_time_out(
+    silent_scheduler: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 29 class 21: a port that accepts and never answers waited 61 s; now the configured
+    time-out bounds the handshake too."""
+    monkeypatch.setenv(CONNECT_TIMEOUT_ENV, "0.2")
+    with (
+        pytest.raises(CallerError) as info,
+        dask_client(None, silent_scheduler, error=CallerError),
+    ):
+        pytest.fail("connected to a socket that never answers")
+    message = str(info.value)
+    assert f"at {silent_scheduler} (time-out 0.2 s)" in message
+    assert "sent no Dask handshake within 0.2 s" in message
+
+
+def test_issue_29_class_21_the_default_time_out_is_short_and_a_bad_setting_is_named(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Issue 29 class 21: the default is a few seconds (not Dask's 30), Dask's own connect
+    time-out is set to it while the client connects, and a variable that is no positive number
+    is the caller's error naming it."""
+    monkeypatch.delenv(CONNECT_TIMEOUT_ENV, raising=False)
+    assert connect_timeout_s() == CONNECT_TIMEOUT_S <= 10.0
+    seen: dict[str, Any] = {}
+
+    async def no_handshake(address: str, timeout_s: float) -> None:
+        seen["handshake"] = timeout_s
+
+    def client(address: str, timeout: str) -> None:
+        seen["client"] = timeout
+        seen["dask"] = dask.config.get("distributed.comm.timeouts.connect")
+        raise OSError("stand-in")
+
+    monkeypatch.setattr(dask_client_module, "_handshake", no_handshake)
+    monkeypatch.setattr(dask.distributed, "Client", client)
+    with pytest.raises(CallerError), dask_client(None, "tcp://127.0.0.1:1", error=CallerError):
+        pytest.fail("the stand-in client connected")
+    assert seen == {"handshake": 5.0, "client": "5s", "dask": "5s"}
+    for bad in ("abc", "0", "-1", "nan", "inf"):
+        monkeypatch.setenv(CONNECT_TIMEOUT_ENV, bad)
+        with (
+            pytest.raises(CallerError, match=f"{CONNECT_TIMEOUT_ENV}='{bad}': expected a number"),
+            dask_client(None, "tcp://127.0.0.1:1", error=CallerError),
+        ):
+            pytest.fail("a bad time-out was used")
+
+
+def test_issue_29_class_21_a_local_cluster_is_no_larger_than_the_machine_runs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Issue 29 class 21: 100000 workers are refused before a cluster is asked for, naming the
+    limit and the variable that raises it."""
+    asked: list[int] = []
+    monkeypatch.setattr(dask.distributed, "LocalCluster", lambda **kw: asked.append(kw))
+    monkeypatch.delenv("PRESHAPE_MAX_WORKERS", raising=False)
+    with (
+        pytest.raises(CallerError, match=r"workers: 100000 worker processes is more than the \d+"),
+        dask_client(100_000, None, error=CallerError),
+    ):
+        pytest.fail("a cluster of 100000 workers was started")
+    assert asked == []

@@ -345,8 +345,13 @@ def test_a_failure_leaves_the_previous_output_untouched(
 @pytest.mark.parametrize(
     ("options", "named"),
     [
-        (["--chunk-size", "-1"], "chunk_size: expected an integer ≥ 1, got -1"),
-        (["--executor", "processes", "--workers", "0"], "--workers: expected at least 1, got 0"),
+        # issue 29 class 21: one argparse rule (preshape.cli), a usage error like any other
+        (["--chunk-size", "-1"], "--chunk-size: expected an integer ≥ 1, got -1"),
+        (["--chunk-size", "0"], "--chunk-size: expected an integer ≥ 1, got 0"),
+        (
+            ["--executor", "processes", "--workers", "0"],
+            "--workers: expected an integer ≥ 1, got 0",
+        ),
     ],
 )
 def test_bad_executor_options_are_a_clear_error_and_write_nothing(
@@ -354,8 +359,10 @@ def test_bad_executor_options_are_a_clear_error_and_write_nothing(
 ) -> None:
     out = tmp_path / "raw"
     argv = ["synth", "--study", str(tiny_study(tmp_path)), "--out", str(out), "--no-progress"]
-    assert preshape_main([*argv, *options]) == 2
-    assert f"preshape synth: {named}" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        preshape_main([*argv, *options])
+    assert exc.value.code == 2
+    assert f"preshape synth: error: argument {named}" in capsys.readouterr().err
     assert not out.exists()
     assert [p.name for p in tmp_path.iterdir()] == [p.name for p in tmp_path.glob("tiny*.toml")]
 

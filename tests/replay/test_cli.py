@@ -419,6 +419,8 @@ def test_phase_filter_and_argument_errors(study, tmp_path, capsys):
     assert "either a TRIAL_ID or --all" in capsys.readouterr().err
     assert main([*argv, "--all", "--out", str(tmp_path / "y"), "--window", "0"]) == 2
     assert "window" in capsys.readouterr().err
-    assert main([*argv, "--all", "--out", str(tmp_path / "z"), "--chunk-size", "0"]) == 2
-    assert "chunk_size: expected an integer ≥ 1, got 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # issue 29 class 21: argparse's usage error
+        main([*argv, "--all", "--out", str(tmp_path / "z"), "--chunk-size", "0"])
+    assert exc.value.code == 2
+    assert "argument --chunk-size: expected an integer ≥ 1, got 0" in capsys.readouterr().err
     assert not (tmp_path / "z").exists()
