@@ -31,6 +31,7 @@ from preshape.arrow import (
     table_from_rows,
 )
 from preshape.io import atomic_dir
+from preshape.jsonio import loads_strict
 from preshape.replay.errors import ReplayError
 from preshape.replay.types import TrialResult
 from preshape.tables import REPLAY_TRIALS, replay_frames_schema
@@ -267,7 +268,7 @@ def read_run_meta(run_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """
     path = Path(run_dir) / "run.json"
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        return loads_strict(path.read_text(encoding="utf-8"))  # a repeated key is refused
     except FileNotFoundError:
         raise ReplayError(f"{path}: no run.json (not a replay run directory?)") from None
     except json.JSONDecodeError as exc:
