@@ -62,7 +62,7 @@ def builtin_named(name: str, folder: Path, kind: str) -> Path:
     candidate = folder / f"{name}.toml"
     if not candidate.is_file():
         known = sorted(f.stem for f in folder.glob("*.toml"))
-        raise DatasetError(f"{kind} {name!r} is not one of the bundled {kind}s {known}")
+        raise DatasetError(f"{kind} {name!r} is not a bundled {kind}; known: {known}")
     return candidate
 
 

@@ -118,9 +118,11 @@ def study_ref(study: Study) -> str:
 
 @functools.lru_cache(maxsize=4)
 def task_study(ref: str) -> tuple[Study, GraspConfigurations]:
-    """The study a task names (loaded once per worker process)."""
+    """The study a task names (loaded once per worker process): a bundled study's name (looked
+    up among the bundled studies only, never as a path of the worker's folder) or the absolute
+    path :func:`study_ref` gave."""
     try:
-        study = load_study(ref)
+        study = load_study(ref, bundled=not Path(ref).is_absolute())
         return study, study.grasp_configurations()
     except DatasetError as exc:
         raise SweepError(f"study {ref!r}, as this worker finds it: {exc}") from exc

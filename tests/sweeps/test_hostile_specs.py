@@ -201,3 +201,19 @@ def test_issue_29_class_21_a_prior_file_is_checked_by_replays_rules(
     with pytest.raises(SweepError) as info:
         load_sensitivity(_priors(tmp_path, edit))
     assert needle in str(info.value)
+
+
+def test_issue_29_class_16_a_tasks_study_name_is_a_bundled_study_never_a_local_path(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 29 class 16: a worker resolves a task's study name among the bundled studies only:
+    a FIFO of that name in the worker's folder is neither opened nor waited on."""
+    from preshape.sweeps.closed_loop import task_study
+
+    monkeypatch.chdir(tmp_path)
+    os.mkfifo(tmp_path / "smoke")
+    os.mkfifo(tmp_path / "nosuchstudy")
+    study, _ = task_study("smoke")
+    assert study.path.parent.name == "studies"
+    with pytest.raises(SweepError, match="'nosuchstudy' is not a bundled study"):
+        task_study("nosuchstudy")
