@@ -126,3 +126,24 @@ def test_make_help_is_plain_text_when_piped() -> None:
     assert "\x1b" not in done.stdout
     assert "  test " in done.stdout
     assert "  figures " in done.stdout
+
+
+def test_issue_29_class_21_every_workers_and_chunk_size_option_uses_the_one_rule() -> None:
+    """Issue 29 class 21: ``--workers`` and ``--chunk-size`` are parsed by the shared argparse
+    types in every command that has them (not by ``int`` and a check of each command's own,
+    which let ``--chunk-size 0`` through in one and exited 1 or 2 by command)."""
+    from preshape.cli import SUBCOMMANDS, positive_int, worker_count
+
+    parser = build_parser()
+    commands = {a.dest: a for a in parser._actions}["command"].choices  # type: ignore[union-attr]
+    seen = set()
+    for name in SUBCOMMANDS:
+        actions = commands[name]._option_string_actions  # type: ignore[index]
+        for option, rule in (("--workers", worker_count), ("--chunk-size", positive_int)):
+            if option in actions:
+                assert actions[option].type is rule, (name, option)
+                seen.add((name, option))
+    assert {c for c, o in seen if o == "--workers"} >= {
+        "synth", "ingest", "replay", "sweep", "sensitivity", "report"
+    }  # fmt: skip
+    assert {c for c, o in seen if o == "--chunk-size"} >= {"synth", "replay"}
