@@ -12,12 +12,12 @@ making sense; a chunk that does not decompress is skipped and reported.
 from __future__ import annotations
 
 import bz2
-import os
 import struct
 from typing import TYPE_CHECKING, Any
 
 import lz4.frame
 
+from preshape.ingest.limits import chunk_limits
 from preshape.ingest.typestores import normalize_type
 
 if TYPE_CHECKING:
@@ -28,35 +28,31 @@ __all__ = ["BagScan", "bounded_chunks"]
 
 _OP_MSG, _OP_BAG_HEADER, _OP_CHUNK, _OP_CONNECTION = 0x02, 0x03, 0x05, 0x07
 _U32 = struct.Struct("<I")
-#: uncompressed bytes a chunk may declare (``PRESHAPE_MAX_CHUNK_BYTES``, as for MCAP)
-MAX_CHUNK_BYTES = 256 << 20
 
 
-def _max_chunk_bytes() -> int:
-    raw = os.environ.get("PRESHAPE_MAX_CHUNK_BYTES", "")
-    return int(raw) if raw.isdigit() else MAX_CHUNK_BYTES
-
-
-def _check_declared(size: int) -> None:
-    most = _max_chunk_bytes()
-    if size > most:
-        raise _ScanError(
-            f"chunk declares {size} uncompressed bytes, more than {most} "
-            "(set PRESHAPE_MAX_CHUNK_BYTES to allow more)"
-        )
+def _check_declared(compression: str, size: int, compressed: int) -> None:
+    """Refuse a chunk over the readers' limits (:mod:`ingest.limits`: its declared size, and
+    for a compressed chunk that size against its compressed bytes) before it is inflated."""
+    refusal = chunk_limits().refusal(size, None if compression == "none" else compressed)
+    if refusal is not None:
+        raise _ScanError(refusal)
 
 
 def _decompress(compression: str, data: bytes, size: int) -> bytes:
     """A chunk's records, never more than the ``size`` its header declares (plus one byte, to
     see a lie): a compressed chunk cannot grow past what was checked (issue 12). A second
     compressed stream after the first (``bz2.decompress`` would inflate it too) is a lie as
-    well: the chunk then holds more than it declares."""
-    _check_declared(size)
+    well: the chunk then holds more than it declares. A stream that does not decompress is
+    this chunk's fault, said so (never a topic's)."""
+    _check_declared(compression, size, len(data))
     if compression == "none":
         out = data
     elif compression in ("bz2", "lz4"):
         dec = bz2.BZ2Decompressor() if compression == "bz2" else lz4.frame.LZ4FrameDecompressor()
-        out = dec.decompress(data, max_length=size + 1)
+        try:
+            out = dec.decompress(data, max_length=size + 1)
+        except (OSError, RuntimeError, ValueError, EOFError) as exc:
+            raise _ScanError(f"chunk's {compression} data do not decompress ({exc})") from None
         if len(out) > size or (len(out) == size and not dec.eof):
             raise _ScanError(f"chunk's {compression} data inflate past the {size} bytes declared")
         if dec.eof and dec.unused_data:
@@ -102,7 +98,7 @@ def bounded_chunks(fh: BufferedReader, file_size: int, chunks: dict[int, Any]) -
             (size,) = _U32.unpack(fields["size"]) if len(fields.get("size", b"")) == 4 else (-1,)
             if size < 0:
                 raise _ScanError("chunk header has no 4-byte size field")
-            _check_declared(size)
+            _check_declared(compression, size, chunk.datasize)
             if chunk.datapos + chunk.datasize > file_size:
                 raise _ScanError(
                     f"chunk data of {chunk.datasize} bytes run past the end of the file"
@@ -110,11 +106,13 @@ def bounded_chunks(fh: BufferedReader, file_size: int, chunks: dict[int, Any]) -
         except (_ScanError, OSError) as exc:
             raise ChunkBoundError(f"chunk at byte {pos}: {exc}") from None
 
-        def inflate(data: bytes, compression: str = compression, size: int = size) -> bytes:
+        def inflate(
+            data: bytes, compression: str = compression, size: int = size, pos: int = pos
+        ) -> bytes:
             try:
                 return _decompress(compression, data, size)
             except _ScanError as exc:
-                raise ChunkBoundError(str(exc)) from None
+                raise ChunkBoundError(f"chunk at byte {pos}: {exc}") from None
 
         out[pos] = chunk._replace(decompressor=inflate)
     return out
@@ -211,8 +209,10 @@ class BagScan:
 
     def messages(self) -> Iterator[tuple[int, int, bytes]]:
         """``(connection id, time ns, data)`` in file order, up to the damage."""
+        start = self.fh.tell()  # records are contiguous: each starts where the last ended
         try:
             for fields, data in _records(self.fh.read, self.size):
+                pos, start = start, self.fh.tell()
                 op = fields.get("op", b"\x00")[:1]
                 if op == bytes([_OP_CHUNK]):
                     compression = fields.get("compression", b"none").decode("ascii", "replace")
@@ -221,7 +221,9 @@ class BagScan:
                         raw = _decompress(compression, data, size)
                         inner = list(_records(_Cursor(raw).read, len(raw)))
                     except Exception as exc:  # bz2, lz4 or records that do not parse
-                        self.damage.append((f"a chunk was skipped ({exc})", "corrupt_chunk"))
+                        self.damage.append(
+                            (f"the chunk at byte {pos} was skipped ({exc})", "corrupt_chunk")
+                        )
                         continue
                     for inner_fields, inner_data in inner:
                         item = self._inner(inner_fields, inner_data)
