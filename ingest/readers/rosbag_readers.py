@@ -71,12 +71,22 @@ class _RosbagsReader(LogReader):
         self._declared = declared
 
     def messages(self) -> Iterator[tuple[int, int, bytes]]:
-        """Messages of every storage in order (ROS bags have no publish time)."""
+        """Messages of every storage in order (ROS bags have no publish time).
+
+        Raises:
+            IngestError: a chunk over the limits or that does not decompress (named by its
+                offset), or a message row without serialized bytes or an integer log time
+                (named by its topic and type).
+        """
         ids = self._ids
         for reader in self._readers:
             with library_errors(self.path, "cannot read messages"):
-                for conn, t, data in reader.messages():
-                    yield ids[id(conn)], t, data
+                try:
+                    for conn, t, data in reader.messages():
+                        _check_row(self.path, conn.topic, conn.msgtype, t, data)
+                        yield ids[id(conn)], t, data
+                except ChunkBoundError as exc:
+                    raise IngestError(f"{self.path}: {exc}") from None
 
 
 class Ros1Reader(_RosbagsReader):
@@ -159,6 +169,7 @@ class Ros2Reader(_RosbagsReader):
         assert self._stack is not None
         readers: list[Reader1 | Reader2] = []
         if not self._storage:
+            ros2_metadata(self.path)  # its counts checked before rosbags takes them (issue 29)
             with library_errors(self.path, "not a readable ROS 2 bag folder"):
                 reader = Reader2(self.path)
                 try:
@@ -231,11 +242,47 @@ class Ros2Reader(_RosbagsReader):
                         "SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id"
                     )
                     for topic_id, t, data in rows:
-                        if not isinstance(t, int):
-                            raise ValueError(f"timestamp {t!r} is not an integer")
-                        yield cid_of[ids[int(topic_id)]], t, bytes(data)
+                        channel = self.channels[cid_of[ids[int(topic_id)]]]
+                        _check_row(file, channel.topic, channel.msgtype, t, data)
+                        yield channel.id, t, bytes(data)
                 finally:
                     con.close()
+
+
+def _check_row(path: Path, topic: str, msgtype: str, t: object, data: object) -> None:
+    """A storage row must hold an integer log time and the message's serialized bytes (a
+    SQLite column may hold NULL, a number or text whatever its declared type).
+
+    Raises:
+        IngestError: naming the file, the topic, the type and what the row holds instead.
+    """
+    where = f"{path}, topic {topic}"
+    if not isinstance(t, int) or isinstance(t, bool):
+        raise IngestError(
+            f"{where}: a message of {msgtype or 'unknown type'} has log time {t!r} "
+            "(expected an integer of nanoseconds)"
+        )
+    if not isinstance(data, bytes | bytearray | memoryview):
+        held = "no data (NULL)" if data is None else f"a {type(data).__name__} ({data!r:.40})"
+        raise IngestError(
+            f"{where}: the message at log time {t} ({msgtype or 'unknown type'}) holds {held} "
+            "instead of its serialized bytes"
+        )
+
+
+def _message_count(path: Path, topic: str, value: object) -> int:
+    """One ``topics_with_message_count`` entry's ``message_count``, a count ingest can hold.
+
+    Raises:
+        IngestError: naming the file, the topic and the field, when it is not a whole number
+            from 0 to 2**63 - 1 (the tables hold counts as int64).
+    """
+    if isinstance(value, int) and not isinstance(value, bool) and 0 <= value < 2**63:
+        return value
+    raise IngestError(
+        f"{path}: topic {topic}: message_count {value!r:.40} is not a message count "
+        "(expected a whole number from 0 to 2**63 - 1)"
+    )
 
 
 def ros2_metadata(folder: Path) -> tuple[list[Path], dict[str, int], str]:
@@ -254,8 +301,12 @@ def ros2_metadata(folder: Path) -> tuple[list[Path], dict[str, int], str]:
         ]
         files = [folder / Path(str(p)).name for p in info["relative_file_paths"]]
         declared: dict[str, int] = {}
-        for entry in info["topics_with_message_count"]:
-            topic = str(entry["topic_metadata"]["name"])
-            declared[topic] = declared.get(topic, 0) + int(entry["message_count"])
+        counts = [
+            (str(entry["topic_metadata"]["name"]), entry["message_count"])
+            for entry in info["topics_with_message_count"]
+        ]
         mode = str(info.get("compression_mode", "") or "").lower()
+    for topic, count in counts:
+        total = declared.get(topic, 0) + _message_count(path, topic, count)
+        declared[topic] = _message_count(path, topic, total)
     return files, declared, "" if mode == "none" else mode
