@@ -11,6 +11,7 @@ their ``std_msgs/Header`` differ (ROS 1 has ``seq``).
 from __future__ import annotations
 
 import functools
+import re
 from collections import OrderedDict
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -55,24 +56,42 @@ def project_types(root: Path = MSG_ROOT) -> Typesdict:
     return types
 
 
+#: the line between the types of a concatenated definition (ROS 1, ROS 2 msg and idl alike)
+_SEPARATOR = re.compile(r"^={80}$", re.MULTILINE)
+#: preprocessor lines of rosidl's IDL: the types they include arrive as blocks of their own
+_PREPROCESSOR = re.compile(r"^[ \t]*#[ \t]*(?:include|pragma)\b.*$", re.MULTILINE)
+
+
+def _normalised(text: str) -> str:
+    """A definition with ``\n`` line ends (Windows tools and some writers store CRLF)."""
+    return text.replace("\r\n", "\n").replace("\r", "\n")
+
+
 @functools.lru_cache(maxsize=256)
 def _parse_definition(text: str, encoding: str, msgtype: str) -> Typesdict:
     """Types of one embedded definition (``ros2msg``/``ros1msg``/``msg`` or ``ros2idl``).
 
+    Line ends are normalised first. A ``ros2idl`` definition is the IDL of the type and of
+    each type it uses, in blocks between separator lines, each but perhaps the first headed
+    ``IDL: pkg/msg/Type``, as rosbag2, ``mcap_ros2`` and Foxglove write it; each block is
+    rosidl's output for one ``.idl`` file, whose ``#include`` lines name the other blocks (or
+    the built-in types) and are dropped before parsing, as rosidl's own parser resolves them.
+
     Cached: a study's many logs embed the same few definitions, and parsing them is most of a
     small log's cost. Callers only read the result.
     """
-    if encoding in {"ros2idl", "idl"}:
-        sep = "=" * 80 + "\n"
-        types: Typesdict = {}
-        if text.startswith(f"{sep}IDL: "):
-            for block in text.split(sep)[1:]:
-                _, idl = block.split("\n", 1)
-                types.update(get_types_from_idl(idl))
-        else:
-            types.update(get_types_from_idl(text))
-        return types
-    return get_types_from_msg(text, msgtype)
+    text = _normalised(text)
+    if encoding not in {"ros2idl", "idl"}:
+        return get_types_from_msg(text, msgtype)
+    types: Typesdict = {}
+    for block in _SEPARATOR.split(text):
+        body = block.lstrip("\n")
+        if body.startswith("IDL: "):
+            body = body.partition("\n")[2]
+        body = _PREPROCESSOR.sub("", body)
+        if body.strip():
+            types.update(get_types_from_idl(body))
+    return types
 
 
 #: (type name, definition text, its encoding, ROS 2 fallback on) of one TypeRegistry.add call
@@ -183,6 +202,7 @@ class TypeRegistry:
                 store.register({k: v for k, v in new.items() if k not in store.fielddefs})
             if msgtype not in store.fielddefs and fallback:
                 self._register_fallback(store, msgtype)
+            self._complete(store, msgtype, fallback)
         except IngestError:
             raise
         except Exception as exc:
@@ -195,6 +215,29 @@ class TypeRegistry:
         while len(_POOL) > _POOL_SIZE:
             _POOL.popitem(last=False)
         return msgtype in store.fielddefs
+
+    @classmethod
+    def _complete(cls, store: Typestore, msgtype: str, fallback: bool) -> None:
+        """Every type ``msgtype`` uses must be known before its messages are decoded (else
+        the first look-up fails deep in the decoder, as a bare ``KeyError``); with the ROS 2
+        fallback on, the types an embedded definition uses but omits come from it.
+
+        Raises:
+            IngestError: naming the types missing and what would define them.
+        """
+        if msgtype not in store.fielddefs:
+            return
+        missing = _missing(store, msgtype)
+        if missing and fallback:
+            for name in missing:
+                cls._register_fallback(store, name)
+            missing = _missing(store, msgtype)
+        if missing:
+            nor = " (and no ROS 2 Humble or project type has the name)" if fallback else ""
+            raise IngestError(
+                f"message definition of {msgtype} uses {', '.join(missing)}, which the log "
+                f"does not define{nor}: expected the definition to embed every type it uses"
+            )
 
     @staticmethod
     def _register_fallback(store: Typestore, msgtype: str) -> None:
@@ -232,3 +275,21 @@ def _referenced(entry: tuple[object, list[tuple[str, tuple]]]) -> list[str]:
         elif kind in (Nodetype.ARRAY, Nodetype.SEQUENCE) and arg[0][0] == Nodetype.NAME:
             names.append(arg[0][1])
     return names
+
+
+def _missing(store: Typestore, msgtype: str) -> list[str]:
+    """Types ``msgtype`` uses, directly or through others, that ``store`` does not hold."""
+    seen: set[str] = set()
+    missing: list[str] = []
+    todo = [msgtype]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        entry = store.fielddefs.get(name)
+        if entry is None:
+            missing.append(name)
+        else:
+            todo.extend(_referenced(entry))
+    return sorted(missing)
