@@ -140,12 +140,12 @@ def _folder_source(folder: Path) -> LogSource | None:
     entries = sorted(p for p in folder.iterdir() if p.is_file() and p.name != "metadata.yaml")
     kinds = {p: _sniff_quiet(p) for p in entries}
     if meta.is_file():
-        storage = [p for p in entries if kinds[p] in {"sqlite", "mcap"}]
-        fmt = "ros2-sqlite3" if any(kinds[p] == "sqlite" for p in storage) else "ros2-mcap"
-        return LogSource(folder, fmt, files=(meta, *storage))
+        return _bag_source(folder, meta, entries, kinds)
     # Without metadata.yaml, a folder is a bag only if its logs are all storage files: SQLite,
-    # or MCAP named <folder>_<n>.mcap as rosbag2 names it (rosbags: <folder>.mcap). A folder
-    # that also holds other logs is a folder of logs, walked file by file.
+    # or MCAP named <folder>_<n>.mcap as rosbag2 names it (rosbags: <folder>.mcap, which is
+    # also what anyone names a plain MCAP kept in a folder of its name, so that one must carry
+    # rosbag2's channel metadata too). A folder that also holds other logs is a folder of logs,
+    # walked file by file.
     logs = [p for p in entries if kinds[p] is not None]
     sqlite = [p for p in entries if kinds[p] == "sqlite"]
     if sqlite and len(sqlite) == len(logs):
@@ -155,12 +155,87 @@ def _folder_source(folder: Path) -> LogSource | None:
     split = re.compile(rf"{re.escape(folder.name)}(?:_(\d+))?\.mcap")
     parts = {p: m for p in entries if kinds[p] == "mcap" and (m := split.fullmatch(p.name))}
     storage = list(parts)
+    if storage == [folder / f"{folder.name}.mcap"] and not _rosbag2_storage(storage[0]):
+        return None
     if storage and len(storage) == len(logs):
         storage.sort(key=lambda p: int(parts[p].group(1) or -1))
         return LogSource(
             folder, "ros2-mcap", tuple(storage), (False,) * len(storage), tuple(storage)
         )
     return None
+
+
+#: what a ROS 2 bag's MCAP storage writes in every channel record (rosbag2 and rosbags alike)
+_ROSBAG2_KEY = b"offered_qos_profiles"
+#: bytes of the head of a file, and of its summary, searched for it
+_MARK_WINDOW = 1 << 20
+_FOOTER_LEN = 1 + 8 + 8 + 8 + 4 + len(MCAP_MAGIC)
+
+
+def _rosbag2_storage(path: Path) -> bool:
+    """Whether an MCAP file is a ROS 2 bag's storage: its channels carry rosbag2's
+    ``offered_qos_profiles`` metadata, in the summary (found from the footer) or, when the
+    summary is missing (a recording cut short), in uncompressed channel records at its head.
+    A plain MCAP (``mcap_ros2``, Foxglove, this project's writer) has no such key. Reads at
+    most two windows of :data:`_MARK_WINDOW` bytes.
+    """
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            if _ROSBAG2_KEY in fh.read(_MARK_WINDOW):
+                return True
+            if size < _FOOTER_LEN + len(MCAP_MAGIC):
+                return False
+            fh.seek(size - _FOOTER_LEN)
+            footer = fh.read(_FOOTER_LEN)
+            summary_start = int.from_bytes(footer[9:17], "little")
+            if footer[0] != 0x02 or not 0 < summary_start < size:
+                return False
+            fh.seek(summary_start)
+            return _ROSBAG2_KEY in fh.read(_MARK_WINDOW)
+    except OSError:
+        return False
+
+
+def _bag_source(
+    folder: Path, meta: Path, entries: list[Path], kinds: dict[Path, str | None]
+) -> LogSource:
+    """A bag folder with ``metadata.yaml``: labelled by the storage and file compression it
+    declares (``ros2-sqlite3``, ``ros2-mcap``, and ``+zstd`` when each storage file is
+    compressed whole), its content hash over ``metadata.yaml`` and every file it lists or that
+    is storage (a compressed storage file has no magic bytes of its own)."""
+    storage = [p for p in entries if kinds[p] in {"sqlite", "mcap"}]
+    fmt = "ros2-sqlite3" if any(kinds[p] == "sqlite" for p in storage) else "ros2-mcap"
+    info = _bag_info(meta)
+    listed: list[Path] = []
+    if info is not None:
+        names, identifier, compressed = info
+        listed = [p for name in names if (p := folder / Path(name).name).is_file()]
+        if identifier in {"sqlite3", "mcap"}:
+            fmt = f"ros2-{identifier}"
+        if compressed:
+            fmt += f"+{compressed}"
+    files = sorted({*storage, *listed})
+    return LogSource(folder, fmt, files=(meta, *files))
+
+
+def _bag_info(meta: Path) -> tuple[list[str], str, str] | None:
+    """From a ``metadata.yaml``: the storage files it lists, its storage identifier, and the
+    format that compresses each file whole ("" when none); None when it cannot be read (the
+    reader reports why)."""
+    from ruamel.yaml import YAML
+
+    try:
+        info = YAML(typ="safe").load(meta.read_text(encoding="utf-8"))
+        info = info["rosbag2_bagfile_information"]
+        names = [str(p) for p in info.get("relative_file_paths") or []]
+        identifier = str(info.get("storage_identifier") or "").lower()
+        mode = str(info.get("compression_mode") or "").lower()
+        compression = str(info.get("compression_format") or "").lower()
+    except Exception:  # any YAML or shape error: detection falls back to the magic bytes
+        return None
+    compressed = (compression or "compressed") if mode == "file" else ""
+    return names, identifier, re.sub(r"[^a-z0-9_]", "_", compressed)
 
 
 def _sniff_quiet(path: Path) -> str | None:
@@ -170,28 +245,62 @@ def _sniff_quiet(path: Path) -> str | None:
         return None
 
 
+#: folders a walk descends below the folder named (a bind mount that loops, or a tree no
+#: recording makes, ends here with a problem for the folder not walked)
+MAX_DEPTH = 100
+
+
 def _walk(folder: Path) -> tuple[list[LogSource], list[Problem]]:
+    """Logs under ``folder``, depth first in sorted order (as ``os.walk``, but iterative: a
+    tree deeper than Python's recursion limit is walked too), at most :data:`MAX_DEPTH` deep.
+    Symbolic links to folders are not followed (a link may loop); unreadable folders and
+    non-regular files are problems."""
     found: list[LogSource] = []
     problems: list[Problem] = []
-    for root, dirs, files in os.walk(folder):
-        dirs.sort()
-        here = Path(root)
-        bag = _folder_source(here)
+    todo: list[tuple[Path, int]] = [(folder, 0)]
+    while todo:
+        here, depth = todo.pop()
+        try:
+            with os.scandir(here) as it:
+                children = sorted(it, key=lambda e: e.name)
+            bag = _folder_source(here)
+        except OSError as exc:
+            problems.append(Problem(here, f"{here}: folder cannot be read ({exc.strerror})"))
+            continue
         if bag is not None:
             found.append(bag)
-            dirs.clear()  # a bag folder's contents belong to the bag
-            continue
-        for name in sorted(files):
-            path = here / name
+            continue  # a bag folder's contents belong to the bag
+        dirs = [Path(e.path) for e in children if _is_dir(e) and not e.is_symlink()]
+        for entry in children:
+            if _is_dir(entry):
+                continue
+            path = Path(entry.path)
             if (what := _not_regular(path)) is not None:
                 problems.append(Problem(path, f"{path}: {what}, not a log file (skipped)"))
                 continue
             kind = _sniff_quiet(path)
             if kind in {"mcap", "ros1"}:
                 found.append(LogSource(path, kind, files=(path,)))
+        if dirs and depth >= MAX_DEPTH:
+            problems.append(
+                Problem(
+                    here,
+                    f"{here}: folder nested more than {MAX_DEPTH} levels below {folder}: "
+                    f"its {len(dirs)} sub-folder(s) not walked",
+                )
+            )
+            continue
+        todo.extend((d, depth + 1) for d in reversed(dirs))
     if not found:
         problems.append(Problem(folder, f"{folder}: folder holds no logs (MCAP, bag, ROS 2 bag)"))
     return found, problems
+
+
+def _is_dir(entry: os.DirEntry[str]) -> bool:
+    try:
+        return entry.is_dir()
+    except OSError:
+        return False
 
 
 def discover(paths: list[str | os.PathLike[str]]) -> tuple[list[LogSource], list[Problem]]:
@@ -204,7 +313,10 @@ def discover(paths: list[str | os.PathLike[str]]) -> tuple[list[LogSource], list
     problems: list[Problem] = []
     for raw in paths:
         text = os.fspath(raw)
-        matches = sorted(glob.glob(text)) if glob.has_magic(text) else [text]
+        # an existing path is taken as it is named, even with [1] or * in it; only a path that
+        # does not exist is a pattern
+        pattern = glob.has_magic(text) and not os.path.lexists(text)
+        matches = sorted(glob.glob(text)) if pattern else [text]
         if not matches:
             problems.append(Problem(Path(text), f"{text}: no file or folder matches"))
         for match in matches:
