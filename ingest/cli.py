@@ -4,7 +4,8 @@ Prints a one-line summary, above it one line per log that was not read completel
 trials, what went wrong) with the topics whose counts read differ from the counts declared or
 that carry quality flags; ``--verbose`` lists every log. The
 full report is ``<out>/ingest_report.parquet``. The exit code is 0 only when every log was
-ingested completely (1 otherwise, 2 for a bad topic map). ``--workers N`` reads N logs at
+ingested completely (1 otherwise, 2 for a bad topic map or a bad limit in the
+environment, e.g. ``PRESHAPE_MAX_CHUNK_BYTES=abc``). ``--workers N`` reads N logs at
 once in worker processes, ``--scheduler ADDR`` on an existing Dask cluster; the tables are the
 same whatever the executor and the worker count.
 """
@@ -13,10 +14,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import TYPE_CHECKING
 
 from preshape.cli import worker_count
 from preshape.ingest.errors import IngestError
 from preshape.text import for_terminal
+
+if TYPE_CHECKING:
+    from preshape.ingest.run import FileOutcome, IngestSummary
 
 __all__ = ["add_arguments", "run"]
 
@@ -54,10 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the ingest; return the exit code."""
+    from preshape.ingest.limits import check_environment
     from preshape.ingest.run import ingest_paths
     from preshape.ingest.topicmap import load_topic_map
 
-    try:
+    try:  # bad options, the environment's limits among them, before any log is read
+        check_environment()
         topic_map = load_topic_map(args.topic_map)
     except IngestError as exc:
         print(f"preshape ingest: {for_terminal(str(exc))}", file=sys.stderr)
@@ -77,24 +84,47 @@ def run(args: argparse.Namespace) -> int:
     except IngestError as exc:
         print(f"preshape ingest: {for_terminal(str(exc))}", file=sys.stderr)
         return 1
+    _print_summary(summary, topic_map.name, verbose=args.verbose)
+    return 0 if summary.all_ingested else 1
+
+
+def _log_line(f: FileOutcome, status: str, cached: bool) -> str:
+    """One log's line: status, name, trials, ``unchanged, cached`` when not read again, and
+    the error (without the file's name when it starts with it)."""
+    line = f"  {status:<8} {f.file}  trials={f.n_trials}"
+    if cached:
+        line += "  (unchanged, cached)"
+    if f.error:
+        head, sep, rest = f.error.partition(": ")
+        named = sep and (head == f.file or head.endswith(f"/{f.file}"))
+        line += f"  {rest if named else f.error}"
+    return line
+
+
+def _print_summary(summary: IngestSummary, map_name: str, *, verbose: bool) -> None:
+    """A line per log not read completely (or every log with ``verbose``), then the counts.
+
+    A log whose part was reused (``skipped`` in the report: its bytes, the topic map and the
+    options are unchanged) is counted by the status it was ingested with, and the summary says
+    how many were unchanged, so a re-ingest reads as "nothing changed", not "skipped".
+    """
     counts: dict[str, int] = {}
+    n_cached = 0
     for f in summary.files:
-        counts[f.status] = counts.get(f.status, 0) + 1
-        if f.status == "ok" and not f.topic_lines and not args.verbose:
+        cached = f.status == "skipped"
+        status = (f.cached_status or "cached") if cached else f.status
+        n_cached += cached
+        counts[status] = counts.get(status, 0) + 1
+        if status == "ok" and not f.topic_lines and not verbose:
             continue  # issue 13: the summary line counts them
-        line = f"  {f.status:<8} {f.file}  trials={f.n_trials}"
-        if f.error:  # the error names the file already when it starts with it
-            head, sep, rest = f.error.partition(": ")
-            named = sep and (head == f.file or head.endswith(f"/{f.file}"))
-            error = rest if named else f.error
-            line += f"  {error}"
-        print(for_terminal(line))  # names from logs, made visible
+        print(for_terminal(_log_line(f, status, cached)))  # names from logs, made visible
         for topic_line in f.topic_lines:
             print(f"           {for_terminal(topic_line)}")
     detail = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+    if n_cached:
+        detail += f"; {n_cached} unchanged, cached"
     print(
         f"ingest: {len(summary.files)} logs ({detail}), {summary.n_trials} trials, "
         f"{summary.n_frames} frames -> {for_terminal(str(summary.out))} "
-        f"(topic map {for_terminal(topic_map.name)})"
+        f"(topic map {for_terminal(map_name)})"
     )
-    return 0 if summary.all_ingested else 1
