@@ -32,6 +32,7 @@ from tqdm import tqdm
 from preshape.arrow import int64_column, repeated_string, string_column, table_from_rows
 from preshape.ingest.detect import LogSource, Problem, discover
 from preshape.ingest.errors import IngestError
+from preshape.ingest.limits import check_environment
 from preshape.ingest.logfile import LogResult, ingest_log
 from preshape.ingest.parallel import choose_executor, iter_jobs
 from preshape.ingest.parts import PartFrames, PartWriter, is_complete_part, read_part_table
@@ -189,6 +190,21 @@ def _reconcile(result: LogResult) -> tuple[str, str | None]:
     return "ok", None
 
 
+def _check_declared(source: LogSource, result: LogResult) -> None:
+    """The counts a container declares must be counts the report can hold (int64): a
+    ``metadata.yaml`` or MCAP statistics record may declare any number.
+
+    Raises:
+        IngestError: naming the file, the topic and the count.
+    """
+    for topic, count in sorted((result.declared or {}).items()):
+        if not 0 <= count < 2**63:
+            raise IngestError(
+                f"{source.path}: topic {topic}: declared message count {count} is not a count "
+                "(expected a whole number from 0 to 2**63 - 1)"
+            )
+
+
 def _ingest_one(
     source: LogSource, rel: str, sha: str, final: Path, topic_map: TopicMap, study: str | None
 ) -> FileOutcome:
@@ -198,6 +214,10 @@ def _ingest_one(
     try:
         try:
             result = ingest_log(source, topic_map, writer, rel, study)
+            _check_declared(source, result)
+            status, error = _reconcile(result)
+            rows = _report_rows(rel, source.format, sha, result, error, status)
+            report = table_from_rows(rows, INGEST_REPORT)
         except IngestError as exc:
             writer.abort()
             return FileOutcome(rel, source.format, "failed", str(exc))
@@ -205,9 +225,7 @@ def _ingest_one(
             writer.abort()
             message = f"{source.path}: cannot be read ({type(exc).__name__}: {exc})"
             return FileOutcome(rel, source.format, "failed", message)
-        status, error = _reconcile(result)
-        rows = _report_rows(rel, source.format, sha, result, error, status)
-        writer.close(table_from_rows(rows, INGEST_REPORT))
+        writer.close(report)
         with contextlib.suppress(FileNotFoundError):
             shutil.rmtree(final)
         os.replace(tmp, final)
@@ -566,8 +584,10 @@ def ingest_paths(
 
     Raises:
         IngestError: with ``strict``, the first failure (nothing is written); ``out``
-            cannot be created as a folder; bad executor options, or no Dask cluster.
+            cannot be created as a folder; bad executor options, or no Dask cluster; a limit
+            in the environment that is not a whole number (:mod:`ingest.limits`).
     """
+    check_environment()  # a bad limit is one error for the run, before any log is read
     run = Executor(choose_executor(executor, workers, scheduler), workers, scheduler)
     out_dir = Path(out)
     if out_dir.exists() and not out_dir.is_dir():
