@@ -59,7 +59,7 @@ TRIALS = pa.schema(
         ("n_frames", pa.int64()),
         ("rate_hz", pa.float64()),  # control-frame rate the frames table uses
         ("source", pa.string()),  # log path relative to the ingest root
-        ("source_format", pa.string()),  # mcap | ros1 | ros2-sqlite3 | ros2-mcap
+        ("source_format", pa.string()),  # mcap | ros1 | ros2-sqlite3 | ros2-mcap[+zstd]
         ("seed", pa.int64()),  # nullable: synthetic study seed
         ("has_arm", pa.bool_()),  # False for master-only logs
         ("quality_flags", pa.string()),  # comma-separated flags, "" when clean
