@@ -3,8 +3,10 @@
 Accepted: MCAP files (``\\x89MCAP0\\r\\n``), ROS 1 bags (``#ROSBAG V2.0``), ROS 2 bag folders
 (``metadata.yaml`` plus storage files; without ``metadata.yaml`` a folder whose files are SQLite
 (``SQLite format 3``) storage, or MCAP storage named ``<folder>_<n>.mcap`` or ``<folder>.mcap``
-as rosbag2 and rosbags name it, is read directly and flagged ``recovered``). Paths may be files,
-folders (walked, sorted, so the order is deterministic) or glob patterns. Files found while
+as rosbag2 and rosbags name it, is read directly and flagged ``recovered``; a ``<folder>.mcap``
+without rosbag2's channel metadata is a plain MCAP). Paths may be files, folders (walked
+iteratively, sorted, so the order is deterministic, at most :data:`MAX_DEPTH` deep) or glob
+patterns (only a path that does not exist is taken for one). Files found while
 walking that are not logs (sidecar TOML, ``hmm.json``, ...) are passed over; a path named
 explicitly that is not a log, or a folder holding none, is a problem reported for that path.
 """
@@ -34,7 +36,8 @@ class LogSource:
 
     Attributes:
         path: the file, or the ROS 2 bag folder.
-        format: ``mcap``, ``ros1``, ``ros2-sqlite3`` or ``ros2-mcap``.
+        format: ``mcap``, ``ros1``, ``ros2-sqlite3`` or ``ros2-mcap``, with ``+zstd`` (the
+            compression format) for a bag whose storage files are compressed whole.
         storage: storage files of a ROS 2 folder read without ``metadata.yaml`` (recovered).
         sqlite: per storage file, whether it is SQLite.
         files: every file whose bytes make up the log (for the content hash).
