@@ -13,6 +13,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 PRESHAPE := $(BIN)/preshape
+# the output layer's own commands (preshape.io: `clean`, `stamp`), always the real preshape (the
+# pipeline's tests replace PRESHAPE with a stub)
+LAYER := $(BIN)/preshape
 
 LOGS ?=
 STUDY ?= $(if $(LOGS),$(notdir $(abspath $(LOGS))),paper)
@@ -114,8 +117,14 @@ SETTINGS := $(DATA)/.settings/$(STUDY)
 
 # The source files of a package (the stage's code is one of its inputs).
 code = $(shell find $(1) -type f \( -name '*.py' -o -name '*.toml' -o -name '*.msg' -o -name '*.urdf' \) -not -path '*/__pycache__/*' 2>/dev/null | sort)
-# $(call settings,NAME,VALUE): the file $(SETTINGS)/NAME holding VALUE, rewritten only on change.
-settings = $(shell mkdir -p $(SETTINGS) && f=$(SETTINGS)/$(1) && v='$(2)' && { test -f $$f && test "$$(cat $$f)" = "$$v"; } || printf '%s\n' "$$v" > $$f; echo $(SETTINGS)/$(1))
+# $(call settings,NAME,VALUE): the file $(SETTINGS)/NAME holding VALUE, rewritten only on change,
+# through the output layer (recorded in the settings folder's manifest, so clean-data removes it
+# by that record); before the environment exists, written by the shell.
+settings = $(shell f='$(SETTINGS)/$(1)' && v='$(2)' && { test -f "$$f" && test "$$(cat "$$f")" = "$$v"; } || { test -x $(LAYER) && $(LAYER) stamp "$$f" --text "$$v" --kind make-settings >&2; } || { mkdir -p '$(SETTINGS)' && printf '%s\n' "$$v" > "$$f"; }; echo $(SETTINGS)/$(1))
+# $(call stamp_done): make's stamp $@ written into the output it marks as done, recorded in that
+# output's manifest (so clean-data removes it with the output); a plain touch where the folder
+# is no preshape output (a stand-in stage)
+stamp_done = { test -x $(LAYER) && $(LAYER) stamp $@ 2>/dev/null; } || touch $@
 
 ifneq ($(filter $(PIPELINE_GOALS),$(MAKECMDGOALS)),)
 LOG_FILES := $(if $(LOGS),$(shell find $(LOGS) -type f 2>/dev/null | sort),$(RAW_DONE))
@@ -131,7 +140,7 @@ SYNTH_EXECUTOR := $(if $(filter sequential,$(EXECUTOR)),$(if $(filter-out 0 1,$(
 $(RAW_DONE): $(STUDY_FILE) $(call code,datasets replay model) | $(STAMP)
 	@test -z "$(LOGS)" || { echo "make: LOGS is set; the synthetic study is not generated" >&2; exit 2; }
 	$(PRESHAPE) synth --study $(STUDY_FILE) --out $(abspath $(DATA)/raw/$(STUDY)) --executor $(SYNTH_EXECUTOR) --workers $(WORKERS) $(if $(SCHEDULER),--scheduler $(SCHEDULER),)
-	@touch $@
+	@$(call stamp_done)
 
 data: $(if $(LOGS),,$(RAW_DONE)) ## generate the embedded synthetic study (skipped when LOGS is given)
 
@@ -142,7 +151,7 @@ $(TABLES)/.complete: $(LOG_FILES) $(TOPIC_MAP_FILE) $(TABLES_SETTINGS) $(call co
 	$(PRESHAPE) ingest $(RAW) --out $(TABLES) --topic-map $(TOPIC_MAP) --study $(STUDY) $(PARALLEL) || { \
 	  rc=$$?; test $$rc -eq 1 && test -f $(TABLES)/trials.parquet || exit $$rc; \
 	  echo "make: some logs were not fully ingested; see $(TABLES)/ingest_report.parquet" >&2; }
-	@touch $@
+	@$(call stamp_done)
 
 tables: $(TABLES)/.complete ## ingest the logs into tidy tables
 
@@ -156,7 +165,7 @@ model: $(MODEL) ## train the HMM on the training trials (HOLDOUT=S leaves subjec
 $(REPLAY)/.complete: $(MODEL) $(TABLES)/.complete $(call code,replay model) | $(STAMP)
 	@rm -f $@
 	$(PRESHAPE) replay --all --tables $(TABLES) --model $(MODEL) --out $(REPLAY) --executor $(EXECUTOR) --workers $(WORKERS) $(if $(SCHEDULER),--scheduler $(SCHEDULER),)
-	@touch $@
+	@$(call stamp_done)
 
 replay: $(REPLAY)/.complete ## replay every trial against the kinematic WMRA
 
@@ -175,7 +184,7 @@ endif
 $(REPORT)/figures/.complete: $(REPORT)/stats.json $(REPLAY)/.complete $(FIGURES_SETTINGS) $(call code,analysis) | $(STAMP)
 	@rm -f $@
 	$(PRESHAPE) report --figures-only --tables $(TABLES) --replay $(REPLAY) --out $(REPORT) --trials $(TRIALS) --workers $(WORKERS)
-	@touch $@
+	@$(call stamp_done)
 
 figures: $(REPORT)/figures/.complete ## draw the report figures (TRIALS=all: every trial's too)
 
@@ -204,21 +213,15 @@ SCHEDULER ?=
 sensitivity: $(STAMP) ## global sensitivity analysis (SENSITIVITY=FILE, METHOD=sobol, SCHEDULER=...)
 	$(PRESHAPE) sensitivity $(SENSITIVITY) --no-progress $(if $(METHOD),--method $(METHOD),) $(if $(SCHEDULER),--scheduler $(SCHEDULER),--workers $(WORKERS))
 
-# Only what preshape wrote goes: the output folders it marked (.preshape-output), the models
-# it trained and make's own settings, then the folders this leaves empty; a file or folder of
-# yours under DATA or REPORTS stays, with the folders that hold it.
+# Only what preshape wrote goes, by the record of it and never by a file name: `preshape clean`
+# (preshape.io.clean) removes the files the manifests (.preshape-output) of the output folders
+# list -- tables, runs, reports, the models train wrote, make's stamps and settings -- then the
+# folders left empty; a file or folder of yours under DATA or REPORTS stays, with the folders
+# that hold it. /, ~, .., the current folder, the checkout and their parents are refused. The
+# paths are quoted: DATA='my data' is one folder.
 clean-data: ## remove the outputs preshape wrote under DATA and REPORTS (nothing else there)
-	@for root in $(DATA) $(REPORTS); do \
-	  test -d "$$root" || continue; \
-	  { find "$$root" -name .preshape-output -type f -printf '%h\0'; \
-	    find "$$root" -path "$$root/models/*" -type f -name 'hmm*.json' -print0; \
-	    if test -d "$$root/.settings"; then printf '%s\0' "$$root/.settings"; fi; } | \
-	  while IFS= read -r -d '' gone; do \
-	    rm -rf -- "$$gone"; d=$$(dirname -- "$$gone"); \
-	    while [ "$$d" != "$$root" ] && rmdir -- "$$d" 2>/dev/null; do d=$$(dirname -- "$$d"); done; \
-	  done; \
-	  rmdir -- "$$root" 2>/dev/null || true; \
-	done
+	@if test -x $(LAYER); then $(LAYER) clean -- "$(DATA)" "$(REPORTS)"; \
+	else echo "make clean-data: no $(LAYER) (make setup first): nothing removed" >&2; fi
 
 clean: clean-data ## clean-data, then the virtual environment and the tools' caches
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis *.egg-info

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from preshape.analysis.errors import AnalysisError
-from preshape.io import OutputPathError, output_dir
+from preshape.io import OutputPathError, check_output_dir, output_dir, require_complete
 from preshape.text import for_terminal
 
 __all__ = ["add_arguments", "run"]
@@ -37,8 +37,13 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        # a folder preshape did not make is refused; two runs into one folder take turns
-        with output_dir(args.out, legacy=("stats.json",)):
+        # only complete tables and a complete replay run are read (never a killed run's mix)
+        check_output_dir(args.out, "analysis-report", in_place=True)  # before reading
+        require_complete(args.tables, "ingest-tables")
+        require_complete(args.replay, "replay-run")
+        # a folder preshape did not make is refused; two runs into one folder take turns; the
+        # report folder's manifest says incomplete until stats.json and every CSV are written
+        with output_dir(args.out, "analysis-report"):
             stats = analyze(
                 args.tables,
                 args.replay,

@@ -9,7 +9,7 @@ from pathlib import Path
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.manifest import FigureInfo
 from preshape.cli import worker_count
-from preshape.io import OutputPathError, output_dir
+from preshape.io import OutputPathError, check_output_dir, output_dir, require_complete
 from preshape.text import for_terminal
 
 __all__ = ["add_arguments", "run"]
@@ -47,8 +47,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         if not (args.tables / "trials.parquet").is_file():
             raise AnalysisError(f"{args.tables / 'trials.parquet'}: not found")
-        # the folder analyze wrote (stats.json); one run at a time
-        with output_dir(args.out, legacy=("stats.json",)):
+        check_output_dir(args.out, "analysis-report", in_place=True)  # before reading
+        require_complete(args.tables, "ingest-tables")
+        require_complete(args.replay, "replay-run")
+        # the folder analyze wrote (stats.json), complete; one run at a time
+        require_complete(args.out, "analysis-report", ["stats.json"])
+        with output_dir(args.out, "analysis-report"):
             drawn: list[FigureInfo] = []
             trials: list[str] = []
             if not args.no_figures:  # matplotlib only when drawing

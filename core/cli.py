@@ -82,6 +82,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "global sensitivity analysis of the synthetic study (Morris / Sobol, SALib)",
     ),
     "bench": ("preshape.bench", "run the benchmarks in bench/"),
+    "clean": ("preshape.cli_clean", "remove the outputs preshape wrote (and nothing else)"),
+    "stamp": ("preshape.cli_stamp", "write one of make's files into a preshape output"),
 }
 
 

@@ -1,18 +1,57 @@
-"""Atomic, contained file output shared by every stage.
+"""The one output layer of every stage: what preshape writes, where, and how it is replaced.
 
-Every stage writes through these helpers so that a killed run never leaves a partial file
-(temporary file in the same directory, fsync, then ``os.replace``) and so that nothing derived
-from untrusted log content can write outside the stage's output directory.
+Every stage writes through these helpers, so a killed run never leaves a partial file and
+nothing preshape did not write is ever deleted or overwritten (issues 12 and 29). The rules:
 
-Output folders are guarded in this one place (issue 12): every folder preshape makes holds a
-marker file :data:`MARKER`; a folder that exists, is not empty and has no marker was not made
-by preshape and is never replaced or written into (:func:`check_output_dir`). ``/``, the home
-folder, the current folder and its ancestors (``.``, ``..``) and the checkout root are always
-refused. Two runs writing one folder take a lock (``fcntl.flock``, :func:`output_lock`): the
-second waits (bounded by ``PRESHAPE_LOCK_TIMEOUT`` seconds) and then refuses with a message.
-Whoever holds the lock removes the temporary files of killed runs. Names that become path
-components (trial ids, sweep names, task names) go through :func:`safe_name` /
-:func:`safe_component`.
+Ownership by manifest
+    Every folder preshape makes holds :data:`MARKER`, a JSON manifest (:class:`Manifest`): the
+    format and its version, the ``kind`` of output (one of :data:`KINDS`: ``synth-study``,
+    ``ingest-tables``, ``model``, ``replay-run``, ...), whether the run writing it finished
+    (``complete``) and, per file preshape wrote there, its relative path, size and (up to
+    :data:`HASH_LIMIT` bytes) sha256. Its bytes are deterministic for equal content (sorted
+    keys, no time stamps, no random ids). A folder that exists, is not empty and holds no valid
+    manifest is refused, whatever the names of the files in it; so is a folder of another kind
+    (``replay --out`` pointed at an ingest's tables). A file in a marked folder that the
+    manifest does not list (a user's file dropped in) is *foreign*: a command replacing the
+    whole folder (:func:`atomic_dir`) refuses and names the foreign files (moving them would
+    change the user's folder behind their back, deleting them would lose them; refusing says
+    what to do); a command writing in place (:func:`output_dir`) keeps them, and refuses to
+    write over one. ``/``, the home folder, the current folder and its ancestors, the checkout
+    and their parents are always refused (:func:`_protected`).
+
+Never follow a link, never write over a non-regular file
+    An output folder that is a symbolic link is refused; the lock file is opened with
+    ``O_NOFOLLOW`` (a dangling link named like the lock creates nothing); walks use ``lstat``
+    and never descend into links. :func:`atomic_path` refuses a target that exists and is not a
+    regular file (a FIFO, a device such as ``/dev/null``, a folder, a link), and an existing
+    regular file preshape has no record of writing: in a marked folder one its manifest does
+    not list (or lists with another size), in any other folder every existing file -- there a
+    file is written only if absent (``link(2)`` then ``unlink``: no replace, even racing).
+
+One lock per folder
+    Whatever the command and whether the folder is written in place or swapped, the lock of
+    folder ``F`` is ``.F.lock`` beside it (:func:`lock_path`, ``fcntl.flock``): ``replay --all``
+    and ``analyze`` into one folder take turns. A second run waits up to
+    ``PRESHAPE_LOCK_TIMEOUT`` seconds, then refuses with a message.
+
+A run is visibly complete or visibly not
+    :func:`atomic_dir` builds the new folder beside the old one, writes its manifest last
+    (``complete``) and swaps it in (old output or new, never a mix; a run killed between the two
+    renames leaves ``.F.old``, put back by the next run). :func:`output_dir` (tables, reports,
+    sweeps: written in place, resumable) rewrites the manifest as ``complete: false`` (with the
+    foreign files it found) before the first write and as ``complete: true`` with the files now
+    there after the last; a killed run leaves it incomplete. Readers call
+    :func:`require_complete`, which refuses a folder with no manifest, an incomplete one, one of
+    another kind, or files that do not match it -- so analyze never reads new CSVs beside an old
+    ``stats.json`` and a reader never takes one run's ``trials.parquet`` with another's frames.
+
+Removing outputs
+    :func:`clean` (``preshape clean``, ``make clean-data``) removes only the files manifests
+    list (every file not foreign when the manifest is incomplete), then the manifests and the
+    folders left empty; a user's file stays with the folders holding it.
+
+Names that become path components (trial ids, sweep names, task names) go through
+:func:`safe_name` / :func:`safe_component`.
 """
 
 from __future__ import annotations
@@ -25,23 +64,26 @@ import json
 import os
 import re
 import shutil
+import stat
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import pyarrow as pa
-import pyarrow.parquet as pq
-
 if TYPE_CHECKING:
     import pandas as pd
+    import pyarrow as pa
 
 __all__ = [
+    "HASH_LIMIT",
+    "KINDS",
     "MARKER",
+    "CleanSummary",
+    "Manifest",
     "OutputPathError",
-    "adopt_legacy_output",
     "atomic_dir",
     "atomic_path",
     "atomic_write_bytes",
@@ -49,27 +91,63 @@ __all__ = [
     "atomic_write_parquet",
     "atomic_write_text",
     "check_output_dir",
+    "check_output_file",
+    "clean",
     "contained",
+    "file_output",
     "file_sha256",
+    "lock_path",
     "output_dir",
     "output_lock",
+    "read_manifest",
     "relative_to",
+    "require_complete",
     "safe_component",
     "safe_name",
+    "seal",
+    "stamp",
 ]
 
 
-#: the file inside every folder preshape creates; only such folders may be replaced
+#: the manifest inside every folder preshape creates; only such folders may be replaced
 MARKER = ".preshape-output"
-_MARKER_TEXT = "This folder was written by preshape; preshape may replace it.\n"
+#: the manifest's ``format`` and ``version``
+_FORMAT = "preshape-output"
+_VERSION = 1
+#: the kinds of output; a folder of one kind is never written by a command of another
+KINDS = frozenset(
+    {
+        "synth-study",
+        "ingest-tables",
+        "model",
+        "replay-run",
+        "replay-mcap",
+        "analysis-report",
+        "sweep",
+        "sweep-report",
+        "sensitivity-runs",
+        "sensitivity-report",
+        "make-settings",
+    }
+)
+#: files up to this size get a sha256 in the manifest (every file gets its size); larger ones
+#: (frames tables of big studies) are not read again only to be hashed
+HASH_LIMIT = 16 << 20
+#: a manifest larger than this is not read (a study's manifest is a few hundred KiB)
+_MAX_MANIFEST_BYTES = 256 << 20
+#: the lock file an older preshape made inside the folder: ignored when deciding emptiness
+_OLD_LOCK = f"{MARKER}.lock"
 _NAME_OK = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 _NAME_BAD_CHAR = re.compile(r"[^A-Za-z0-9_.-]")
 _LOCK_TIMEOUT_S = 600.0
+#: what :func:`atomic_path` and ``mkdtemp`` leave behind when killed: ``.<name>.<random>...tmp``
+_STALE_INSIDE = re.compile(r"\..+\.tmp")
 
 
 class OutputPathError(ValueError):
-    """An output path would leave the output directory it must stay in, would replace a folder
-    preshape did not make, or is busy with another run."""
+    """An output path would leave the output directory it must stay in, would replace or
+    write over something preshape did not write, is busy with another run, or (for readers)
+    is not a complete output of the expected kind."""
 
 
 def safe_name(text: str, what: str) -> str:
@@ -137,21 +215,221 @@ def _protected() -> dict[Path, str]:
     return out
 
 
-def check_output_dir(path: str | os.PathLike[str], legacy: Sequence[str] = ()) -> Path:
-    """Refuse ``path`` as an output folder unless preshape may write (and replace) it.
+# ---- the manifest ---------------------------------------------------------------------------
 
-    Allowed: a path that does not exist, an empty folder, or a folder holding :data:`MARKER`
-    (or, for folders made before markers existed, all of the ``legacy`` files relative to
-    it, e.g. ``.ingest/manifest.json``). Always refused: ``/``, the home folder, the current
-    folder and their parents, the checkout root, and anything that is not a folder.
 
-    Returns:
-        The resolved path.
+@dataclass(frozen=True)
+class Manifest:
+    """What :data:`MARKER` says about its folder.
+
+    Attributes:
+        kind: the kind of output (:data:`KINDS`).
+        complete: the run writing the folder finished.
+        files: relative POSIX path -> ``{"size": int[, "sha256": hex]}`` of every file
+            preshape wrote there.
+        foreign: while a run writes the folder in place (``complete`` false), the files that
+            were there before it and are not preshape's.
+    """
+
+    kind: str
+    complete: bool
+    files: dict[str, dict[str, Any]] = field(default_factory=dict)
+    foreign: frozenset[str] = frozenset()
+
+    def to_bytes(self) -> bytes:
+        """Deterministic JSON: sorted keys, no time stamps; ``foreign`` only while incomplete."""
+        record: dict[str, Any] = {
+            "format": _FORMAT,
+            "version": _VERSION,
+            "kind": self.kind,
+            "complete": self.complete,
+            "files": self.files,
+        }
+        if not self.complete:
+            record["foreign"] = sorted(self.foreign)
+        return (json.dumps(record, indent=1, sort_keys=True) + "\n").encode("utf-8")
+
+
+def _is_regular(path: Path) -> bool:
+    try:
+        return stat.S_ISREG(os.lstat(path).st_mode)
+    except OSError:
+        return False
+
+
+def _bad_manifest(folder: Path, why: str) -> OutputPathError:
+    return OutputPathError(
+        f"{folder}: its {MARKER} is not a preshape manifest ({why}); the folder was not made "
+        "by this preshape (an older one wrote a plain marker without the list of its files). "
+        "Refusing to replace or write into it: name a new folder, or remove this one yourself "
+        "if its contents may go"
+    )
+
+
+def read_manifest(folder: str | os.PathLike[str]) -> Manifest | None:
+    """The manifest of ``folder``, or ``None`` when it holds no :data:`MARKER`.
+
+    The marker is read without following a link, and only when it is a regular file of at
+    most :data:`_MAX_MANIFEST_BYTES`.
 
     Raises:
-        OutputPathError: naming the folder and what to do instead.
+        OutputPathError: the marker exists but is not a valid manifest (a link, a plain
+            marker of an older preshape, damaged JSON, an unknown kind or version).
     """
-    final = Path(path)
+    base = Path(folder)
+    marker = base / MARKER
+    try:
+        st = os.lstat(marker)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise OutputPathError(f"{marker}: cannot read it ({exc.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise _bad_manifest(base, "not a regular file")
+    if st.st_size > _MAX_MANIFEST_BYTES:
+        raise _bad_manifest(base, f"{st.st_size} bytes, more than {_MAX_MANIFEST_BYTES}")
+    try:
+        fd = os.open(marker, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK)
+        with os.fdopen(fd, "rb") as fh:
+            raw = fh.read(_MAX_MANIFEST_BYTES + 1)
+        record = json.loads(raw)
+    except OSError as exc:
+        raise OutputPathError(f"{marker}: cannot read it ({exc.strerror})") from None
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise _bad_manifest(base, f"not JSON: {exc}") from None
+    return _parse_manifest(base, record)
+
+
+def _parse_manifest(base: Path, record: Any) -> Manifest:
+    if not isinstance(record, dict) or record.get("format") != _FORMAT:
+        raise _bad_manifest(base, f"expected an object with format {_FORMAT!r}")
+    if record.get("version") != _VERSION:
+        raise _bad_manifest(base, f"version {record.get('version')!r}, expected {_VERSION}")
+    kind, complete = record.get("kind"), record.get("complete")
+    if kind not in KINDS:
+        raise _bad_manifest(base, f"unknown kind {kind!r}")
+    if not isinstance(complete, bool):
+        raise _bad_manifest(base, "complete must be true or false")
+    files = record.get("files")
+    if not isinstance(files, dict):
+        raise _bad_manifest(base, "files must be an object")
+    for rel, entry in files.items():
+        if not _relative_ok(rel) or not isinstance(entry, dict):
+            raise _bad_manifest(base, f"bad file entry {rel!r}")
+        size = entry.get("size")
+        if not isinstance(size, int) or isinstance(size, bool) or size < 0:
+            raise _bad_manifest(base, f"{rel!r}: size must be an integer >= 0")
+    foreign = record.get("foreign", [])
+    if not isinstance(foreign, list) or not all(_relative_ok(f) for f in foreign):
+        raise _bad_manifest(base, "foreign must be a list of relative paths")
+    return Manifest(str(kind), complete, dict(files), frozenset(foreign))
+
+
+def _relative_ok(rel: Any) -> bool:
+    """A manifest path: relative, POSIX, no ``.``/``..``/empty component (never outside)."""
+    if not isinstance(rel, str) or not rel or rel.startswith("/") or "\0" in rel:
+        return False
+    return all(part not in ("", ".", "..") for part in rel.split("/"))
+
+
+def _write_manifest(folder: Path, manifest: Manifest) -> None:
+    """Write ``folder``'s manifest atomically (a temporary file renamed over the marker, which
+    :func:`read_manifest` has checked is a regular file or absent)."""
+    fd, tmp_name = tempfile.mkstemp(prefix=f"{MARKER}.", suffix=".tmp", dir=folder)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(manifest.to_bytes())
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp_name, folder / MARKER)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp_name)
+
+
+@dataclass
+class _Listing:
+    """A folder's contents, walked with ``lstat`` (links are never followed)."""
+
+    #: regular files (relative POSIX path -> size)
+    files: dict[str, int] = field(default_factory=dict)
+    #: anything else: links, FIFOs, devices (relative paths)
+    other: list[str] = field(default_factory=list)
+    #: subfolders holding a manifest of their own (separate outputs; not descended)
+    nested: list[str] = field(default_factory=list)
+    #: every subfolder walked (relative paths), deepest last
+    dirs: list[str] = field(default_factory=list)
+
+
+def _walk(folder: Path) -> _Listing:
+    """List ``folder`` without following links, its own :data:`MARKER` and the lock file of
+    older versions left out; iterative (a deep tree cannot exhaust the stack)."""
+    out = _Listing()
+    stack = [""]
+    while stack:
+        rel_dir = stack.pop()
+        here = folder / rel_dir if rel_dir else folder
+        try:
+            entries = sorted(os.scandir(here), key=lambda e: e.name)
+        except OSError as exc:
+            raise OutputPathError(f"{here}: cannot list the folder ({exc.strerror})") from None
+        for entry in entries:
+            rel = f"{rel_dir}/{entry.name}" if rel_dir else entry.name
+            if not rel_dir and entry.name in (MARKER, _OLD_LOCK):
+                continue
+            if entry.is_dir(follow_symlinks=False):
+                if _is_regular(Path(entry.path) / MARKER):
+                    out.nested.append(rel)
+                else:
+                    out.dirs.append(rel)
+                    stack.append(rel)
+            elif entry.is_file(follow_symlinks=False):
+                out.files[rel] = entry.stat(follow_symlinks=False).st_size
+            else:
+                out.other.append(rel)
+    return out
+
+
+def _entry(path: Path, size: int) -> dict[str, Any]:
+    rec: dict[str, Any] = {"size": size}
+    if size <= HASH_LIMIT:
+        rec["sha256"] = file_sha256(path)
+    return rec
+
+
+def _foreign(manifest: Manifest, listing: _Listing) -> list[str]:
+    """What in the folder is not preshape's: files the (complete) manifest does not list or
+    lists with another size, the foreign files an incomplete one recorded, links and other
+    non-regular entries, and (for a folder about to be replaced) nested outputs."""
+    if manifest.complete:
+        mine = {r for r, s in listing.files.items() if manifest.files.get(r, {}).get("size") == s}
+        out = [r for r in listing.files if r not in mine]
+    else:
+        out = [r for r in listing.files if r in manifest.foreign]
+    return sorted([*out, *listing.other])
+
+
+def _list_some(paths: Iterable[str], n: int = 5) -> str:
+    items = sorted(paths)
+    shown = ", ".join(items[:n])
+    return shown + (f" and {len(items) - n} more" if len(items) > n else "")
+
+
+def _inspect(final: Path, kind: str, replace: bool) -> Manifest | None:
+    """Refuse ``final`` as a ``kind`` output folder unless preshape may write it; its
+    manifest (``None``: absent or empty, a new output).
+
+    With ``replace`` (the folder will be swapped for a new one), a folder holding anything
+    its manifest does not list is refused too, naming those files.
+    """
+    if kind not in KINDS:
+        raise OutputPathError(f"unknown output kind {kind!r} (expected one of {sorted(KINDS)})")
+    if final.is_symlink():
+        raise OutputPathError(
+            f"{final} is a symbolic link; refusing to follow it as an output folder (name the "
+            "folder it points to, or a new folder)"
+        )
     resolved = final.resolve()
     why = _protected().get(resolved)
     if why is not None:
@@ -162,34 +440,147 @@ def check_output_dir(path: str | os.PathLike[str], legacy: Sequence[str] = ()) -
     if final.exists() and not final.is_dir():
         raise OutputPathError(f"{final} exists and is not a directory; refusing to replace it")
     if not final.is_dir():
-        return resolved
-    if (final / MARKER).is_file() or (legacy and all((final / r).exists() for r in legacy)):
-        return resolved
-    try:  # the lock file of :func:`output_dir` alone does not make a folder anyone's
-        empty = all(p.name == f"{MARKER}.lock" for p in final.iterdir())
-    except OSError as exc:
-        raise OutputPathError(f"{final}: cannot list the folder ({exc})") from None
-    if not empty:
+        return None
+    manifest = read_manifest(final)
+    if manifest is None:
+        listing = _walk(final)
+        if listing.files or listing.other or listing.nested or listing.dirs:
+            raise OutputPathError(
+                f"{final} exists, is not empty and was not made by preshape (no {MARKER} "
+                "manifest); refusing to replace or write into it. Name a new folder, or remove "
+                "this one yourself if its contents may go"
+            )
+        return None
+    if manifest.kind != kind:
         raise OutputPathError(
-            f"{final} exists, is not empty and was not made by preshape (no {MARKER} file); "
-            "refusing to replace or write into it. Name a new folder, or remove this one "
-            "yourself if its contents may go"
+            f"{final} holds a preshape {manifest.kind} output ({MARKER}), not a {kind}; "
+            f"refusing to write a {kind} there (name another folder)"
         )
-    return resolved
+    if replace:
+        listing = _walk(final)
+        foreign = [*_foreign(manifest, listing), *listing.nested]
+        if foreign:
+            raise OutputPathError(
+                f"{final} holds files preshape did not write (not in its {MARKER} manifest, or "
+                f"changed since): {_list_some(foreign)}; refusing to replace the folder. Move "
+                "them out (or remove them) and run again"
+            )
+    return manifest
 
 
-def adopt_legacy_output(path: str | os.PathLike[str], legacy: Sequence[str]) -> None:
-    """Give a folder preshape made before markers existed (it holds all of ``legacy``) its
-    :data:`MARKER` now, so helpers that know no legacy layout (``atomic_dir``) accept it."""
+def check_output_dir(path: str | os.PathLike[str], kind: str, *, in_place: bool = False) -> Path:
+    """Refuse ``path`` as a ``kind`` output folder unless preshape may write (and replace) it.
+
+    Allowed: a path that does not exist, an empty folder, or a folder whose manifest says it
+    is a ``kind`` output and lists everything in it (with ``in_place``, for
+    :func:`output_dir`, foreign files are allowed: they are kept). Always refused: a link,
+    ``/``, the home folder, the current folder and their parents, the checkout root, and
+    anything that is not a folder.
+
+    Returns:
+        The resolved path.
+
+    Raises:
+        OutputPathError: naming the folder and what to do instead.
+    """
     final = Path(path)
-    if legacy and final.is_dir() and all((final / r).exists() for r in legacy):
-        _write_marker(final)
+    _inspect(final, kind, replace=not in_place)
+    return final.resolve()
 
 
-def _write_marker(folder: Path) -> None:
-    marker = folder / MARKER
-    if not marker.is_file():
-        marker.write_text(_MARKER_TEXT, encoding="utf-8")
+def require_complete(
+    folder: str | os.PathLike[str],
+    kind: str | tuple[str, ...],
+    files: Iterable[str] | None = None,
+) -> Manifest:
+    """Refuse to read ``folder`` unless it is a complete preshape output of ``kind``.
+
+    For readers (analysis reading a replay run and tables, replay and train reading tables,
+    report reading ``stats.json``): the folder must hold a manifest of that kind marked
+    complete, and each of ``files`` (default: every file it lists) must be listed and be a
+    regular file of the listed size -- so a folder a killed run left, or one mixing two runs'
+    files, is refused rather than read.
+
+    Raises:
+        OutputPathError: naming the folder and what is wrong with it.
+    """
+    base = Path(folder)
+    kinds = (kind,) if isinstance(kind, str) else kind
+    want = " or ".join(kinds)
+    if not base.is_dir():
+        raise OutputPathError(f"{base}: not found (expected a {want} folder written by preshape)")
+    manifest = read_manifest(base)
+    if manifest is None:
+        raise OutputPathError(
+            f"{base}: no {MARKER} manifest; it was not written by preshape (or by a run that "
+            f"did not start writing it): expected a complete {want} folder"
+        )
+    if manifest.kind not in kinds:
+        raise OutputPathError(f"{base}: holds a {manifest.kind} output, expected a {want}")
+    if not manifest.complete:
+        raise OutputPathError(
+            f"{base}: incomplete -- the run writing it did not finish (killed, failed or still "
+            "running); its files may mix two runs. Run that command again"
+        )
+    for rel in manifest.files if files is None else files:
+        rec = manifest.files.get(rel)
+        if rec is None:
+            raise OutputPathError(f"{base}: {rel} is not among the files its {MARKER} lists")
+        try:
+            st = os.lstat(base / rel)
+        except OSError:
+            raise OutputPathError(
+                f"{base / rel}: missing, though {base}/{MARKER} lists it; the folder was changed "
+                "after preshape wrote it. Run that command again"
+            ) from None
+        if not stat.S_ISREG(st.st_mode) or st.st_size != rec["size"]:
+            raise OutputPathError(
+                f"{base / rel}: does not match {base}/{MARKER} ({st.st_size} bytes, recorded "
+                f"{rec['size']}); changed after preshape wrote it, or a mix of two runs. Run "
+                "that command again"
+            )
+    return manifest
+
+
+def seal(folder: str | os.PathLike[str], kind: str) -> Manifest:
+    """Record every regular file now in ``folder`` in a complete ``kind`` manifest.
+
+    For folders another tool assembled from preshape's schemas (test fixtures, tables written
+    by a third-party converter) that readers should accept: an explicit statement that what is
+    there is one complete output. A folder already sealed as ``kind`` is recorded again; one
+    holding another kind's manifest is refused.
+
+    Raises:
+        OutputPathError: ``folder`` is not a folder, is a link, or is another kind of output.
+    """
+    base = Path(folder)
+    if base.is_symlink() or not base.is_dir():
+        raise OutputPathError(f"{base}: not a folder; nothing to seal")
+    old = read_manifest(base)
+    if old is not None and old.kind != kind:
+        raise OutputPathError(f"{base}: holds a {old.kind} output, not a {kind}")
+    return _committed(base, kind, set(), True)
+
+
+def _committed(folder: Path, kind: str, foreign: set[str], complete: bool) -> Manifest:
+    """Write and return the manifest of ``folder``: every regular file not in ``foreign``."""
+    listing = _walk(folder)
+    files = {
+        rel: _entry(folder / rel, size) for rel, size in listing.files.items() if rel not in foreign
+    }
+    manifest = Manifest(kind, complete, files, frozenset(foreign))
+    _write_manifest(folder, manifest)
+    return manifest
+
+
+# ---- the lock -------------------------------------------------------------------------------
+
+
+def lock_path(folder: str | os.PathLike[str]) -> Path:
+    """The one lock file of output folder ``folder``, whichever command writes it and however
+    (in place or swapped): ``.<name>.lock`` beside it."""
+    final = Path(folder)
+    return final.with_name(f".{final.name}.lock")
 
 
 def _lock_timeout() -> float:
@@ -205,6 +596,32 @@ def _lock_timeout() -> float:
     return value
 
 
+def _open_lock(path: Path, what: str) -> int:
+    """Open (or create) the lock file, never through a link: ``O_NOFOLLOW`` refuses a link
+    there, dangling or not, so the lock never creates or truncates a file elsewhere."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        st = None
+    except OSError as exc:
+        raise OutputPathError(f"{what}: cannot make the lock file {path} ({exc})") from None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise OutputPathError(
+            f"{what}: the lock file {path} exists and is not a regular file (a link or "
+            "another kind of file); refusing to follow or replace it. Remove it yourself"
+        )
+    flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK
+    try:
+        return os.open(path, flags, 0o666)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise OutputPathError(
+                f"{what}: the lock file {path} is a symbolic link; refusing to follow it. "
+                "Remove it yourself"
+            ) from None
+        raise OutputPathError(f"{what}: cannot make the lock file {path} ({exc})") from None
+
+
 @contextlib.contextmanager
 def output_lock(lock_file: str | os.PathLike[str], what: str) -> Iterator[None]:
     """Hold an exclusive ``flock`` on ``lock_file`` while the block runs.
@@ -212,7 +629,8 @@ def output_lock(lock_file: str | os.PathLike[str], what: str) -> Iterator[None]:
     A second run waits up to ``PRESHAPE_LOCK_TIMEOUT`` seconds (default 600; 0 refuses at
     once), saying once on stderr that it waits, then raises. The lock file is removed on the
     way out; a waiter that finds its file removed takes a new one (so the lock stays exclusive
-    although the file comes and goes). A killed run's stale lock file holds no lock.
+    although the file comes and goes). A killed run's stale lock file holds no lock. A link
+    (dangling or not) where the lock file goes is refused, never followed.
 
     Raises:
         OutputPathError: the lock is held by another run for longer than the timeout, or the
@@ -222,10 +640,7 @@ def output_lock(lock_file: str | os.PathLike[str], what: str) -> Iterator[None]:
     deadline = time.monotonic() + _lock_timeout()
     said = False
     while True:
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
-        except OSError as exc:
-            raise OutputPathError(f"{what}: cannot make the lock file {path} ({exc})") from None
+        fd = _open_lock(path, what)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
@@ -243,7 +658,7 @@ def output_lock(lock_file: str | os.PathLike[str], what: str) -> Iterator[None]:
             time.sleep(0.05)
             continue
         try:
-            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+            same = os.fstat(fd).st_ino == os.lstat(path).st_ino
         except FileNotFoundError:
             same = False
         if not same:  # the holder removed it between our open and our lock: take a new one
@@ -258,54 +673,162 @@ def output_lock(lock_file: str | os.PathLike[str], what: str) -> Iterator[None]:
         os.close(fd)
 
 
-def _clean_stale(folder: Path, pattern: re.Pattern[str], recursive: bool) -> None:
-    """Remove temporary files and folders that killed runs left in ``folder`` (names matching
-    ``pattern``); called only while holding the folder's lock, so none is in use. Recursion
-    stops at subfolders holding their own :data:`MARKER`: they are outputs with locks of their
-    own (a replayed trial inside a report folder), whose temporaries may be live."""
-    stale: list[Path] = []
-    with contextlib.suppress(OSError):
-        for root, dirs, files in os.walk(folder):
-            here = Path(root)
-            stale.extend(here / n for n in (*dirs, *files) if pattern.fullmatch(n))
-            if not recursive:
-                break
-            dirs[:] = [
-                d for d in dirs if not pattern.fullmatch(d) and not (here / d / MARKER).exists()
-            ]
-    for child in stale:
-        if child.is_dir() and not child.is_symlink():
-            shutil.rmtree(child, ignore_errors=True)
-        else:
+# ---- output folders -------------------------------------------------------------------------
+
+
+def _rmtree(path: Path) -> None:
+    """Remove a real folder (never through a link: ``rmtree`` refuses a link at the top and
+    unlinks, never follows, links inside)."""
+    if path.is_symlink() or not path.is_dir():
+        return
+    shutil.rmtree(path, ignore_errors=True)
+
+
+def _clean_stale_inside(folder: Path, listing: _Listing, foreign: set[str]) -> None:
+    """Remove the temporary files and folders killed runs left in ``folder`` (names like
+    :data:`_STALE_INSIDE`), never a foreign one; called under the folder's lock. Nested
+    outputs are not walked: they have locks of their own."""
+    for rel in sorted(listing.files):
+        if _STALE_INSIDE.fullmatch(rel.rsplit("/", 1)[-1]) and rel not in foreign:
             with contextlib.suppress(OSError):
-                child.unlink()
-
-
-#: what :func:`atomic_path` and ``mkdtemp`` leave behind when killed: ``.<name>.<random>...tmp``
-_STALE_INSIDE = re.compile(r"\..+\.tmp")
+                os.unlink(folder / rel)
+    for rel in listing.dirs:
+        if _STALE_INSIDE.fullmatch(rel.rsplit("/", 1)[-1]) and not any(
+            f == rel or f.startswith(rel + "/") for f in foreign
+        ):
+            _rmtree(folder / rel)
 
 
 @contextlib.contextmanager
-def output_dir(path: str | os.PathLike[str], legacy: Sequence[str] = ()) -> Iterator[Path]:
-    """Use ``path`` as an output folder written in place (ingest tables, analysis reports).
+def output_dir(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
+    """Use ``path`` as a ``kind`` output folder written in place (ingest tables, reports,
+    sweeps; resumable runs).
 
-    Checks it (:func:`check_output_dir`), creates it with its :data:`MARKER`, holds its lock
-    (``<path>/.preshape-output.lock``) and removes stale temporary files before yielding.
+    Checks it, creates it, holds its lock (:func:`lock_path`), removes killed runs' temporary
+    files, then marks it incomplete (its manifest listing what was there and the foreign
+    files) before yielding. On success the manifest lists every file now there but the
+    foreign ones, ``complete``; on failure it stays incomplete (readers refuse the folder)
+    unless nothing changed.
 
     Raises:
         OutputPathError: the folder is refused, cannot be made, or is busy.
     """
     final = Path(path)
-    check_output_dir(final, legacy)
+    _inspect(final, kind, replace=False)
     try:
         final.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputPathError(f"{final}: cannot create the output folder ({exc})") from None
-    with output_lock(final / f"{MARKER}.lock", str(final)):
-        check_output_dir(final, legacy)  # again: another run may have changed it meanwhile
-        _write_marker(final)
-        _clean_stale(final, _STALE_INSIDE, recursive=True)
-        yield final
+    with output_lock(lock_path(final), str(final)):
+        before = _inspect(final, kind, replace=False)  # again: another run may have changed it
+        listing = _walk(final)
+        foreign = set(_foreign(before, listing)) if before is not None else set()
+        _clean_stale_inside(final, listing, foreign)
+        listing = _walk(final)
+        kept = {} if before is None else {
+            r: e for r, e in before.files.items() if listing.files.get(r) == e.get("size")
+        }  # fmt: skip
+        _write_manifest(final, Manifest(kind, False, kept, frozenset(foreign)))
+        try:
+            yield final
+        except BaseException:
+            now = _walk(final)
+            same = {r: s for r, s in now.files.items() if r not in foreign} == {
+                r: e["size"] for r, e in kept.items()
+            }
+            if before is not None and before.complete and same and kept == before.files:
+                _write_manifest(final, before)  # nothing changed: still the old complete run
+            else:
+                _committed(final, kind, foreign, False)
+            raise
+        _committed(final, kind, foreign, True)
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
+    """Yield a temporary directory next to ``path``; it replaces ``path`` only on success.
+
+    ``path`` must pass :func:`check_output_dir` (absent, empty, or a ``kind`` output holding
+    only what its manifest lists), checked before and again under the lock
+    (:func:`lock_path`). The temporary directory holds an incomplete manifest from the start;
+    on success its complete manifest is written last and the folder is swapped in. Under the
+    lock, a killed run's leftovers are handled: its ``.<name>.*.tmp`` folders (those holding a
+    manifest) are removed, and a ``.<name>.old`` left between the two renames is put back when
+    ``path`` is missing (old or new output, never none).
+
+    Raises:
+        OutputPathError: ``path`` is refused (never replaced), or busy with another run.
+    """
+    final = Path(path)
+    _inspect(final, kind, replace=True)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputPathError(f"{final}: cannot create its parent folder ({exc})") from None
+    old = final.with_name(f".{final.name}.old")
+    with output_lock(lock_path(final), str(final)):
+        _restore_old(final, old, kind)
+        _inspect(final, kind, replace=True)
+        _clean_stale_siblings(final)
+        if os.path.lexists(old):
+            _inspect_old(old, kind)
+            _rmtree(old)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+        try:
+            os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700: the user's usual mode
+            _write_manifest(tmp, Manifest(kind, False))
+            yield tmp
+            _committed(tmp, kind, set(), True)  # written last: the folder is complete
+            if os.path.lexists(final):
+                os.replace(final, old)
+                try:
+                    os.replace(tmp, final)
+                except BaseException:
+                    with contextlib.suppress(OSError):
+                        os.replace(old, final)  # out of space, interrupted: the old output
+                    raise
+                _rmtree(old)
+            else:
+                os.replace(tmp, final)
+        finally:
+            _rmtree(tmp)
+
+
+def _restore_old(final: Path, old: Path, kind: str) -> None:
+    """A run killed between its two renames left the old output at ``old`` and nothing at
+    ``final``: put it back (only a real folder holding a ``kind`` manifest)."""
+    if os.path.lexists(final) or old.is_symlink() or not old.is_dir():
+        return
+    with contextlib.suppress(OutputPathError):
+        manifest = read_manifest(old)
+        if manifest is not None and manifest.kind == kind:
+            os.replace(old, final)
+
+
+def _inspect_old(old: Path, kind: str) -> None:
+    """``.<name>.old`` is removed only when it is preshape's (a ``kind`` output holding only
+    what its manifest lists); anything else there is refused, never removed or replaced."""
+    if old.is_symlink() or not old.is_dir():
+        raise OutputPathError(f"{old} exists and is not a folder preshape made; remove it yourself")
+    manifest = read_manifest(old)
+    listing = _walk(old)
+    if manifest is None or manifest.kind != kind or _foreign(manifest, listing) or listing.nested:
+        raise OutputPathError(
+            f"{old} holds files preshape did not write; refusing to remove it (remove it "
+            "yourself, or move its files out)"
+        )
+
+
+def _clean_stale_siblings(final: Path) -> None:
+    """Remove the temporary folders of killed runs of ``final`` (``.<name>.<8 chars>.tmp``,
+    real folders holding a manifest: what :func:`atomic_dir` makes)."""
+    pattern = re.compile(rf"\.{re.escape(final.name)}\.[a-z0-9_]{{8}}\.tmp")
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(final.parent):
+            if not pattern.fullmatch(entry.name) or not entry.is_dir(follow_symlinks=False):
+                continue
+            if _is_regular(Path(entry.path) / MARKER):
+                _rmtree(Path(entry.path))
 
 
 def contained(root: str | os.PathLike[str], *parts: str) -> Path:
@@ -335,11 +858,120 @@ def _umask() -> int:
     return mask
 
 
+# ---- single files ---------------------------------------------------------------------------
+
+
+def _owner(folder: Path) -> tuple[Path, Manifest] | None:
+    """The nearest folder at or above ``folder`` holding a valid manifest (the output a file
+    written there belongs to), with its manifest; ``None`` when there is none."""
+    here = folder.absolute()
+    for candidate in (here, *here.parents):
+        if _is_regular(candidate / MARKER):
+            try:
+                manifest = read_manifest(candidate)
+            except OutputPathError:
+                return None  # an older plain marker: treated as nobody's (write only if absent)
+            return (candidate, manifest) if manifest is not None else None
+    return None
+
+
+_KIND_OF_MODE = {
+    stat.S_IFIFO: "a FIFO",
+    stat.S_IFCHR: "a character device",
+    stat.S_IFBLK: "a block device",
+    stat.S_IFSOCK: "a socket",
+    stat.S_IFDIR: "a directory",
+    stat.S_IFLNK: "a symbolic link",
+}
+
+
+def _check_target(final: Path) -> bool:
+    """Whether ``final`` exists (and may be replaced); refuse it when preshape may not write
+    there.
+
+    Raises:
+        OutputPathError: ``final`` exists and is not a regular file, or is a regular file
+            preshape has no record of writing (see the module docstring).
+    """
+    try:
+        st = os.lstat(final)
+    except FileNotFoundError:
+        return False
+    except OSError as exc:
+        raise OutputPathError(f"{final}: cannot check the output file ({exc.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        what = _KIND_OF_MODE.get(stat.S_IFMT(st.st_mode), "not a regular file")
+        raise OutputPathError(
+            f"{final} exists and is {what}; refusing to write over it (name a new file)"
+        )
+    owner = _owner(final.parent)
+    if owner is None:
+        raise OutputPathError(
+            f"{final} exists and preshape has no record of writing it (its folder holds no "
+            f"{MARKER} manifest); refusing to replace it. Name a new file, or remove this one "
+            "yourself if it may go"
+        )
+    folder, manifest = owner
+    rel = final.absolute().relative_to(folder).as_posix()
+    if manifest.complete:
+        ours = manifest.files.get(rel, {}).get("size") == st.st_size
+    else:
+        ours = rel not in manifest.foreign
+    if not ours:
+        raise OutputPathError(
+            f"{final} exists and is not among the files preshape wrote in {folder} (its "
+            f"{MARKER} manifest does not list it, or it changed since); refusing to replace it"
+        )
+    return True
+
+
+def check_output_file(path: str | os.PathLike[str]) -> None:
+    """Refuse ``path`` as a single output file now, before the work that makes it: what
+    :func:`atomic_path` would refuse at the end (a FIFO, a device, a folder, a link, a file
+    preshape has no record of writing).
+
+    Raises:
+        OutputPathError: naming the path and why.
+    """
+    _check_target(Path(path))
+
+
+def _link_into_place(tmp: Path, final: Path) -> None:
+    """Put ``tmp`` at ``final`` only if nothing is there (``link(2)``: never replaces, even
+    when something appears between the check and the rename); where the file system has no
+    hard links, a rename right after a fresh check."""
+    try:
+        os.link(tmp, final, follow_symlinks=False)
+    except FileExistsError:
+        raise OutputPathError(
+            f"{final} appeared while preshape was writing it; refusing to replace it"
+        ) from None
+    except OSError as exc:
+        if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK):
+            raise
+        if _check_target(final):
+            raise OutputPathError(
+                f"{final} appeared while preshape was writing it; refusing to replace it"
+            ) from None
+        os.replace(tmp, final)
+        return
+    os.unlink(tmp)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; rename it onto ``path`` only on success."""
+    """Yield a temporary path next to ``path``; put it at ``path`` only on success.
+
+    ``path`` is checked before and after the write (:func:`_check_target`): an existing
+    non-regular file, or a regular one preshape has no record of writing, is refused and left
+    as it is. A path with nothing there gets the file without replacing anything.
+
+    Raises:
+        OutputPathError: ``path`` may not be written.
+    """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
+    _check_target(final)
     fd, tmp_name = tempfile.mkstemp(
         prefix=f".{final.name}.", suffix=suffix + ".tmp", dir=final.parent
     )
@@ -350,59 +982,76 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path
         yield tmp
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
-        os.replace(tmp, final)
+        if _check_target(final):
+            os.replace(tmp, final)
+        else:
+            _link_into_place(tmp, final)
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
 
 
 @contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike[str], legacy: Sequence[str] = ()) -> Iterator[Path]:
-    """Yield a temporary directory next to ``path``; it replaces ``path`` only on success.
+def file_output(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
+    """Write single files (``train --out``, ``replay --out-mcap``) into the folder of ``path``.
 
-    The temporary directory holds :data:`MARKER` from the start, so the folder it becomes may
-    be replaced by the next run. ``path`` itself must pass :func:`check_output_dir` (absent,
-    empty, or made by preshape), checked before and again under the lock
-    (``.<name>.lock`` beside it). Under the lock, a killed run's leftovers are handled: its
-    ``.<name>.*.tmp`` folders are removed, and a ``.<name>.old`` left between the two renames
-    is put back when ``path`` is missing (old or new output, never none).
+    A folder that does not exist yet (or is empty) becomes a ``kind`` output, written in place
+    (:func:`output_dir`: locked, its manifest records the files, so the next run may replace
+    them); a folder already holding a ``kind`` manifest is used the same way. Any other folder
+    (the user's, the current one) is not marked or locked: there :func:`atomic_path` writes a
+    file only if nothing is at its path.
+
+    Yields:
+        ``path``'s folder.
 
     Raises:
-        OutputPathError: ``path`` is refused (never replaced), or busy with another run.
+        OutputPathError: ``path`` is a folder, or its folder is a link or another kind of output.
     """
     final = Path(path)
-    check_output_dir(final, legacy)
-    try:
-        final.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputPathError(f"{final}: cannot create its parent folder ({exc})") from None
-    old = final.with_name(f".{final.name}.old")
-    with output_lock(final.with_name(f".{final.name}.lock"), str(final)):
-        if old.is_dir() and not final.exists():
-            os.replace(old, final)  # a run killed between its two renames: the old output
-        check_output_dir(final, legacy)
-        stale = re.compile(rf"\.{re.escape(final.name)}\.[a-z0-9_]{{8}}\.tmp")
-        _clean_stale(final.parent, stale, recursive=False)
-        if old.exists():
-            _rmtree(old)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
-        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700: the user's usual mode
-        try:
-            _write_marker(tmp)
-            yield tmp
-            if final.exists():
-                os.replace(final, old)
-                os.replace(tmp, final)
-                _rmtree(old)
-            else:
-                os.replace(tmp, final)
-        finally:
-            if tmp.exists():
-                _rmtree(tmp)
+    if final.is_dir() and not final.is_symlink():
+        raise OutputPathError(f"{final} is a directory; expected a file path")
+    folder = final.parent
+    adopt = not os.path.lexists(folder)
+    if not adopt and folder.is_dir() and not folder.is_symlink():
+        resolved = folder.resolve()
+        if resolved not in _protected():
+            try:
+                adopt = read_manifest(folder) is not None or not any(os.scandir(folder))
+            except OSError:
+                adopt = False
+    if adopt:
+        with output_dir(folder, kind) as locked:
+            yield locked
+    else:
+        yield folder
 
 
-def _rmtree(path: Path) -> None:
-    shutil.rmtree(path, ignore_errors=True)
+def stamp(path: str | os.PathLike[str], text: str = "", kind: str | None = None) -> Path:
+    """Write ``path`` (``text``, UTF-8) as a file of the output it is in, recorded in that
+    output's manifest (``make``'s ``.complete`` stamps and settings files, so ``clean`` can
+    remove them).
+
+    The output is the nearest marked folder above ``path``; with ``kind``, a folder that does
+    not exist yet is made one (``make-settings``). An unchanged file is not rewritten.
+
+    Raises:
+        OutputPathError: ``path`` is in no preshape output (and ``kind`` is not given), or may
+            not be written.
+    """
+    final = Path(path)
+    owner = _owner(final.parent) if final.parent.exists() else None
+    if owner is None:
+        if kind is None:
+            raise OutputPathError(
+                f"{final}: not inside a folder preshape wrote (no {MARKER} above it)"
+            )
+        with file_output(final, kind):
+            atomic_write_text(final, text)
+        return final
+    folder, manifest = owner
+    with output_dir(folder, manifest.kind):
+        atomic_write_text(final, text)
+    return final
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
@@ -425,6 +1074,9 @@ def atomic_write_parquet(
     path: str | os.PathLike[str], table: pa.Table | pd.DataFrame, **kwargs: Any
 ) -> None:
     """Write a table to Parquet atomically, with deterministic bytes for equal content."""
+    import pyarrow as pa  # here, not at import: `preshape clean` and `stamp` need no Arrow
+    import pyarrow.parquet as pq
+
     if not isinstance(table, pa.Table):  # a DataFrame (pandas is imported only by those who use it)
         table = pa.Table.from_pandas(table, preserve_index=False)
     table = table.replace_schema_metadata(
@@ -447,3 +1099,115 @@ def file_sha256(path: str | os.PathLike[str], chunk: int = 1 << 20) -> str:
 def relative_to(path: str | os.PathLike[str], start: str | os.PathLike[str]) -> str:
     """``path`` relative to ``start`` (POSIX separators), for paths stored in outputs."""
     return Path(os.path.relpath(Path(path).resolve(), Path(start).resolve())).as_posix()
+
+
+# ---- removing outputs -----------------------------------------------------------------------
+
+
+@dataclass
+class CleanSummary:
+    """What :func:`clean` removed and kept."""
+
+    removed_files: int = 0
+    removed_outputs: int = 0
+    #: files left because no manifest lists them (the user's), or changed since preshape wrote
+    kept: list[Path] = field(default_factory=list)
+
+
+def _check_clean_root(root: Path) -> None:
+    """A root ``clean`` may walk: not a link, not ``/``, home, the current folder, the
+    checkout or any of their parents."""
+    if root.is_symlink():
+        raise OutputPathError(f"{root} is a symbolic link; refusing to clean through it")
+    resolved = root.resolve()
+    why = _protected().get(resolved)
+    if why is not None:
+        raise OutputPathError(
+            f"{root} is {why} ({resolved}); refusing to clean it (name the data folder itself, "
+            "e.g. data or reports)"
+        )
+    if root.exists() and not root.is_dir():
+        raise OutputPathError(f"{root} is not a folder; nothing to clean")
+
+
+def _marked_folders(root: Path) -> list[Path]:
+    """Every folder at or under ``root`` holding a manifest marker, deepest first (links are
+    never followed)."""
+    found: list[Path] = []
+    stack = [root]
+    while stack:
+        here = stack.pop()
+        if _is_regular(here / MARKER):
+            found.append(here)
+        try:
+            entries = list(os.scandir(here))
+        except OSError:
+            continue
+        stack.extend(Path(e.path) for e in entries if e.is_dir(follow_symlinks=False))
+    return sorted(found, key=lambda p: (-len(p.parts), str(p)))
+
+
+def _clean_one(folder: Path, summary: CleanSummary, log: Any) -> None:
+    """Remove what ``folder``'s manifest says preshape wrote, then the manifest and the
+    subfolders left empty; under the folder's lock."""
+    with output_lock(lock_path(folder), str(folder)):
+        try:
+            manifest = read_manifest(folder)
+        except OutputPathError as exc:
+            log(f"clean: kept {folder}: {exc}")
+            summary.kept.append(folder)
+            return
+        if manifest is None:
+            return
+        listing = _walk(folder)
+        foreign = set(_foreign(manifest, listing))
+        for rel in sorted(listing.files):
+            if rel in foreign:
+                summary.kept.append(folder / rel)
+                continue
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(folder / rel)
+                summary.removed_files += 1
+        summary.kept.extend(folder / rel for rel in listing.other)
+        os.unlink(folder / MARKER)
+        summary.removed_outputs += 1
+        for rel in sorted(listing.dirs, key=lambda r: -r.count("/")):
+            with contextlib.suppress(OSError):
+                os.rmdir(folder / rel)
+        with contextlib.suppress(OSError):
+            os.rmdir(folder)
+
+
+def clean(roots: Iterable[str | os.PathLike[str]], log: Any = None) -> CleanSummary:
+    """Remove the outputs preshape wrote under each of ``roots`` (``make clean-data``).
+
+    In every marked folder: the files its manifest lists (with the size it records), or, when
+    the run writing it did not finish, every file but the foreign ones it recorded; then the
+    manifest, the folders left empty and their parents up to the root (the root too, when
+    empty). A file no manifest lists stays, with the folders holding it. A root that does not
+    exist is nothing to clean.
+
+    Raises:
+        OutputPathError: a root is a link, not a folder, or a protected folder (``/``, home,
+            the current folder, the checkout or one of their parents).
+    """
+    say = log or (lambda m: print(m, file=sys.stderr))
+    summary = CleanSummary()
+    paths = [Path(r) for r in roots]
+    for root in paths:
+        _check_clean_root(root)
+    for root in paths:
+        if not root.is_dir():
+            continue
+        for folder in _marked_folders(root):
+            _clean_one(folder, summary, say)
+            here = folder.parent
+            while here != root.parent and (here == root or root in here.parents):
+                try:
+                    os.rmdir(here)
+                except OSError:
+                    break
+                here = here.parent
+    for path in summary.kept:
+        say(f"clean: kept {path} (not written by preshape)")
+    return summary

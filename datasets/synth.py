@@ -85,8 +85,8 @@ SESSION_BASE_NS = 1_410_688_800 * 1_000_000_000
 #: time-out plus TRIAL_GAP_NS (see _timeline)
 SESSION_STEP_NS = 86_400 * 1_000_000_000
 TRIAL_GAP_NS = 10 * 1_000_000_000
-#: what a synth output made before output markers existed holds (it may be replaced)
-_SYNTH_LEGACY = ("study.json", "hmm.json")
+#: the kind of output synth writes (``preshape.io`` manifest): only such a folder is replaced
+_SYNTH_KIND = "synth-study"
 
 Progress = Callable[[int], None]
 
@@ -852,7 +852,7 @@ def synthesize(
     if out.exists() and not out.is_dir():
         raise DatasetError(f"{out}: exists and is not a folder; expected an output directory")
     try:
-        check_output_dir(out, _SYNTH_LEGACY)  # a folder preshape did not make is never replaced
+        check_output_dir(out, _SYNTH_KIND)  # a folder preshape did not make is never replaced
     except OutputPathError as exc:
         raise DatasetError(str(exc)) from None
     try:
@@ -866,7 +866,7 @@ def synthesize(
         "chunk_size": chunk_size, "engine_overrides": engine_overrides,
     }  # fmt: skip
     try:
-        with atomic_dir(out, _SYNTH_LEGACY) as tmp:
+        with atomic_dir(out, _SYNTH_KIND) as tmp:
             if layout == "per-trial":
                 # each trial's log is written as soon as its batch ends: the study is never
                 # held in memory whole

@@ -50,7 +50,8 @@ __all__ = ["INGEST_VERSION", "Executor", "IngestSummary", "ingest_paths"]
 INGEST_VERSION = "ingest-2"  # 2: the trials design columns (pair_id, start errors, onset)
 _STATE = ".ingest"
 #: a table folder made before output markers existed holds this (it may be written again)
-_LEGACY = (f"{_STATE}/manifest.json",)
+#: the kind of output a table folder is (``preshape.io`` manifest)
+_KIND = "ingest-tables"
 
 
 def _file_mode() -> int:
@@ -594,7 +595,8 @@ def ingest_paths(
         raise IngestError(f"{out_dir}: cannot create the table folder (it is a file)")
     try:
         # a folder preshape did not make is refused; two ingests into one folder take turns
-        with output_dir(out_dir, _LEGACY) as locked:
+        with output_dir(out_dir, _KIND) as locked:
+            _refuse_links(locked / _STATE)
             return _ingest_locked(paths, locked, topic_map, strict, study, progress, run)
     except OutputPathError as exc:
         raise IngestError(str(exc)) from None
@@ -710,10 +712,36 @@ def _ingest_locked(
     return summary
 
 
+def _refuse_links(state: Path) -> None:
+    """The cache folder ``.ingest``, its ``parts`` and every part must be real folders and
+    files: a symbolic link there (not one preshape made) would have the parts written, read
+    and pruned at its target, so it is refused, never followed.
+
+    Raises:
+        IngestError: naming the link.
+    """
+    candidates = [state, state / "manifest.json", state / "parts"]
+    if (state / "parts").is_dir() and not (state / "parts").is_symlink():
+        with os.scandir(state / "parts") as entries:
+            candidates.extend(Path(e.path) for e in entries if e.is_symlink())
+    for path in candidates:
+        if path.is_symlink():
+            raise IngestError(
+                f"{path} is a symbolic link preshape did not make; refusing to follow it (the "
+                "ingest cache would be written and pruned at its target). Remove the link"
+            )
+
+
 def _prune_parts(folder: Path, keep: set[str]) -> None:
-    """Remove parts no log of this run uses (and leftovers of killed runs)."""
-    if not folder.is_dir():
+    """Remove parts no log of this run uses (and leftovers of killed runs): real folders
+    only, never through a link (``lstat``; a link is left where it is)."""
+    if folder.is_symlink() or not folder.is_dir():
         return
-    for child in folder.iterdir():
-        if child.name not in keep:
-            shutil.rmtree(child, ignore_errors=True)
+    with os.scandir(folder) as entries:
+        children = [e for e in entries if e.name not in keep]
+    for child in children:
+        if child.is_dir(follow_symlinks=False):
+            shutil.rmtree(child.path, ignore_errors=True)  # rmtree never follows links inside
+        elif not child.is_symlink():
+            with contextlib.suppress(OSError):
+                os.unlink(child.path)

@@ -139,9 +139,21 @@ def train(
     import pyarrow.compute as pc
     from tqdm import tqdm
 
-    from preshape.io import atomic_write_json, relative_to
+    from preshape.io import (
+        OutputPathError,
+        atomic_write_json,
+        check_output_file,
+        file_output,
+        relative_to,
+    )
     from preshape.tables import obs_columns
 
+    report_path = out.with_name(out.stem + ".train.json")
+    try:  # before the fit: a FIFO, a device, a folder or a user's file is never written over
+        check_output_file(out)
+        check_output_file(report_path)
+    except OutputPathError as exc:
+        raise ModelError(str(exc)) from None
     trials_path = tables / "trials.parquet"
     trials = _read(
         trials_path,
@@ -207,7 +219,6 @@ def train(
         ridge=ridge,
         names=names,
     )
-    hmm.save(out)
     report: dict[str, Any] = {
         "model": out.name,
         "model_sha256": hmm.sha256(),
@@ -231,13 +242,25 @@ def train(
         except RecursionError:  # JSON nested deeper than any model file
             raise ModelError(f"{recorded}: not a model file (JSON nested too deeply)") from None
         report["recorded"] = {"path": relative_to(recorded, out.parent), **compare_models(hmm, rec)}
-    atomic_write_json(out.with_name(out.stem + ".train.json"), report)
+    try:  # the model's folder is a `model` output (made now, or by an earlier train)
+        with file_output(out, "model"):
+            hmm.save(out)
+            atomic_write_json(report_path, report)
+    except OutputPathError as exc:
+        raise ModelError(str(exc)) from None
     return report
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``preshape train``; print a one-line summary."""
+    from preshape.io import OutputPathError, require_complete
+
     try:
+        try:  # tables a killed or unfinished ingest left are refused, not read (a missing
+            if args.tables.is_dir():  # folder is named by train, with the file it looked for)
+                require_complete(args.tables, "ingest-tables")
+        except OutputPathError as exc:
+            raise ModelError(str(exc)) from None
         report = train(
             args.tables,
             args.out,

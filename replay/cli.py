@@ -29,9 +29,12 @@ import numpy as np
 from preshape.cli import positive_int, worker_count
 from preshape.io import (
     OutputPathError,
-    adopt_legacy_output,
+    atomic_path,
     check_output_dir,
+    check_output_file,
     contained,
+    file_output,
+    require_complete,
     safe_component,
 )
 from preshape.replay.errors import ReplayError
@@ -58,8 +61,8 @@ _CONFIG_OVERRIDES = {
     "scaling_mode": "scaling_mode",
     "wmra_table": "wmra_table",
 }
-#: what a run folder written before output markers existed holds
-_RUN_LEGACY = ("run.json", "trials.parquet")
+#: the kind of output a replay run folder is (``preshape.io`` manifest)
+_RUN_KIND = "replay-run"
 #: largest --s-up / --s-down accepted (the paper's s_up is 3)
 _MAX_SCALE = MAX_SCALE
 #: largest --window accepted (frames; the paper's is 100)
@@ -364,21 +367,29 @@ def _write_mcap(
         }
     }
     try:
-        write_replay_mcap(
-            path,
-            f,
-            t_ns,
-            tt.configurations,
-            wmra_table=config.wmra_table,
-            rate_hz=config.rate_hz,
-            master_to_wmra=np.array(MASTER_TO_WMRA),
-            metadata=meta,
-            attachments={"hmm.json": hmm.to_json().encode()},
-        )
-    except ReplayError:
+        with atomic_path(path, suffix=".mcap") as tmp:  # refuses a FIFO, a device, a user's file
+            write_replay_mcap(
+                tmp,
+                f,
+                t_ns,
+                tt.configurations,
+                wmra_table=config.wmra_table,
+                rate_hz=config.rate_hz,
+                master_to_wmra=np.array(MASTER_TO_WMRA),
+                metadata=meta,
+                attachments={"hmm.json": hmm.to_json().encode()},
+            )
+    except (ReplayError, OutputPathError):
         raise
     except Exception as exc:
         raise ReplayError(f"{path}: could not write the MCAP ({exc})") from exc
+
+
+def _inside(out: Path, mcap: Path) -> str | None:
+    """``mcap`` relative to the run folder ``out`` when it is inside it (then it is written
+    into the run before the run is swapped in, and listed in its manifest), else ``None``."""
+    base, target = out.resolve(), mcap.resolve()
+    return target.relative_to(base).as_posix() if base in target.parents else None
 
 
 def _mcap_path(out: Path, mcap: Path) -> Path:
@@ -452,14 +463,16 @@ def _replay(args: argparse.Namespace) -> int:
 
     if bool(args.trial_id) == bool(args.all):
         raise ReplayError("give either a TRIAL_ID or --all")
-    # before the replay: a folder preshape did not make is refused (a run folder written
-    # before output markers existed is recognised by its run.json and trials.parquet)
-    check_output_dir(args.out, _RUN_LEGACY)
-    adopt_legacy_output(args.out, _RUN_LEGACY)
+    # before the replay: a folder preshape did not make (or of another kind: an ingest's
+    # tables) is refused, and so are tables a killed or unfinished ingest left
+    check_output_dir(args.out, _RUN_KIND)
+    require_complete(args.tables, "ingest-tables")
     if args.out_mcap is not None and not args.trial_id:
         raise ReplayError("--out-mcap is for one trial (TRIAL_ID)")
     if args.out_mcap is not None:  # relative: inside --out (issue 13)
         args.out_mcap = _mcap_path(args.out, args.out_mcap)
+        if _inside(args.out, args.out_mcap) is None:  # before the replay: a FIFO, a device,
+            check_output_file(args.out_mcap)  # a user's file is refused, never written over
     if args.mode == "closed-loop" and not args.trial_id:
         raise ReplayError("--mode closed-loop is for one trial (TRIAL_ID)")
     overrides = _overrides(args)  # checked before anything is loaded
@@ -536,9 +549,15 @@ def _replay(args: argparse.Namespace) -> int:
                 master_png = figure.with_name(f"{figure.stem}_master.png")
                 _master_figure(master_png, loaded[0], tt, config.rate_hz, estimation)
 
+        inside = _inside(args.out, args.out_mcap) if args.out_mcap is not None else None
+        if inside is not None and res.status == "ok":  # part of the run: swapped in with it
+            _write_mcap(contained(tmp, inside), res, tt, hmm, config)
+
     write_run(args.out, [res], n_configurations=tt.configurations.n, meta=meta, extra=extra)
-    if args.out_mcap is not None and res.status == "ok":
-        _write_mcap(args.out_mcap, res, tt, hmm, config)
+    outside = args.out_mcap is not None and _inside(args.out, args.out_mcap) is None
+    if outside and res.status == "ok":
+        with file_output(args.out_mcap, "replay-mcap"):  # never over a file it did not write
+            _write_mcap(args.out_mcap, res, tt, hmm, config)
     _print_summary(res, tt, args.out, args.out_mcap, config.rate_hz)
     return 0 if res.status == "ok" else 1
 

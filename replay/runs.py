@@ -178,7 +178,7 @@ def write_run(
     schema = replay_frames_schema(n_configurations)
     rows: list[TrialResult] = []
     n_frames = 0
-    with atomic_dir(out_dir) as tmp:
+    with atomic_dir(out_dir, "replay-run") as tmp:  # only a replay run is replaced
         # dictionary encoding only where values repeat (ids, states, flags): on the float
         # columns it costs as much as the rest of the write and gives larger files
         repeat = [f.name for f in schema if not pa.types.is_floating(f.type)]

@@ -88,9 +88,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _report(out: Path, report_dir: Path) -> str:
     # lazy: matplotlib, only when a report is written
+    from preshape.io import output_dir
     from preshape.sweeps.report import write_sweep_report
 
-    return str(write_sweep_report(out, report_dir))
+    # issue 29: the report folder is a `sweep-report` output (a user's report.md, sweep.json or
+    # tables/points.csv is never written over; `--report-dir .` is the current folder: refused)
+    with output_dir(report_dir, "sweep-report"):
+        return str(write_sweep_report(out, report_dir))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     # lazy: the runner imports the engine, the operator model and the tables' readers, which
     # `preshape --help` must not pay for (see population_fields)
     from preshape.datasets.errors import DatasetError
-    from preshape.io import OutputPathError, output_dir
+    from preshape.io import OutputPathError, check_output_dir, output_dir
     from preshape.model.errors import ModelError
     from preshape.replay.errors import ReplayError
     from preshape.sweeps.runner import prepare, run_sweep
@@ -111,6 +115,8 @@ def run(args: argparse.Namespace) -> int:
         if args.status:
             print(sweep_status(out).summary())
             return 0
+        if args.report_only or not args.no_report:  # before the sweep runs, not after
+            check_output_dir(report_dir, "sweep-report", in_place=True)
         if args.report_only:
             print(f"report: {_report(out, report_dir)}")
             return 0
@@ -118,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{prog}: --workers must be >= 1", file=sys.stderr)
             return 2
         # issue 12: a folder preshape did not make is refused; two runs of one sweep take turns
-        with output_dir(out, legacy=("sweep.json",)):
+        with output_dir(out, "sweep"):
             plan = prepare(spec, out=out, log=lambda m: print(m, file=sys.stderr))
             summary = run_sweep(
                 plan,

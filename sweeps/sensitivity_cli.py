@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from preshape.sweeps.cli import add_executor_arguments
 from preshape.sweeps.errors import SweepError
@@ -67,15 +68,11 @@ def run(args: argparse.Namespace) -> int:
     """Run ``preshape sensitivity`` (module docstring for the exit codes)."""
     # lazy: the engine, the operator model, SALib and matplotlib are not paid for by --help
     from preshape.datasets.errors import DatasetError
+    from preshape.io import OutputPathError, check_output_dir, output_dir
     from preshape.model.errors import ModelError
     from preshape.replay.errors import ReplayError
     from preshape.sweeps.results import sweep_status
-    from preshape.sweeps.sensitivity import (
-        load_sensitivity,
-        plan_sensitivity,
-        run_sensitivity,
-        sample_table,
-    )
+    from preshape.sweeps.sensitivity import load_sensitivity, sample_table
     from preshape.sweeps.sensitivity_report import write_sensitivity_report
 
     prog = "preshape sensitivity"
@@ -92,30 +89,20 @@ def run(args: argparse.Namespace) -> int:
         if args.workers is not None and args.workers < 1:
             print(f"{prog}: --workers must be >= 1", file=sys.stderr)
             return 2
-        plan = plan_sensitivity(spec, out=runs, log=lambda m: print(m, file=sys.stderr))
-        print(
-            f"sensitivity {name}: {len(plan.points)} samples × {plan.pairs_per_sample} pairs "
-            f"({spec.method}, {len(spec.priors)} parameters)",
-            file=sys.stderr,
-        )
-        summary = run_sensitivity(
-            plan,
-            runs,
-            executor=args.executor,
-            workers=args.workers,
-            scheduler=args.scheduler,
-            stop_after=args.stop_after,
-            retry_failed=args.retry_failed,
-            progress=not args.no_progress,
-        )
+        # issue 29: both folders go through the output layer; the report's is checked before
+        # the runs (a user's report.md is refused, not found out about after the samples)
+        check_output_dir(out, "sensitivity-report", in_place=True)
+        with output_dir(runs, "sensitivity-runs"):
+            plan, summary = _run(args, spec, runs, name)
         status = sweep_status(runs)
         print(summary.summary(name))
         print(status.summary())
         if not status.complete:
             print(f"{prog}: not every sample has run; re-run to resume", file=sys.stderr)
             return 1
-        report = write_sensitivity_report(plan, sample_table(plan, runs), out)
-    except (SweepError, DatasetError, ModelError, ReplayError) as exc:
+        with output_dir(out, "sensitivity-report"):
+            report = write_sensitivity_report(plan, sample_table(plan, runs), out)
+    except (SweepError, DatasetError, ModelError, ReplayError, OutputPathError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
     for output in ("saving_overall", "saving_paired_overall"):
@@ -125,3 +112,26 @@ def run(args: argparse.Namespace) -> int:
         print(f"{output}: 90 % prior-predictive [{100 * q['5']:.1f}, {100 * q['95']:.1f}] %{paper}")
     print(f"report: {out / 'report.html'}")
     return 1 if status.trials_failed else 0
+
+
+def _run(args: argparse.Namespace, spec: Any, runs: Path, name: str) -> tuple[Any, Any]:
+    """Plan the samples and run them in ``runs`` (held by the caller's output folder)."""
+    from preshape.sweeps.sensitivity import plan_sensitivity, run_sensitivity
+
+    plan = plan_sensitivity(spec, out=runs, log=lambda m: print(m, file=sys.stderr))
+    print(
+        f"sensitivity {name}: {len(plan.points)} samples × {plan.pairs_per_sample} pairs "
+        f"({spec.method}, {len(spec.priors)} parameters)",
+        file=sys.stderr,
+    )
+    summary = run_sensitivity(
+        plan,
+        runs,
+        executor=args.executor,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        stop_after=args.stop_after,
+        retry_failed=args.retry_failed,
+        progress=not args.no_progress,
+    )
+    return plan, summary

@@ -18,6 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from preshape import tables as T
+from preshape.io import seal
 
 NAMES = ("knob", "plate")
 C = np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
@@ -177,6 +178,8 @@ def write_study(
         json.dumps({"replay_mode": replay_mode, "config": {"window": 100, "s_up": 3.0}}),
         encoding="utf-8",
     )
+    seal(tables, "ingest-tables")  # complete outputs, as ingest and replay leave them (issue 29)
+    seal(replay, "replay-run")
     return WrittenStudy(tables, replay, ids)
 
 

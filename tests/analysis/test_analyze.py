@@ -152,6 +152,7 @@ def test_failed_logs_are_listed_and_cached_ones_are_not(tmp_path: Path) -> None:
     import pyarrow.parquet as pq
 
     from preshape import tables as T
+    from preshape.io import seal
 
     w = write_study(tmp_path, random_study_specs(n_subjects=2))
     rows = {
@@ -165,6 +166,7 @@ def test_failed_logs_are_listed_and_cached_ones_are_not(tmp_path: Path) -> None:
     pq.write_table(
         pa.Table.from_pydict(rows, schema=T.INGEST_REPORT), w.tables / "ingest_report.parquet"
     )
+    seal(w.tables, "ingest-tables")  # the tables as an ingest with these logs left them
     out = tmp_path / "reports"
     argv = ["analyze", "--tables", str(w.tables), "--replay", str(w.replay), "--out", str(out)]
     assert main([*argv, "--no-progress"]) == 0

@@ -47,11 +47,11 @@ def test_a_write_that_fails_midway_leaves_no_temporary_file(tmp_path: Path) -> N
 
 def test_atomic_dir_replaces_a_directory_only_on_success(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, "replay-run") as tmp:
         (tmp / "a.txt").write_text("first")
 
     def killed_midway() -> None:
-        with atomic_dir(out) as tmp:
+        with atomic_dir(out, "replay-run") as tmp:
             (tmp / "a.txt").write_text("second")
             raise RuntimeError("killed")
 
@@ -64,7 +64,7 @@ def test_atomic_dir_replaces_a_directory_only_on_success(tmp_path: Path) -> None
 def test_atomic_dir_never_replaces_a_file(tmp_path: Path) -> None:
     victim = tmp_path / "notes.txt"
     victim.write_text("keep me")
-    with pytest.raises(OutputPathError, match="not a directory"), atomic_dir(victim):
+    with pytest.raises(OutputPathError, match="not a directory"), atomic_dir(victim, "replay-run"):
         pass
     assert victim.read_text() == "keep me"
 

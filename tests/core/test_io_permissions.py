@@ -30,6 +30,6 @@ def test_atomic_file_respects_the_umask(tmp_path: Path, umask: int) -> None:
 
 def test_atomic_dir_respects_the_umask(tmp_path: Path, umask: int) -> None:
     target = tmp_path / "run"
-    with atomic_dir(target) as tmp:
+    with atomic_dir(target, "replay-run") as tmp:
         (tmp / "a").write_text("x")
     assert stat.S_IMODE(target.stat().st_mode) == 0o777 & ~umask

@@ -16,9 +16,11 @@ import pytest
 from preshape.cli import main
 from preshape.io import (
     MARKER,
+    Manifest,
     OutputPathError,
     atomic_dir,
     check_output_dir,
+    lock_path,
     output_dir,
     output_lock,
     safe_component,
@@ -49,7 +51,7 @@ def test_atomic_dir_refuses_a_folder_preshape_did_not_make(tmp_path: Path) -> No
     user = _user_folder(tmp_path / "mine")
     with (
         pytest.raises(OutputPathError, match=r"mine exists, is not empty and was not made"),
-        atomic_dir(user) as tmp,
+        atomic_dir(user, "replay-run") as tmp,
     ):
         (tmp / "x").write_text("would replace the user's files")
     _untouched(user)
@@ -58,27 +60,35 @@ def test_atomic_dir_refuses_a_folder_preshape_did_not_make(tmp_path: Path) -> No
 
 def test_a_folder_atomic_dir_made_carries_the_marker_and_may_be_replaced(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, "replay-run") as tmp:
         (tmp / "a.txt").write_text("first")
     assert (out / MARKER).is_file()
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, "replay-run") as tmp:
         (tmp / "b.txt").write_text("second")
     assert sorted(p.name for p in out.iterdir()) == [MARKER, "b.txt"]
     empty = tmp_path / "empty"
     empty.mkdir()  # an empty folder holds nothing to lose
-    with atomic_dir(empty) as tmp:
+    with atomic_dir(empty, "replay-run") as tmp:
         (tmp / "c.txt").write_text("third")
     assert (empty / "c.txt").is_file()
 
 
-def test_legacy_outputs_are_recognised_only_by_all_their_files(tmp_path: Path) -> None:
+def test_file_names_never_make_a_folder_preshapes(tmp_path: Path) -> None:
+    """Issue 29 class 1: a folder holding files named like synth's (``study.json`` and
+    ``hmm.json``) is no output of preshape's: without a manifest it is refused, whatever its
+    files are called (the "legacy" file-name rule is gone)."""
     old = tmp_path / "old_synth"
     old.mkdir()
     (old / "study.json").write_text("{}")
-    with pytest.raises(OutputPathError, match="not made by preshape"):
-        check_output_dir(old, ("study.json", "hmm.json"))
     (old / "hmm.json").write_text("{}")
-    assert check_output_dir(old, ("study.json", "hmm.json")) == old.resolve()
+    with pytest.raises(OutputPathError, match="not made by preshape"):
+        check_output_dir(old, "synth-study")
+    with (
+        pytest.raises(OutputPathError, match="not made by preshape"),
+        atomic_dir(old, "synth-study"),
+    ):
+        pass
+    assert sorted(p.name for p in old.iterdir()) == ["hmm.json", "study.json"]
 
 
 @pytest.mark.parametrize("which", ["root", "home", "cwd", "parent", "checkout"])
@@ -98,10 +108,10 @@ def test_the_always_refused_folders(
         "checkout": REPO,
     }[which]
     with pytest.raises(OutputPathError, match="refusing to use it as an output folder"):
-        check_output_dir(target)
-    with pytest.raises(OutputPathError), atomic_dir(target):
+        check_output_dir(target, "ingest-tables")
+    with pytest.raises(OutputPathError), atomic_dir(target, "replay-run"):
         pass
-    with pytest.raises(OutputPathError), output_dir(target):
+    with pytest.raises(OutputPathError), output_dir(target, "ingest-tables"):
         pass
     assert sorted(p.name for p in work.iterdir()) == []
     assert not (home / MARKER).exists()
@@ -109,33 +119,34 @@ def test_the_always_refused_folders(
 
 def test_a_killed_runs_leftovers_are_cleaned_by_the_next_run(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, "replay-run") as tmp:
         (tmp / "a.txt").write_text("first")
     stale = tmp_path / ".run.k1ll3d_x.tmp"  # mkdtemp's name for a run killed while writing
     stale.mkdir()
+    (stale / MARKER).write_bytes(Manifest("replay-run", False).to_bytes())  # as atomic_dir's
     (stale / "frames.parquet").write_bytes(b"\0" * 1000)
     sibling = tmp_path / ".run.2.abcdefgh.tmp"  # another output's (run.2): not ours to remove
     sibling.mkdir()
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, "replay-run") as tmp:
         (tmp / "b.txt").write_text("second")
     assert not stale.exists()
     assert sibling.exists()
     # in place: a part file a killed ingest left in the table folder
     tables = tmp_path / "tables"
-    with output_dir(tables):
+    with output_dir(tables, "ingest-tables"):
         (tables / ".frames.parquet.q1w2e3r4.parquet.tmp").write_bytes(b"partial")
         (tables / "trials.parquet").write_bytes(b"kept")
-    with output_dir(tables):
+    with output_dir(tables, "ingest-tables"):
         pass
     assert sorted(p.name for p in tables.iterdir()) == [MARKER, "trials.parquet"]
 
 
 def test_a_run_killed_between_its_two_renames_leaves_the_old_output(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, "replay-run") as tmp:
         (tmp / "a.txt").write_text("first")
     os.replace(out, tmp_path / ".run.old")  # killed right after the first rename
-    with pytest.raises(RuntimeError), atomic_dir(out):
+    with pytest.raises(RuntimeError), atomic_dir(out, "replay-run"):
         raise RuntimeError("this run fails too")
     assert (out / "a.txt").read_text() == "first"  # the old output was put back
 
@@ -270,7 +281,7 @@ def test_a_second_ingest_into_one_out_refuses_with_a_message(
     assert main(["ingest", str(logs), "--out", str(out), "--quiet"]) == 0
     capsys.readouterr()
     monkeypatch.setenv("PRESHAPE_LOCK_TIMEOUT", "0")
-    with output_lock(out / f"{MARKER}.lock", str(out)):  # the first ingest, still running
+    with output_lock(lock_path(out), str(out)):  # the first ingest, still running
         assert main(["ingest", str(logs), "--out", str(out), "--quiet"]) == 1
     err = capsys.readouterr().err
     assert "being written by another preshape run" in err
@@ -306,16 +317,21 @@ def test_sweep_refuses_an_out_holding_the_users_files_before_running(
     assert not (tmp_path / "r").exists()
 
 
-def test_a_run_folder_from_before_markers_is_still_replaceable_by_replay(
+def test_a_folder_named_like_a_run_is_not_replaced_by_replay(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    old = tmp_path / "run"
-    old.mkdir()
-    (old / "run.json").write_text("{}")
-    (old / "trials.parquet").write_bytes(b"")
+    """Issue 29 class 1: ``replay --out U`` where U merely holds files named ``run.json`` and
+    ``trials.parquet`` (a user's, or a run of a preshape too old to write manifests) is
+    refused and left as it is. (Issue 12 adopted such a folder by those two names; that rule is
+    the data loss of class 1, so it is gone: the folder has to be removed by its owner.)"""
+    old = _user_folder(tmp_path / "run")
+    (old / "run.json").write_text('{"mine": true}')
+    (old / "trials.parquet").write_bytes(b"my table")
     argv = ["replay", "--all", "--tables", str(tmp_path / "t"), "--model", str(tmp_path / "m")]
-    assert main([*argv, "--out", str(old)]) == 2  # the model is missing: refused after the check
-    assert "not made by preshape" not in capsys.readouterr().err
-    assert (old / MARKER).is_file()  # adopted: atomic_dir will replace it
-    with atomic_dir(old) as tmp:
-        (tmp / "run.json").write_text("{}")
+    assert main([*argv, "--out", str(old)]) == 2
+    err = capsys.readouterr().err
+    assert "not made by preshape" in err
+    assert str(old) in err
+    _untouched(old)
+    assert (old / "run.json").read_text() == '{"mine": true}'
+    assert (old / "trials.parquet").read_bytes() == b"my table"

@@ -30,7 +30,7 @@ from preshape.datasets.synth import (
     simulate,
     synthesize,
 )
-from preshape.io import MARKER
+from preshape.io import MARKER, seal
 from preshape.model import GaussianHMM
 from preshape.replay.engine import Engine
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, OperatorView
@@ -288,8 +288,8 @@ def test_cli_writes_atomically_with_sidecars_and_a_summary(tmp_path: Path, capsy
     path = tiny_study(tmp_path)
     out = tmp_path / "raw"
     out.mkdir()
-    (out / MARKER).write_text("")  # a previous synth output: it may be replaced
     (out / "old.txt").write_text("previous run")
+    seal(out, "synth-study")  # a previous synth output (its manifest lists it): may be replaced
     code = preshape_main(
         [
             "synth",
@@ -327,8 +327,8 @@ def test_a_failure_leaves_the_previous_output_untouched(
 
     out = tmp_path / "raw"
     out.mkdir()
-    (out / MARKER).write_text("")  # a previous synth output
     (out / "old.txt").write_text("previous run")
+    seal(out, "synth-study")  # a previous synth output
 
     def broken(*args, **kwargs):
         raise DatasetError("disk full (simulated)")

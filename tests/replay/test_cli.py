@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from preshape.cli import main
-from preshape.io import atomic_write_parquet
+from preshape.io import atomic_write_parquet, seal
 from preshape.model import GraspConfigurations, matrix_to_quat, quat_to_matrix
 from preshape.replay import Engine, EngineConfig, ReplayError, TrialResult
 from preshape.replay.runs import write_run
@@ -144,6 +144,7 @@ def study(tmp_path_factory):
             schema=CONFIGURATIONS,
         ),
     )
+    seal(tables, "ingest-tables")  # a complete table folder, as ingest leaves it (issue 29)
     model = root / "hmm.json"
     hmm.save(model)
     return {"root": root, "tables": tables, "model": model, "recorded": recorded, "conf": conf}
@@ -370,6 +371,7 @@ def test_master_only_trial_is_driven_from_the_ready_pose(study, tmp_path, shared
     )
     row = _trial_row(rec, "test", "unassisted", "knob", has_arm=False)
     atomic_write_parquet(tables / "trials.parquet", pa.Table.from_pylist([row], schema=TRIALS))
+    seal(tables, "ingest-tables")
     with pytest.raises(ReplayError, match="--scene"):
         load_trials(tables)
     (tt,) = load_trials(tables, configurations=study["conf"])

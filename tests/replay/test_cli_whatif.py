@@ -14,6 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from preshape.cli import main
+from preshape.io import seal
 from preshape.replay import ReplayError
 from preshape.replay.cli_whatif import parse_toggle
 
@@ -100,6 +101,7 @@ def test_closed_loop_on_a_recording_of_a_person_says_why_not(
             i = t.schema.get_field_index("seed")
             t = t.set_column(i, t.schema.field(i), pa.nulls(t.num_rows, t.schema.field(i).type))
         pq.write_table(t, tables / f.name)
+    seal(tables, "ingest-tables")  # complete tables, as an ingest of such a recording leaves
     row = _trial(synth, "assisted")
     argv = ["replay", row["trial_id"], "--tables", str(tables), "--model", str(synth["model"])]
     assert main([*argv, "--out", str(tmp_path / "o"), "--mode", "closed-loop"]) == 2

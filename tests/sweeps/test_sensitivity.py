@@ -14,6 +14,7 @@ import pytest
 
 from preshape.cli import main
 from preshape.datasets.operator.params import POPULATION_CENTRES, draw_subject, subject_rng
+from preshape.io import output_dir
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.sensitivity import (
     Prior,
@@ -142,16 +143,18 @@ def test_a_tiny_run_is_bit_identical_sequentially_and_on_two_dask_workers(
     report is checked below, and not drawn a second time."""
     seq = sequential
     runs = tmp_path / "dask" / "runs"
-    runs.mkdir(parents=True)
     # the study's HMM is fitted in this process whatever the executor: the cached fit is reused
-    shutil.copy2(seq.parent / "runs" / "study_hmm.json", runs / "study_hmm.json")
+    # (copied into a runs folder of preshape's own: issue 29 refuses a folder it did not make)
+    with output_dir(runs, "sensitivity-runs"):
+        shutil.copy2(seq.parent / "runs" / "study_hmm.json", runs / "study_hmm.json")
     argv = ["sensitivity", str(SMOKE), "--runs", str(runs), "--out", str(tmp_path / "rep")]
     argv += ["--no-progress", "--executor", "dask", "--scheduler", dask_scheduler]
     assert main([*argv, "--stop-after", "3"]) == 1
     assert not (tmp_path / "rep").exists()
     spec = load_sensitivity(SMOKE)
-    plan = plan_sensitivity(spec, out=runs)
-    done = run_sensitivity(plan, runs, scheduler=dask_scheduler, progress=False)
+    with output_dir(runs, "sensitivity-runs"):  # as the command holds it
+        plan = plan_sensitivity(spec, out=runs)
+        done = run_sensitivity(plan, runs, scheduler=dask_scheduler, progress=False)
     assert done.tasks == len(plan.points) - 3  # only what the interrupted run left
     files = sorted(p.relative_to(runs) for p in runs.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(seq.parent / "runs")
