@@ -49,7 +49,7 @@ from numpy.typing import ArrayLike
 
 from preshape.io import atomic_path, atomic_write_text, contained
 from preshape.sweeps.errors import SweepError
-from preshape.text import csv_safe_frame, literal_figure_text
+from preshape.text import csv_safe_frame, for_markdown, literal_figure_text
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -420,6 +420,11 @@ def _param_columns(est: pd.DataFrame) -> list[str]:
     return cols
 
 
+def _md(value: object) -> str:
+    """A value from the spec or the tables (a study name, a parameter) as literal Markdown."""
+    return for_markdown(str(value), line_start=False)
+
+
 def _markdown(sweep: Mapping[str, Any], est: pd.DataFrame, hows: Mapping[str, str]) -> str:
     closed = sweep.get("kind") == "closed-loop"
     params = _param_columns(est)
@@ -437,7 +442,7 @@ def _markdown(sweep: Mapping[str, Any], est: pd.DataFrame, hows: Mapping[str, st
             if not closed
             else " (synthetic operators react to the assisted arm)"
         ),
-        f"- source: {sweep.get('study') or sweep.get('tables')}; seed {sweep['seed']}",
+        f"- source: {_md(sweep.get('study') or sweep.get('tables'))}; seed {sweep['seed']}",
         f"- points: {len(est)}; trials per point: {sweep['trials_per_point']}"
         + (
             f" ({sweep['subjects']} simulated subjects × {sweep['trials_per_subject']} trials)"
@@ -445,7 +450,7 @@ def _markdown(sweep: Mapping[str, Any], est: pd.DataFrame, hows: Mapping[str, st
             else ""
         ),
         f"- failed trials: {int(est['n_failed'].sum())}",
-        f"- swept: {', '.join(varied) if varied else 'nothing (one point)'}",
+        f"- swept: {_md(', '.join(varied)) if varied else 'nothing (one point)'}",
         "",
         "## Estimands",
         "",
@@ -472,7 +477,7 @@ def _markdown(sweep: Mapping[str, Any], est: pd.DataFrame, hows: Mapping[str, st
         "",
     ]
     cols = varied or params[:2]
-    head = [*cols]
+    head = [_md(c).replace("|", "\\|") for c in cols]
     if closed:
         head += [
             "saving % [95% CI]",
@@ -487,7 +492,8 @@ def _markdown(sweep: Mapping[str, Any], est: pd.DataFrame, hows: Mapping[str, st
     lines.append("|" + "---|" * len(head))
 
     def fmt_row(r: pd.Series, mark: str = "") -> str:
-        cells = [f"{r[c]:g}" if isinstance(r[c], float) else str(r[c]) for c in cols]
+        cells = [f"{r[c]:g}" if isinstance(r[c], float) else _md(r[c]).replace("|", "\\|")
+                 for c in cols]  # fmt: skip
         if mark:
             cells[0] = f"{cells[0]} {mark}"
         if closed:
@@ -519,9 +525,9 @@ def _markdown(sweep: Mapping[str, Any], est: pd.DataFrame, hows: Mapping[str, st
         "",
         "## Figures",
         "",
-        f"![heat map](figures/saving_heatmap.png) — {hows['heatmap']}",
+        f"![heat map](figures/saving_heatmap.png) — {_md(hows['heatmap'])}",
         "",
-        f"![detection latency](figures/detection_latency.png) — {hows['latency']}",
+        f"![detection latency](figures/detection_latency.png) — {_md(hows['latency'])}",
         "",
         "![trade-off](figures/tradeoff.png)",
         "",
