@@ -21,7 +21,7 @@ from preshape.ingest.errors import IngestError
 from preshape.ingest.readers.raws import Raws
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Callable, Iterator
     from pathlib import Path
     from types import TracebackType
 
@@ -63,6 +63,9 @@ class LogReader:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     flags: list[str] = field(default_factory=list)
     damage: str | None = None
+    #: whether the caller needs the messages of a channel (None: every channel's); a reader
+    #: may skip the bodies of the others unread, and yields them with empty data
+    wanted: Callable[[Channel], bool] | None = None
     _declared: dict[str, int] | None = None
     _stack: contextlib.ExitStack | None = None
 

@@ -35,6 +35,8 @@ _PIN_BYTES = 8 << 20
 _PIN_RATIO = 4
 #: bytes gathered per block by :func:`gather_ranges` (its index takes 8 bytes per byte)
 _GATHER_BLOCK = 1 << 22
+#: :meth:`Raws.rows` slices messages one by one when its buffers hold fewer than this many each
+_FEW_PER_BUFFER = 16
 
 
 def gather_ranges(
@@ -103,6 +105,7 @@ class Raws(Sequence[bytes]):
 
     __slots__ = (
         "_buffers",
+        "_count",
         "_held",
         "_index",
         "_lengths",
@@ -130,6 +133,9 @@ class Raws(Sequence[bytes]):
         #: bytes of the buffers held, and of the messages referred to
         self._held = sum(len(b) for b in self._buffers)
         self._ref = int(self._lengths.sum())
+        #: messages held, pending pieces included: ``len`` is asked on every ``extend`` of a
+        #: stream, and summing the pieces then was quadratic in chunks (issue 29 class 20)
+        self._count = len(self._lengths)
 
     @classmethod
     def of(cls, buffer: bytes, offsets: NDArray[np.int64], lengths: NDArray[np.int64]) -> Raws:
@@ -162,7 +168,7 @@ class Raws(Sequence[bytes]):
         return self._lengths
 
     def __len__(self) -> int:
-        return len(self._lengths) + sum(len(p[0]) for p in self._pending)
+        return self._count
 
     @overload
     def __getitem__(self, index: int) -> bytes: ...
@@ -188,11 +194,11 @@ class Raws(Sequence[bytes]):
         which = self._which[index]
         if len(self._buffers) <= 1:
             return Raws(self._buffers, which, self._offsets[index], self._lengths[index])
-        used = np.unique(which)
-        remap = np.zeros(len(self._buffers), dtype=np.int64)
-        remap[used] = np.arange(len(used))
+        # O(len(index)), not O(buffers held): a log sorted in time takes from every chunk
+        used, inverse = np.unique(which, return_inverse=True)
         buffers = [self._buffers[i] for i in used.tolist()]
-        return Raws(buffers, remap[which], self._offsets[index], self._lengths[index])
+        which = inverse.astype(np.int64).reshape(which.shape)
+        return Raws(buffers, which, self._offsets[index], self._lengths[index])
 
     def extend(self, other: Sequence[bytes]) -> None:
         """Append ``other``'s messages (any sequence of ``bytes``; a ``Raws`` is not copied)."""
@@ -210,6 +216,7 @@ class Raws(Sequence[bytes]):
             remap[i] = at
         self._pending.append((remap[more._which], more._offsets, more._lengths))
         self._ref += more._ref
+        self._count += more._count
         if self._held > _PIN_BYTES and self._held > _PIN_RATIO * self._ref:
             self._compact()
 
@@ -250,13 +257,31 @@ class Raws(Sequence[bytes]):
             return np.empty((len(index), length), dtype=np.uint8)
         which = self._which[index]
         offsets = self._offsets[index]
-        views = self._views()
         if len(self._buffers) == 1:
-            return rows_at(views[0], offsets, length)
+            return rows_at(np.frombuffer(self._buffers[0], dtype=np.uint8), offsets, length)
+        # messages grouped by buffer with one stable sort (a mask per buffer was quadratic:
+        # a stream fed by thousands of small chunks holds thousands of buffers, issue 29
+        # class 20)
+        order = np.argsort(which, kind="stable")
+        grouped = which[order]
+        cuts = [0, *(np.flatnonzero(np.diff(grouped)) + 1).tolist(), len(order)]
+        if len(cuts) - 1 > len(index) // _FEW_PER_BUFFER:
+            # a few messages per buffer: one slice each is cheaper than numpy calls per buffer
+            buffers = self._buffers
+            joined = b"".join(
+                [
+                    buffers[b][o : o + length]
+                    for b, o in zip(which.tolist(), offsets.tolist(), strict=True)
+                ]
+            )
+            if len(joined) != len(index) * length or int(offsets.min()) < 0:
+                raise IndexError("a row runs outside its buffer")
+            return np.frombuffer(joined, dtype=np.uint8).reshape(len(index), length).copy()
         out = np.empty((len(index), length), dtype=np.uint8)
-        for b in np.unique(which).tolist():
-            at = np.flatnonzero(which == b)
-            out[at] = rows_at(views[b], offsets[at], length)
+        for lo, hi in itertools.pairwise(cuts):
+            at = order[lo:hi]
+            view = np.frombuffer(self._buffers[int(grouped[lo])], dtype=np.uint8)
+            out[at] = rows_at(view, offsets[at], length)
         return out
 
 
