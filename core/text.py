@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 if TYPE_CHECKING:
     import pandas as pd
+    from matplotlib.typing import RcKeyType
 
 __all__ = [
     "CSV_FORMULA_STARTS",
@@ -185,7 +186,7 @@ def for_mathtext(text: str) -> str:
 
 
 #: rcParams under which matplotlib draws every text as written: no mathtext, no TeX.
-LITERAL_TEXT_RC: dict[str, bool] = {"text.parse_math": False, "text.usetex": False}
+LITERAL_TEXT_RC: dict[RcKeyType, bool] = {"text.parse_math": False, "text.usetex": False}
 
 _F = TypeVar("_F", bound=Callable[..., Any])
 

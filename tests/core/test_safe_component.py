@@ -35,3 +35,14 @@ def test_long_names_that_differ_after_the_cut_stay_apart() -> None:
     assert safe_name(ca + ".png", "figure") == ca + ".png"  # room for a suffix
     short = safe_component("k" * 300, max_len=128 - len("fig10_") - len(".png"))
     assert len("fig10_" + short + ".png") <= 128
+
+
+def test_trial_ids_that_differ_after_128_characters_stay_two_trials() -> None:
+    """Issue 29 class 24: trial ids from logs go through ingest's safe_id, which cut them to
+    128 characters: two trials whose ids differ after that became one."""
+    from preshape.ingest.logfile import safe_id
+
+    a, b = safe_id("S01-" + "x" * 200 + "-001"), safe_id("S01-" + "x" * 200 + "-002")
+    assert a != b
+    assert max(len(a), len(b)) <= 128
+    assert safe_id("S01-test-003") == "S01-test-003"
