@@ -136,10 +136,11 @@ def _exclusions(
 
 
 def _allowed(names: Sequence[str]) -> dict[str, tuple[tuple[str, ...], bool]]:
-    """Per trials column, the values of the study's design and whether null is allowed."""
+    """Per trials column, the values of the study's design and whether null is allowed
+    (a recording may not say its start kind, nor the mode of a training or test trial)."""
     return {
         "phase": (PHASES, False),
-        "mode": (MODES, False),
+        "mode": (MODES, True),  # but a comparison trial needs one (below)
         "start_kind": (START_KINDS, True),
         "target": (tuple(names), False),
         "change_to": (tuple(names), True),
@@ -166,7 +167,8 @@ def _out_of_design(
     for tr in trials.itertuples(index=False):
         for column, (values, nullable) in allowed.items():
             value = getattr(tr, column)
-            if (nullable and _is_null(value)) or (isinstance(value, str) and value in values):
+            may_lack = nullable and not (column == "mode" and tr.phase == "compare")
+            if (may_lack and _is_null(value)) or (isinstance(value, str) and value in values):
                 continue
             shown = None if _is_null(value) else str(value)
             tid = str(tr.trial_id)
