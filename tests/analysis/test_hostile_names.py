@@ -13,6 +13,7 @@ import pandas as pd
 import pytest
 
 from preshape.cli import main
+from preshape.io import read_manifest, seal
 from tests.analysis.fixtures import random_study_specs, write_study
 
 NAME_COLUMNS = ("target", "change_to", "task", "name")
@@ -24,13 +25,21 @@ pytestmark = pytest.mark.filterwarnings(
 
 
 def _rename(tables: Path, old: str, new: str) -> None:
-    """Rename configuration ``old`` in every table (its name inside task names too)."""
+    """Rename configuration ``old`` in every table (its name inside task names too); the
+    folder is sealed again, as the complete output of a tool that wrote those names."""
     for path in tables.glob("*.parquet"):
         df = pd.read_parquet(path)
         for col in NAME_COLUMNS:
             if col in df.columns and not pd.api.types.is_numeric_dtype(df[col]):
                 df[col] = df[col].map(lambda v: v.replace(old, new) if isinstance(v, str) else v)
         df.to_parquet(path, index=False)
+    _reseal(tables)
+
+
+def _reseal(folder: Path) -> None:
+    manifest = read_manifest(folder)
+    assert manifest is not None
+    seal(folder, manifest.kind)
 
 
 def _files(root: Path) -> set[Path]:
@@ -95,6 +104,7 @@ def _add_failed_log(tables: Path) -> None:
         "sha256": "0" * 64,
     }  # fmt: skip
     pd.concat([report, pd.DataFrame([row])], ignore_index=True).to_parquet(path, index=False)
+    _reseal(tables)
 
 
 @pytest.fixture(scope="module")
