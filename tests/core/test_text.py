@@ -12,6 +12,7 @@ from preshape.text import (
     for_mathtext,
     for_terminal,
     from_csv_cell,
+    literal_figure_text,
     visible,
 )
 
@@ -102,3 +103,31 @@ def test_mathtext_dollars_are_escaped_and_drawn_literally() -> None:
     name = r"knob $\frac{1}{0}$ $x^2$ \$"
     shown, is_math = Text()._preprocess_math(for_mathtext(name))
     assert (shown, is_math) == (name, False)
+
+
+def test_a_figure_drawn_with_literal_text_takes_a_dollar_name_as_written(tmp_path) -> None:
+    """Issue 29 class 22: the figure modules (replay, sweeps) draw names from logs through
+    literal_figure_text: `$\\frac{1}{0}$ $\\nosuchmacro$` in a title and a tick label is
+    neither typeset nor a crash; without it the same figure fails in mathtext."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.text import Text
+
+    name = r"knob $\frac{1}{0}$ $x^2$ $\nosuchmacro$"
+
+    def draw(path) -> list[Text]:
+        fig, ax = plt.subplots()
+        ax.set_title(name)
+        ax.set_xticks([0], [name])
+        fig.savefig(path, format="png")
+        plt.close(fig)
+        return [t for t in fig.findobj(Text) if t.get_text() == name]
+
+    texts = literal_figure_text(draw)(tmp_path / "ok.png")
+    assert len(texts) >= 2  # the title and the tick label
+    assert all(t._preprocess_math(name) == (name, False) for t in texts)
+    with pytest.raises(ValueError, match="nosuchmacro"):
+        draw(tmp_path / "crash.png")
+    plt.close("all")
