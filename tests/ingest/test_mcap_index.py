@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from preshape.ingest.readers import mcap_reader, raws
-from preshape.ingest.readers.mcap_reader import McapReader, _scan_indexed
+from preshape.ingest.readers.mcap_reader import McapReader, _scan_indexed, _walk_small
 from preshape.ingest.readers.mcap_walk import scan_chunk
 from preshape.ingest.readers.raws import gather_ranges, rows_at
 from tests.ingest.fixtures import RawMessage, write_mcap
@@ -114,6 +114,23 @@ def test_an_index_that_misplaces_a_message_is_refused(records, how, pick) -> Non
         assert _scan_indexed(np.frombuffer(data, dtype=np.uint8), 0, bodies) is None
 
 
+@settings(max_examples=200, deadline=None)
+@given(
+    records=st.lists(_record, max_size=25),
+    cut=st.integers(0, 40),
+    noise=st.binary(max_size=40),
+    base=st.sampled_from([0, 1 << 16]),
+)
+def test_the_python_walk_of_a_small_chunk_is_the_compiled_walk(records, cut, noise, base) -> None:
+    """Issue 29 class 20: small chunks are walked in Python (numpy's cost per call exceeds
+    the walk of a few records): the same arrays and error codes as the compiled walk, for
+    whole records, records cut short and random bytes after them."""
+    data, _ = _chunk(records)
+    for chunk in (data, data[: max(0, len(data) - cut)], data + noise):
+        buf = np.frombuffer(chunk, dtype=np.uint8)
+        _same(_walk_small(chunk, base), scan_chunk(buf, base))
+
+
 def test_a_damaged_record_under_an_exact_index_is_left_to_the_walk() -> None:
     data, index = _chunk([(5, 1, 10, b"abc"), (5, 2, 20, b"defg")])
     damaged = bytearray(data)
@@ -157,12 +174,17 @@ def test_a_file_reads_the_same_with_its_indexes_and_without(tmp_path: Path, monk
         return got
 
     monkeypatch.setattr(mcap_reader, "_scan_indexed", counted)
+    monkeypatch.setattr(mcap_reader, "_SMALL_CHUNK", 0)  # no chunk walked in Python
     indexed = _read(path)
     assert len(calls) > 10
     assert all(c is not None for c in calls)
     monkeypatch.setattr(mcap_reader, "_scan_indexed", lambda *args: None)
     walked = _read(path)
-    assert len(indexed) == len(walked) == len(calls)
+    assert len(indexed) == len(walked)
+    # chunks of fewer than BATCH messages are joined into batches: the batches are the
+    # chunks' messages, in order
+    per_chunk = np.concatenate([c[3][: c[0]] for c in calls])
+    np.testing.assert_array_equal(np.concatenate([c for c, _, _ in indexed]), per_chunk)
     for (c1, t1, r1), (c2, t2, r2) in zip(indexed, walked, strict=True):
         np.testing.assert_array_equal(c1, c2)
         np.testing.assert_array_equal(t1, t2)
