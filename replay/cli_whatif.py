@@ -31,6 +31,7 @@ import numpy as np
 
 from preshape.replay.errors import ReplayError
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
+from preshape.text import for_terminal
 
 if TYPE_CHECKING:
     from preshape.datasets.study import Study
@@ -256,12 +257,13 @@ def closed_loop_replay(
     write_run(args.out, [new], n_configurations=tt.configurations.n, meta=meta, extra=extra)
     done, logged_s = tt.info.get("completed"), tt.info.get("duration_s")
     state = "unknown" if done is None else ("completed" if done else "not completed")
-    print(
+    head = (
         f"{tid}: closed-loop re-simulation of {tt.info.get('mode')} {tt.info.get('phase')} "
         f"trial (task {str(tt.info.get('task')).replace('_to_', ' → ')}) with {changes}"
     )
+    print(for_terminal(head))  # names from logs, made visible (issue 29)
     if new.status != "ok":
-        print(f"  failed: {new.error}")
+        print(for_terminal(f"  failed: {new.error}"))
         return 1
     print(f"  completion (logged):      {state} in {float(logged_s or 0.0):.2f} s")
     new_state = "completed" if new.completed else "not completed (time-out)"
