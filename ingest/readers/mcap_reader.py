@@ -625,14 +625,21 @@ class _Summary:
     topics: dict[int, str] = field(default_factory=dict)
 
 
+#: the records a summary section holds: schemas, channels, chunk, attachment and metadata
+#: indexes, statistics, summary offsets, and private records (opcodes 0x80 and up)
+_SUMMARY_OPS = frozenset({_OP_SCHEMA, _OP_CHANNEL, 0x08, 0x0A, _OP_STATISTICS, 0x0D, 0x0E}) | (
+    frozenset(range(0x80, 0x100))
+)
+
+
 def _read_summary(fh: BinaryIO, size: int, limit: int) -> _Summary:
     """The summary section found from the footer at the end of the file.
 
-    It must lie between the magic and the footer, and its records must tile it exactly (a
-    footer inside it is another file's: two files concatenated, issue 29 class 12). Only the
-    Channel and Statistics records are read, each at most ``limit`` bytes; the others (chunk
-    and attachment indexes, summary offsets) are sought past, and opcode 0 (a zero-filled
-    region) ends it at once.
+    It must lie between the magic and the footer, and its records must be summary records
+    that tile it exactly (a footer or a message inside it is another file's: two files
+    concatenated, issue 29 class 12). Only the Channel and Statistics records are read, each
+    at most ``limit`` bytes; the others (chunk and attachment indexes, summary offsets) are
+    sought past, and opcode 0 (a zero-filled region) ends it at once.
     """
     if size < len(MCAP_MAGIC) + _TAIL:
         return _Summary("no_footer")
@@ -657,7 +664,7 @@ def _read_summary(fh: BinaryIO, size: int, limit: int) -> _Summary:
                 return _Summary("bad_summary")
             op, length = _HEAD.unpack(head)
             pos += 9
-            if op in (0, _OP_FOOTER) or length > footer_at - pos:
+            if op not in _SUMMARY_OPS or length > footer_at - pos:
                 return _Summary("bad_summary")
             if op in (_OP_CHANNEL, _OP_STATISTICS):
                 if length > limit:
@@ -864,8 +871,10 @@ def _scan_indexed(buf: NDArray[np.uint8], base: int, indexes: list[bytes]) -> Sc
                 return None
             op, length = _HEAD.unpack_from(buf.data, pos)
             at = pos + 9
-            if length > stop - at or op == _OP_MESSAGE:
-                return None  # a record across the next listed one, or an unlisted message
+            if length > stop - at or op in (_OP_MESSAGE, 0):
+                # a record across the next listed one, an unlisted message, or zeros (walked
+                # by the compiled walk, not nine bytes at a time here)
+                return None
             if op in (_OP_SCHEMA, _OP_CHANNEL):
                 others.append(at)
                 other_ops.append(op)
