@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import builtins
 import struct
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -63,9 +64,9 @@ def _statistics(counts: dict[int, int]) -> bytes:
     return _rec(0x0B, body + _s(pairs))
 
 
-def _close(data: bytes, summary: bytes) -> bytes:
-    """Data end, the summary section, the footer and the closing magic after ``data``."""
-    out = data + _rec(0x0F, struct.pack("<I", 0))
+def _close(data: bytes, summary: bytes, crc: int = 0) -> bytes:
+    """Data end (with ``crc``), the summary section, the footer and the closing magic."""
+    out = data + _rec(0x0F, struct.pack("<I", crc))
     start = len(out) if summary else 0
     return out + summary + _rec(0x02, struct.pack("<QQI", start, 0, 0)) + MAGIC
 
@@ -499,3 +500,46 @@ def test_zeros_before_an_indexed_message_are_left_to_the_compiled_walk() -> None
 
     n, _m, err, cids, times, _offsets, lengths, _others, _ops = scan_chunk(buf, 0)
     assert (n, err, int(cids[0]), int(times[0]), int(lengths[0])) == (1, 0, 7, 1234, 3)
+
+
+def test_the_data_section_crc_is_checked_unless_a_body_was_sought_past(
+    tmp_path: Path, log_messages: list[RawMessage]
+) -> None:
+    """Issue 29 class 17: seeking past bodies keeps the data-section CRC check for what is
+    read whole: a right CRC gives no damage, a flipped byte in a message is reported; once a
+    long body was sought past (a 1 MiB message on an unwanted topic) the CRC cannot be
+    computed, and no mismatch is claimed."""
+    data, _ = _raw_log(log_messages)
+    body = data[: data.index(_rec(0x0F, struct.pack("<I", 0)))]
+    path = tmp_path / "crc.mcap"
+    path.write_bytes(_close(body, b"", zlib.crc32(body)))
+    reader, _ = _read(path)
+    assert reader.damage is None
+    flipped = bytearray(body)
+    flipped[-1] ^= 0xFF  # the last message's last byte
+    path.write_bytes(_close(bytes(flipped), b"", zlib.crc32(body)))
+    reader, _ = _read(path)
+    assert "crc_mismatch" in reader.flags
+    big = (
+        _schema(90, log_messages[0]) + _channel(90, 90, "/camera") + _message(90, 1, bytes(1 << 20))
+    )
+    flipped += big
+    path.write_bytes(_close(bytes(flipped), b"", zlib.crc32(body + big)))
+    reader, _ = _read(path, wanted=lambda ch: ch.topic != "/camera")
+    assert "crc_mismatch" not in reader.flags
+    reader, _ = _read(path)  # every body read: the flipped byte is seen again
+    assert "crc_mismatch" in reader.flags
+
+
+def test_a_schema_id_declared_again_differently_is_that_files_error(
+    tmp_path: Path, log_messages: list[RawMessage]
+) -> None:
+    """Issue 29 class 9: a Schema record re-using an id with another name or definition
+    would re-type the channels declared on it after: the file's error, naming the id."""
+    pose = next(m for m in log_messages if m.topic == "/omni/pose")
+    sid = _schema_ids(log_messages)[pose.schema_name]
+    other = RawMessage(**{**pose.__dict__, "schema_data": pose.schema_data + b"\nint32 extra"})
+    data, _ = _raw_log(log_messages, before={len(log_messages) // 2: _schema(sid, other)})
+    (tmp_path / "schema.mcap").write_bytes(data)
+    with pytest.raises(IngestError, match=rf"schema\.mcap: schema id {sid} is declared twice"):
+        _read(tmp_path / "schema.mcap")
