@@ -439,6 +439,12 @@ def _inspect(final: Path, kind: str, replace: bool) -> Manifest | None:
         )
     if final.exists() and not final.is_dir():
         raise OutputPathError(f"{final} exists and is not a directory; refusing to replace it")
+    lock = lock_path(final)
+    if os.path.lexists(lock) and not _is_regular(lock):  # before any work, not at its end
+        raise OutputPathError(
+            f"{final}: the lock file {lock} is a symbolic link or another kind of file; "
+            "refusing to follow or replace it. Remove it yourself"
+        )
     if not final.is_dir():
         return None
     manifest = read_manifest(final)
@@ -607,8 +613,8 @@ def _open_lock(path: Path, what: str) -> int:
         raise OutputPathError(f"{what}: cannot make the lock file {path} ({exc})") from None
     if st is not None and not stat.S_ISREG(st.st_mode):
         raise OutputPathError(
-            f"{what}: the lock file {path} exists and is not a regular file (a link or "
-            "another kind of file); refusing to follow or replace it. Remove it yourself"
+            f"{what}: the lock file {path} is a symbolic link or another kind of file, not "
+            "a regular file; refusing to follow or replace it. Remove it yourself"
         )
     flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK
     try:
@@ -1193,7 +1199,7 @@ def clean(roots: Iterable[str | os.PathLike[str]], log: Any = None) -> CleanSumm
     """
     say = log or (lambda m: print(m, file=sys.stderr))
     summary = CleanSummary()
-    paths = [Path(r) for r in roots]
+    paths = [Path(r).expanduser() for r in roots]  # `~` names the home folder: refused
     for root in paths:
         _check_clean_root(root)
     for root in paths:

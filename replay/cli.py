@@ -466,7 +466,6 @@ def _replay(args: argparse.Namespace) -> int:
     # before the replay: a folder preshape did not make (or of another kind: an ingest's
     # tables) is refused, and so are tables a killed or unfinished ingest left
     check_output_dir(args.out, _RUN_KIND)
-    require_complete(args.tables, "ingest-tables")
     if args.out_mcap is not None and not args.trial_id:
         raise ReplayError("--out-mcap is for one trial (TRIAL_ID)")
     if args.out_mcap is not None:  # relative: inside --out (issue 13)
@@ -486,6 +485,7 @@ def _replay(args: argparse.Namespace) -> int:
     if args.mode == "closed-loop":
         mode = "closed-loop"
     phases = [p.strip() for p in args.phase.split(",")] if args.phase else None
+    require_complete(args.tables, "ingest-tables")  # never a killed or unfinished ingest's
     if args.all:
         return _replay_all(args, hmm, overrides, mode, phases)
     trials = load_trials(

@@ -163,20 +163,27 @@ def test_clean_data_removes_only_what_preshape_wrote(tmp_path: Path) -> None:
     """``make clean-data`` (and so ``make clean``) removes the folders preshape marked as its
     outputs, the models it trained and make's settings, then the folders left empty; a file
     or folder of the user's under DATA or REPORTS stays, and so does the folder holding it."""
+    from preshape.io import atomic_write_text, file_output, output_dir, stamp
+
     data, reports = tmp_path / "data", tmp_path / "reports"
-    for out in ("raw/paper", "tables/paper", "replay/paper/main", "sensitivity/default"):
-        (data / out).mkdir(parents=True)
-        (data / out / ".preshape-output").touch()
-        (data / out / "trials.parquet").write_text("t")
-    (reports / "paper" / "figures").mkdir(parents=True)
-    (reports / "paper" / ".preshape-output").touch()
-    (reports / "paper" / "figures" / "fig1.png").write_text("f")
-    (data / "models" / "paper").mkdir(parents=True)
+    kinds = {
+        "raw/paper": "synth-study",
+        "tables/paper": "ingest-tables",
+        "replay/paper/main": "replay-run",
+        "sensitivity/default": "sensitivity-runs",
+    }
+    for out, kind in kinds.items():  # outputs as preshape writes them (issue 29: manifests)
+        with output_dir(data / out, kind):
+            (data / out / "trials.parquet").write_text("t")
+    with output_dir(reports / "paper", "analysis-report"):
+        (reports / "paper" / "figures").mkdir(parents=True)
+        (reports / "paper" / "figures" / "fig1.png").write_text("f")
+    stamp(reports / "paper" / "figures" / ".complete")
     for name in ("hmm.json", "hmm.train.json", "hmm-holdout-S01.json"):
-        (data / "models" / "paper" / name).write_text("m")
+        with file_output(data / "models" / "paper" / name, "model"):  # as train writes them
+            atomic_write_text(data / "models" / "paper" / name, "m")
     (data / "models" / "paper" / "my_notes.txt").write_text("mine")
-    (data / ".settings" / "paper").mkdir(parents=True)
-    (data / ".settings" / "paper" / "tables").write_text("raw=...")
+    stamp(data / ".settings" / "paper" / "tables", "raw=...\n", kind="make-settings")
     (data / "raw" / "mine" / "empty").mkdir(parents=True)  # the user's, beside preshape's
     (data / "raw" / "mine" / "recording.bag").write_text("precious")
     argv = ["make", "--no-print-directory", "-C", str(REPO), "clean-data"]
