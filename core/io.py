@@ -512,14 +512,18 @@ def require_complete(
     """
     base = Path(folder)
     kinds = (kind,) if isinstance(kind, str) else kind
+    wanted = None if files is None else list(files)
     want = " or ".join(kinds)
+    holding = f" holding {', '.join(wanted)}" if wanted else ""
     if not base.is_dir():
-        raise OutputPathError(f"{base}: not found (expected a {want} folder written by preshape)")
+        raise OutputPathError(
+            f"{base}: not found (expected a {want} folder{holding} written by preshape)"
+        )
     manifest = read_manifest(base)
     if manifest is None:
         raise OutputPathError(
             f"{base}: no {MARKER} manifest; it was not written by preshape (or by a run that "
-            f"did not start writing it): expected a complete {want} folder"
+            f"did not start writing it): expected a complete {want} folder{holding}"
         )
     if manifest.kind not in kinds:
         raise OutputPathError(f"{base}: holds a {manifest.kind} output, expected a {want}")
@@ -528,7 +532,7 @@ def require_complete(
             f"{base}: incomplete -- the run writing it did not finish (killed, failed or still "
             "running); its files may mix two runs. Run that command again"
         )
-    for rel in manifest.files if files is None else files:
+    for rel in manifest.files if wanted is None else wanted:
         rec = manifest.files.get(rel)
         if rec is None:
             raise OutputPathError(f"{base}: {rel} is not among the files its {MARKER} lists")

@@ -15,6 +15,7 @@ import pytest
 from preshape.analysis.figures import select_trials, trial_figure_name
 from preshape.analysis.report import fmt_p, fmt_t
 from preshape.cli import main
+from preshape.io import seal
 from tests.analysis.conftest import copy_report
 from tests.analysis.fixtures import random_study_specs, write_study
 
@@ -131,6 +132,7 @@ def test_every_number_comes_from_stats_json(report: Path, tmp_path: Path) -> Non
     stats["completion"]["primary"]["paired_t"]["plate"]["t"] = -12.3456
     stats["completion"]["primary"]["paired_t"]["plate"]["d_z"] = -7.891
     (out / "stats.json").write_text(json.dumps(stats))
+    seal(out, "analysis-report")  # the edit, recorded (a changed stats.json is refused otherwise)
     tables, replay = report.parent / "tables", report.parent / "replay"
     argv = ["report", "--no-figures", "--tables", str(tables), "--replay", str(replay)]
     assert main([*argv, "--out", str(out)]) == 0
