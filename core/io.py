@@ -935,6 +935,22 @@ def _check_target(final: Path) -> bool:
     return True
 
 
+def _same_bytes(a: Path, b: Path, size: int) -> bool:
+    """Whether regular files ``a`` (of ``size`` bytes) and ``b`` hold the same bytes."""
+    try:
+        if os.lstat(b).st_size != size:
+            return False
+        with open(a, "rb") as fa, open(b, "rb") as fb:
+            while True:
+                x, y = fa.read(1 << 20), fb.read(1 << 20)
+                if x != y:
+                    return False
+                if not x:
+                    return True
+    except OSError:
+        return False
+
+
 def check_output_file(path: str | os.PathLike[str]) -> None:
     """Refuse ``path`` as a single output file now, before the work that makes it: what
     :func:`atomic_path` would refuse at the end (a FIFO, a device, a folder, a link, a file
@@ -972,16 +988,20 @@ def _link_into_place(tmp: Path, final: Path) -> None:
 def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path]:
     """Yield a temporary path next to ``path``; put it at ``path`` only on success.
 
-    ``path`` is checked before and after the write (:func:`_check_target`): an existing
-    non-regular file, or a regular one preshape has no record of writing, is refused and left
-    as it is. A path with nothing there gets the file without replacing anything.
+    ``path`` is checked before the write (an existing non-regular file is refused at once)
+    and after it (:func:`_check_target`): a regular file preshape has no record of writing is
+    refused and left as it is, unless it already holds exactly the new bytes (then it is left
+    as it is too, and that is no error: a resumed sweep rewriting its unchanged ``sweep.json``).
+    A path with nothing there gets the file without replacing anything.
 
     Raises:
         OutputPathError: ``path`` may not be written.
     """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
-    _check_target(final)
+    with contextlib.suppress(FileNotFoundError):  # a FIFO, a device, a folder: refused now
+        if not stat.S_ISREG(os.lstat(final).st_mode):
+            _check_target(final)
     fd, tmp_name = tempfile.mkstemp(
         prefix=f".{final.name}.", suffix=suffix + ".tmp", dir=final.parent
     )
@@ -992,7 +1012,13 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path
         yield tmp
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
-        if _check_target(final):
+        try:
+            exists = _check_target(final)
+        except OutputPathError:
+            if _is_regular(final) and _same_bytes(final, tmp, final.stat().st_size):
+                return  # already exactly these bytes: left as it is, nothing to write
+            raise
+        if exists:
             os.replace(tmp, final)
         else:
             _link_into_place(tmp, final)
