@@ -554,10 +554,10 @@ def _replay(args: argparse.Namespace) -> int:
             _write_mcap(contained(tmp, inside), res, tt, hmm, config)
 
     write_run(args.out, [res], n_configurations=tt.configurations.n, meta=meta, extra=extra)
-    outside = args.out_mcap is not None and _inside(args.out, args.out_mcap) is None
-    if outside and res.status == "ok":
-        with file_output(args.out_mcap, "replay-mcap"):  # never over a file it did not write
-            _write_mcap(args.out_mcap, res, tt, hmm, config)
+    mcap: Path | None = args.out_mcap
+    if mcap is not None and _inside(args.out, mcap) is None and res.status == "ok":
+        with file_output(mcap, "replay-mcap"):  # never over a file it did not write
+            _write_mcap(mcap, res, tt, hmm, config)
     _print_summary(res, tt, args.out, args.out_mcap, config.rate_hz)
     return 0 if res.status == "ok" else 1
 
