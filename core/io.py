@@ -391,6 +391,12 @@ def _walk(folder: Path) -> _Listing:
     return out
 
 
+def _is_lock_of(name: str, names: set[str]) -> bool:
+    """Whether ``name`` is :func:`lock_path` of one of ``names`` (``.<sibling>.lock``; the
+    names of the whole folder, an approximation that errs towards recording nothing)."""
+    return name.startswith(".") and name.endswith(".lock") and name[1:-5] in names
+
+
 def _entry(path: Path, size: int) -> dict[str, Any]:
     rec: dict[str, Any] = {"size": size}
     if size <= HASH_LIMIT:
@@ -575,9 +581,12 @@ def seal(folder: str | os.PathLike[str], kind: str) -> Manifest:
 def _committed(folder: Path, kind: str, foreign: set[str], complete: bool) -> Manifest:
     """Write and return the manifest of ``folder``: every regular file not in ``foreign``."""
     listing = _walk(folder)
+    present = {r.rsplit("/", 1)[-1] for r in (*listing.files, *listing.dirs, *listing.nested)}
     files = {
-        rel: _entry(folder / rel, size) for rel, size in listing.files.items() if rel not in foreign
-    }
+        rel: _entry(folder / rel, size)
+        for rel, size in listing.files.items()
+        if rel not in foreign and not _is_lock_of(rel.rsplit("/", 1)[-1], present)
+    }  # a nested output's lock is there only while that output is written: not recorded
     manifest = Manifest(kind, complete, files, frozenset(foreign))
     _write_manifest(folder, manifest)
     return manifest
