@@ -354,6 +354,8 @@ class _Listing:
 
     #: regular files (relative POSIX path -> size)
     files: dict[str, int] = field(default_factory=dict)
+    #: their modification times (ns)
+    mtimes: dict[str, int] = field(default_factory=dict)
     #: anything else: links, FIFOs, devices (relative paths)
     other: list[str] = field(default_factory=list)
     #: subfolders holding a manifest of their own (separate outputs; not descended)
@@ -385,7 +387,9 @@ def _walk(folder: Path) -> _Listing:
                     out.dirs.append(rel)
                     stack.append(rel)
             elif entry.is_file(follow_symlinks=False):
-                out.files[rel] = entry.stat(follow_symlinks=False).st_size
+                st = entry.stat(follow_symlinks=False)
+                out.files[rel] = st.st_size
+                out.mtimes[rel] = st.st_mtime_ns
             else:
                 out.other.append(rel)
     return out
@@ -578,12 +582,28 @@ def seal(folder: str | os.PathLike[str], kind: str) -> Manifest:
     return _committed(base, kind, set(), True)
 
 
-def _committed(folder: Path, kind: str, foreign: set[str], complete: bool) -> Manifest:
-    """Write and return the manifest of ``folder``: every regular file not in ``foreign``."""
+def _committed(
+    folder: Path,
+    kind: str,
+    foreign: set[str],
+    complete: bool,
+    previous: Manifest | None = None,
+    since_ns: int | None = None,
+) -> Manifest:
+    """Write and return the manifest of ``folder``: every regular file not in ``foreign``.
+
+    A file ``previous`` lists with its size, not modified since ``since_ns`` (the previous
+    manifest's time), keeps its entry rather than being read again to be hashed.
+    """
     listing = _walk(folder)
+    old = previous.files if previous is not None and since_ns is not None else {}
     present = {r.rsplit("/", 1)[-1] for r in (*listing.files, *listing.dirs, *listing.nested)}
     files = {
-        rel: _entry(folder / rel, size)
+        rel: (
+            old[rel]
+            if rel in old and old[rel].get("size") == size and listing.mtimes[rel] < (since_ns or 0)
+            else _entry(folder / rel, size)
+        )
         for rel, size in listing.files.items()
         if rel not in foreign and not _is_lock_of(rel.rsplit("/", 1)[-1], present)
     }  # a nested output's lock is there only while that output is written: not recorded
@@ -740,6 +760,7 @@ def output_dir(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
         raise OutputPathError(f"{final}: cannot create the output folder ({exc})") from None
     with output_lock(lock_path(final), str(final)):
         before = _inspect(final, kind, replace=False)  # again: another run may have changed it
+        since = os.lstat(final / MARKER).st_mtime_ns if before is not None else None
         listing = _walk(final)
         foreign = set(_foreign(before, listing)) if before is not None else set()
         _clean_stale_inside(final, listing, foreign)
@@ -758,9 +779,9 @@ def output_dir(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
             if before is not None and before.complete and same and kept == before.files:
                 _write_manifest(final, before)  # nothing changed: still the old complete run
             else:
-                _committed(final, kind, foreign, False)
+                _committed(final, kind, foreign, False, before, since)
             raise
-        _committed(final, kind, foreign, True)
+        _committed(final, kind, foreign, True, before, since)
 
 
 @contextlib.contextmanager

@@ -644,3 +644,23 @@ def test_readers_refuse_a_folder_whose_files_do_not_match_its_manifest(tmp_path:
     (tables / "trials.parquet").unlink()
     with pytest.raises(OutputPathError, match="missing"):
         require_complete(tables, "ingest-tables", ["trials.parquet"])
+
+
+def test_an_in_place_rerun_records_what_changed_and_nothing_else(tmp_path: Path) -> None:
+    """Issue 29 class 7: a re-run in place records the new content of a file it rewrote (even
+    of the same size) and the same entries for what it left, so its manifest always says
+    which bytes are the run's."""
+    out = tmp_path / "tables"
+    with output_dir(out, "ingest-tables"):
+        (out / "kept.parquet").write_text("AAAA")
+        (out / "rewritten.parquet").write_text("BBBB")
+    first = read_manifest(out)
+    with output_dir(out, "ingest-tables"):
+        atomic_write_text(out / "rewritten.parquet", "CCCC")  # same size, other bytes
+    second = read_manifest(out)
+    assert first is not None
+    assert second is not None
+    assert second.files["kept.parquet"] == first.files["kept.parquet"]
+    assert second.files["rewritten.parquet"]["size"] == 4
+    assert second.files["rewritten.parquet"]["sha256"] == io.file_sha256(out / "rewritten.parquet")
+    assert second.files["rewritten.parquet"] != first.files["rewritten.parquet"]
