@@ -142,6 +142,8 @@ _NAME_BAD_CHAR = re.compile(r"[^A-Za-z0-9_.-]")
 _LOCK_TIMEOUT_S = 600.0
 #: what :func:`atomic_path` and ``mkdtemp`` leave behind when killed: ``.<name>.<random>...tmp``
 _STALE_INSIDE = re.compile(r"\..+\.tmp")
+#: the temporary file of a manifest being written (:func:`_write_manifest`)
+_MANIFEST_TMP = re.compile(re.escape(MARKER) + r"\.[A-Za-z0-9_]+\.tmp")
 
 
 class OutputPathError(ValueError):
@@ -332,6 +334,16 @@ def _relative_ok(rel: Any) -> bool:
     return all(part not in ("", ".", "..") for part in rel.split("/"))
 
 
+def _drop_manifest_temps(folder: Path) -> None:
+    """Remove the temporary manifests a run killed while writing one left (called under the
+    folder's lock, or while removing the folder)."""
+    with contextlib.suppress(OSError), os.scandir(folder) as entries:
+        for entry in entries:
+            if _MANIFEST_TMP.fullmatch(entry.name) and entry.is_file(follow_symlinks=False):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
+
+
 def _write_manifest(folder: Path, manifest: Manifest) -> None:
     """Write ``folder``'s manifest atomically (a temporary file renamed over the marker, which
     :func:`read_manifest` has checked is a regular file or absent)."""
@@ -378,7 +390,9 @@ def _walk(folder: Path) -> _Listing:
             raise OutputPathError(f"{here}: cannot list the folder ({exc.strerror})") from None
         for entry in entries:
             rel = f"{rel_dir}/{entry.name}" if rel_dir else entry.name
-            if not rel_dir and entry.name in (MARKER, _OLD_LOCK):
+            if not rel_dir and (
+                entry.name in (MARKER, _OLD_LOCK) or _MANIFEST_TMP.fullmatch(entry.name)
+            ):
                 continue
             if entry.is_dir(follow_symlinks=False):
                 if _is_regular(Path(entry.path) / MARKER):
@@ -764,6 +778,7 @@ def output_dir(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
         listing = _walk(final)
         foreign = set(_foreign(before, listing)) if before is not None else set()
         _clean_stale_inside(final, listing, foreign)
+        _drop_manifest_temps(final)
         listing = _walk(final)
         kept = {} if before is None else {
             r: e for r, e in before.files.items() if listing.files.get(r) == e.get("size")
@@ -1236,6 +1251,7 @@ def _clean_one(folder: Path, summary: CleanSummary, log: Any) -> None:
                 summary.removed_files += 1
         summary.kept.extend(folder / rel for rel in listing.other)
         os.unlink(folder / MARKER)
+        _drop_manifest_temps(folder)
         summary.removed_outputs += 1
         for rel in sorted(listing.dirs, key=lambda r: -r.count("/")):
             with contextlib.suppress(OSError):

@@ -664,3 +664,26 @@ def test_an_in_place_rerun_records_what_changed_and_nothing_else(tmp_path: Path)
     assert second.files["rewritten.parquet"]["size"] == 4
     assert second.files["rewritten.parquet"]["sha256"] == io.file_sha256(out / "rewritten.parquet")
     assert second.files["rewritten.parquet"] != first.files["rewritten.parquet"]
+
+
+def test_a_run_killed_while_writing_its_manifest_blocks_nothing(tmp_path: Path) -> None:
+    """Issue 29 class 7: the temporary manifest a run killed mid-write leaves is preshape's:
+    it is neither a foreign file (the folder may still be replaced) nor left by the next run
+    or by clean."""
+    run = tmp_path / "run"
+    with atomic_dir(run, "replay-run") as tmp:
+        (tmp / "run.json").write_text("{}")
+    leftover = run / f"{MARKER}.k1ll3d_0.tmp"
+    leftover.write_text('{"half": ')
+    with atomic_dir(run, "replay-run") as tmp:  # not refused as holding a foreign file
+        (tmp / "run.json").write_text('{"new": 1}')
+    tables = tmp_path / "tables"
+    with output_dir(tables, "ingest-tables"):
+        (tables / "trials.parquet").write_text("t")
+    (tables / f"{MARKER}.k1ll3d_0.tmp").write_text('{"half": ')
+    with output_dir(tables, "ingest-tables"):
+        pass
+    assert sorted(p.name for p in tables.iterdir()) == [MARKER, "trials.parquet"]
+    (tables / f"{MARKER}.k1ll3d_1.tmp").write_text('{"half": ')
+    io.clean([tmp_path])
+    assert not tmp_path.exists() or list(tmp_path.iterdir()) == []
