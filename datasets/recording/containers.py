@@ -1,13 +1,13 @@
 """Container back ends of :class:`datasets.recording.LogWriter`: MCAP, ROS 1 bag, ROS 2 bags.
 
 Every back end receives the buffered batches of serialised messages with one permutation that
-puts them in log-time order (stable), and writes them in that order. MCAP and ROS 1 bags use
-this package's vectorised container writers (:class:`~datasets.recording.mcap_file.McapFile`,
-:class:`~datasets.recording.bag1_file.Bag1File`); ROS 2 bags use rosbags' ``rosbag2.Writer``
-with bulk storage plugins (:mod:`datasets.recording.rosbag2_storage`). Container records are
-built per batch as numpy structured rows; MCAP's are put in order by one compiled copy into a
-single buffer that the chunks are slices of, ROS 1's become one bytes object each, which are
-then put in order and joined per chunk.
+puts them in log-time order (stable), and writes them in that order. MCAP uses this package's
+vectorised container writer (:class:`~datasets.recording.mcap_file.McapFile`): its records are
+built per batch as numpy structured rows and put in order by one compiled copy into a single
+buffer that the chunks are slices of. ROS 1 bags use rosbags' ``rosbag1.Writer`` (one ``write``
+per message, about 300 k messages/s of CPU on serialised bytes; bags are not the pipeline's
+default format), ROS 2 bags rosbags' ``rosbag2.Writer`` with bulk storage plugins
+(:mod:`datasets.recording.rosbag2_storage`).
 """
 
 from __future__ import annotations
@@ -21,15 +21,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+from rosbags.rosbag1 import Writer as Rosbag1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
-from rosbags.typesys.msg import denormalize_msgtype
 from ruamel.yaml import YAML
 
 from preshape.datasets.errors import DatasetError
 from preshape.datasets.recording import msgs
-from preshape.datasets.recording.bag1_file import Bag1File
-from preshape.datasets.recording.bag1_file import message_record_dtype as bag1_record_dtype
 from preshape.datasets.recording.mcap_file import McapFile
 from preshape.datasets.recording.mcap_file import message_record_dtype as mcap_record_dtype
 from preshape.datasets.recording.rosbag2_storage import Rosbag2Writer
@@ -175,54 +173,6 @@ def mcap_records(
     return records, length[order], channel_of_key[keys[order]], t_all[order]
 
 
-def bag1_records(
-    batches: list[Batch], order: NDArray[np.int64]
-) -> tuple[list[bytes], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-    """ROS 1 message-data records of ``batches`` in output order, with lengths, conns, times.
-
-    The connection id of a batch is its key (connections are added in key order).
-    """
-    records: list[bytes] = []
-    lengths: list[NDArray[np.int64]] = []
-    for batch in batches:
-        n = len(batch)
-        rows = batch.rows
-        if rows is None:
-            assert batch.blobs is not None
-            for data, t in zip(batch.blobs, batch.t_ns.tolist(), strict=True):
-                rec = np.empty(1, dtype=bag1_record_dtype(len(data)))
-                _fill_bag1(rec, batch.key, np.array([t]), np.frombuffer(data, np.uint8)[None])
-                records.append(rec.tobytes())
-                lengths.append(np.array([rec.dtype.itemsize], dtype=np.int64))
-            continue
-        rec = np.empty(n, dtype=bag1_record_dtype(rows.shape[1]))
-        _fill_bag1(rec, batch.key, batch.t_ns, rows)
-        batch.rows = rows = None  # the flush owns the batches: free each one once copied
-        records.extend(rec.view(f"V{rec.dtype.itemsize}").tolist())
-        lengths.append(np.full(n, rec.dtype.itemsize, dtype=np.int64))
-    t_all, keys = _concat(batches)
-    return (
-        [records[i] for i in order.tolist()],
-        np.concatenate(lengths)[order],
-        keys[order],
-        t_all[order],
-    )
-
-
-def _fill_bag1(rec: np.ndarray, conn: int, t_ns: NDArray[np.int64], rows: NDArray) -> None:
-    rec["header_len"] = 38
-    rec["op_len"] = 4
-    rec["op"] = b"op=\x02"
-    rec["conn_len"] = 9
-    rec["conn_key"] = b"conn="
-    rec["conn"] = conn
-    rec["time_len"] = 13
-    rec["time_key"] = b"time="
-    rec["sec"], rec["nsec"] = np.divmod(t_ns, 1_000_000_000)
-    rec["data_len"] = rows.shape[1]
-    rec["data"] = rows
-
-
 class McapBackend:
     """ros2-profile MCAP with CDR messages and ``ros2msg`` schemas."""
 
@@ -266,26 +216,54 @@ class McapBackend:
 
 
 class Bag1Backend:
-    """ROS 1 bag v2.0 (:class:`Bag1File`), connections with the full text and md5 of each type."""
+    """ROS 1 bag v2.0 through rosbags' ``rosbag1.Writer``.
+
+    Each connection carries the full ROS 1 text and md5 of its type from the project's Noetic
+    typestore (:func:`datasets.recording.msgs.ros1_definition`, which registers the
+    ``preshape_msgs`` types), so tools without the project's ``.msg`` files decode the custom
+    types. Chunks are uncompressed, bz2 or lz4 (rosbags' choices), closed after the message
+    that takes them past ``chunk_size`` bytes.
+    """
 
     def __init__(self, path: Path, *, compression: str | None, chunk_size: int) -> None:
-        self._file = Bag1File(path, compression=compression, chunk_threshold=chunk_size)
+        if compression not in (None, "bz2", "lz4"):
+            raise DatasetError(
+                f"{path}: ROS 1 bags compress with 'bz2' or 'lz4', not {compression!r}"
+            )
+        self._writer = Rosbag1Writer(path)
+        if compression is not None:
+            self._writer.set_compression(Rosbag1Writer.CompressionFormat[compression.upper()])
+        self._writer.chunk_threshold = int(chunk_size)
+        self._writer.open()
+        self._connections: list = []
 
     def add_topic(self, topic: str, msgtype: str) -> None:
         text, md5 = msgs.ros1_definition(msgtype)
-        self._file.add_connection(topic, denormalize_msgtype(msgtype), text, md5)
+        self._connections.append(
+            self._writer.add_connection(topic, msgtype, msgdef=text, md5sum=md5)
+        )
 
     def write(self, batches: list[Batch], order: NDArray[np.int64]) -> None:
-        self._file.write_messages(*bag1_records(batches, order))
+        t_all, keys = _concat(batches)
+        data: list[bytes] = []
+        for batch in batches:
+            data.extend(batch.messages())
+            batch.rows = batch.blobs = None  # the flush owns the batches: free each one
+        write, connections = self._writer.write, self._connections
+        for i, key, t in zip(
+            order.tolist(), keys[order].tolist(), t_all[order].tolist(), strict=True
+        ):
+            write(connections[key], t, data[i])
 
     def finish(
         self, metadata: dict[str, dict[str, str]], attachments: dict[str, bytes], t0_ns: int
     ) -> None:
         del metadata, attachments, t0_ns  # written as METADATA_TOPIC messages by the writer
-        self._file.close()
+        self._writer.close()
 
     def abort(self) -> None:
-        self._file.abort()
+        if self._writer.bio is not None:
+            self._writer.bio.close()
 
 
 class Bag2Backend:

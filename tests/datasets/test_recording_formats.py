@@ -379,6 +379,9 @@ def test_bad_arguments_name_the_file_and_field(tmp_path):
     ("compression", "chunk_size"), [(None, 1 << 20), ("lz4", 0), ("bz2", 60_000)]
 )
 def test_ros1_bag_is_byte_identical_to_rosbags_writer(tmp_path, compression, chunk_size):
+    """The bag back end (rosbags' writer since issue 30) gives the file rosbags writes from the
+    messages read back, put in the order of the write calls' stable time merge, with the same
+    connections, chunk size and compression: the order, chunking and settings are ours."""
     ours = tmp_path / "ours.bag"
     _, counts = _record(ours, "bag", compression=compression, chunk_size=chunk_size)
     with AnyReader([ours]) as reader:
