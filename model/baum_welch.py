@@ -11,7 +11,7 @@ the next (EM), up to the ridge added to re-estimated covariances.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol, Self, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -19,14 +19,61 @@ from numpy.typing import ArrayLike, NDArray
 from preshape.model.errors import ModelError
 
 if TYPE_CHECKING:
-    from preshape.model.hmm import GaussianHMM
+    from preshape.model.emission import GaussianEmission
 
-__all__ = ["baum_welch"]
+__all__ = ["TrainableHMM", "baum_welch"]
 
 Array = NDArray[np.float64]
 
 
+class TrainableHMM(Protocol):
+    """What EM reads of a model and how it makes the next one: :class:`~model.hmm.GaussianHMM`.
+
+    Stated here, not imported, so that this module does not import ``model.hmm``, which
+    imports it (for :meth:`GaussianHMM.fit_baum_welch`): the module graph of ``model`` has no
+    circle (the ``acyclic_siblings`` contract of ``[tool.importlinter]``). Each iteration's
+    model is made by :meth:`replace` of the starting one, so it is validated as every model is
+    and keeps the starting model's names, counts and training record.
+    """
+
+    startprob_: Array
+    transmat_: Array
+    means_: Array
+    covars_: Array
+    ridge_: float
+    transmat_source_: str
+    training_: dict[str, Any]
+    _emission: GaussianEmission
+    _log_startprob: Array
+    _log_transmat: Array
+
+    @property
+    def n_states(self) -> int: ...
+
+    @property
+    def n_features(self) -> int: ...
+
+    def _check_X(self, X: ArrayLike, field: str = "X") -> Array: ...
+
+    def replace(self, **changes: Any) -> Self: ...
+
+
+#: the model's own type: EM on a GaussianHMM returns a GaussianHMM
+M = TypeVar("M", bound=TrainableHMM)
+
+
 def _logsumexp(a: Array, axis: int) -> Array:
+    """log Σ exp along ``axis``: max-shifted, −inf where every term is −inf (no warning).
+
+    The package's one copy (``model.hmm`` had a second, unused). Kept beside
+    ``scipy.special.logsumexp``, measured here (scipy 1.17, a paper-like fit: 2 states,
+    2 700 frames, 12 iterations of ``"stmc"``):
+    scipy's took 9.6 s against this one's 2.4 s (95 µs a call on a 2×2 array against 16 µs:
+    its array-API dispatch and the separated maximum term; the forward and backward passes
+    call it once per frame), and its ``log1p`` form moves the fitted parameters by up to
+    3e-13 (relative), so the model file's bytes would change. The tests hold this one to
+    scipy's on drawn arrays.
+    """
     m = np.max(a, axis=axis, keepdims=True)
     m = np.where(np.isfinite(m), m, 0.0)
     with np.errstate(divide="ignore"):
@@ -55,14 +102,14 @@ def _expectations(log_pi: Array, log_A: Array, logb: Array) -> tuple[float, Arra
 
 
 def baum_welch(
-    model: GaussianHMM,
+    model: M,
     sequences: Sequence[ArrayLike],
     *,
     n_iter: int = 100,
     tol: float = 1e-6,
     update: str = "t",
     ridge: float | None = None,
-) -> GaussianHMM:
+) -> M:
     """Re-estimate a model's parameters by EM on unlabelled sequences.
 
     Args:
@@ -84,8 +131,6 @@ def baum_welch(
         ModelError: invalid options or sequences, or a re-estimated covariance that is not
             positive definite.
     """
-    from preshape.model.hmm import GaussianHMM
-
     if not update or set(update) - set("stmc"):
         raise ModelError(f"update: expected letters from 'stmc', got {update!r}")
     if isinstance(n_iter, bool) or not isinstance(n_iter, int) or n_iter < 1:
@@ -143,16 +188,13 @@ def baum_welch(
                 ) + lam * np.eye(d)
                 cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
                 covars = np.where(w_sum[:, None, None] > 0.0, cov, covars)
-        current = GaussianHMM(
-            pi,
-            A,
-            means,
-            covars,
-            names=model.names,
+        current = model.replace(
+            startprob=pi,
+            transmat=A,
+            means=means,
+            covars=covars,
             ridge=lam if "c" in update else model.ridge_,
-            n_train=model.n_train_,
             transmat_source="baum_welch" if "t" in update else model.transmat_source_,
-            training=model.training_,
         )
         if len(history) >= 2 and history[-1] - history[-2] < tol:
             converged = True

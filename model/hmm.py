@@ -41,13 +41,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from preshape.jsonio import DuplicateKeyError, loads_strict
 from preshape.model.arrays import as_float_array
+from preshape.model.baum_welch import baum_welch
 from preshape.model.emission import GaussianEmission
 from preshape.model.errors import ModelError
+from preshape.model.online import OnlineDecoder
 
 if TYPE_CHECKING:
     import os
-
-    from preshape.model.online import OnlineDecoder
 
 __all__ = ["FORMAT", "VERSION", "GaussianHMM", "HMMKernelArrays", "paper_transmat"]
 
@@ -71,14 +71,6 @@ def paper_transmat(n: int) -> Array:
 def _log(x: Array) -> Array:
     with np.errstate(divide="ignore"):
         return np.log(x)
-
-
-def _logsumexp(a: Array, axis: int) -> Array:
-    m = np.max(a, axis=axis, keepdims=True)
-    m = np.where(np.isfinite(m), m, 0.0)
-    with np.errstate(divide="ignore"):
-        out = np.log(np.sum(np.exp(a - m), axis=axis, keepdims=True)) + m
-    return np.squeeze(out, axis=axis)
 
 
 class HMMKernelArrays(NamedTuple):
@@ -442,8 +434,6 @@ class GaussianHMM:
         The paper's "alternatively, A can be estimated by training". See
         :func:`model.baum_welch.baum_welch` for the arguments; returns a new model.
         """
-        from preshape.model.baum_welch import baum_welch
-
         return baum_welch(self, sequences, n_iter=n_iter, tol=tol, update=update, ridge=ridge)
 
     # ---- inference ------------------------------------------------------------------------
@@ -527,8 +517,6 @@ class GaussianHMM:
             threshold: posterior probability the filter decoder needs to change state.
             batch: None for one trial (``step``, ``run``), or B trials (``step_batch``).
         """
-        from preshape.model.online import OnlineDecoder
-
         return OnlineDecoder(
             self, window=window, rule=rule, decoder=decoder, threshold=threshold, batch=batch
         )

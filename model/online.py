@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import operator
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -49,12 +49,32 @@ from preshape.model.arrays import as_float_array
 from preshape.model.errors import ModelError
 
 if TYPE_CHECKING:
-    from preshape.model.hmm import GaussianHMM
+    from preshape.model.emission import GaussianEmission
 
-__all__ = ["OnlineDecoder", "windowed_intention", "windowed_intention_rows"]
+__all__ = ["DecodableHMM", "OnlineDecoder", "windowed_intention", "windowed_intention_rows"]
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+
+
+class DecodableHMM(Protocol):
+    """What the decoder reads of a model: :class:`~model.hmm.GaussianHMM` is one.
+
+    Stated here, not imported, so that this module does not import ``model.hmm``, which
+    imports it (for :meth:`GaussianHMM.online`): the module graph of ``model`` has no circle
+    (the ``acyclic_siblings`` contract of ``[tool.importlinter]``).
+    """
+
+    transmat_: Array
+    _emission: GaussianEmission
+    _log_startprob: Array
+    _log_transmat: Array
+
+    @property
+    def n_states(self) -> int: ...
+
+    @property
+    def n_features(self) -> int: ...
 
 
 def windowed_intention(
@@ -204,7 +224,7 @@ class OnlineDecoder:
 
     def __init__(
         self,
-        hmm: GaussianHMM,
+        hmm: DecodableHMM,
         *,
         window: int = 100,
         rule: Literal["majority", "mean"] = "majority",

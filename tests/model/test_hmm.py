@@ -374,3 +374,51 @@ def test_kernel_arrays_give_the_models_log_densities_and_logs(n: int) -> None:
         assert a.flags.c_contiguous
     k.transmat[0, 0] = -1.0
     assert model.transmat_[0, 0] != -1.0
+
+
+def _paper_like_fit() -> GaussianHMM:
+    """The paper's two configurations (knob from above, plate from the side), four labelled
+    trials of 300 frames of a noisy gripper axis, fitted by eqs. 7-8 and then
+    8 Baum-Welch iterations of every parameter."""
+    from preshape.model import observations
+
+    rng = np.random.default_rng(2024)
+    C = np.array([[0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])
+    seqs, labels = [], []
+    for k in range(4):
+        z = -C[k % 2] + rng.normal(scale=0.35, size=(300, 3))
+        z /= np.linalg.norm(z, axis=1, keepdims=True)
+        seqs.append(observations(z, C))
+        labels.append(k % 2)
+    start = GaussianHMM.fit_labelled(seqs, labels, names=["knob", "plate"])
+    return start.fit_baum_welch(seqs, n_iter=8, tol=-np.inf, update="stmc")
+
+
+def test_baum_welch_model_file_keeps_its_bytes() -> None:
+    """Issue 30: untangling model's import circle (EM now builds each model by ``replace``) and
+    dropping the second log-sum-exp copy left the fitted model file the same bytes; the hash
+    was taken from the file the code before the change wrote."""
+    import hashlib
+
+    text = _paper_like_fit().to_json()
+    assert len(text) == 1510
+    digest = hashlib.sha256(text.encode("utf-8")).hexdigest()
+    assert digest == "7b02e99815f249ec4965d1c52f2efdd83e6346efe22215ce9c0bc3ba6457b719"
+
+
+def test_the_log_sum_exp_equals_scipys() -> None:
+    from scipy.special import logsumexp
+
+    from preshape.model.baum_welch import _logsumexp
+
+    rng = np.random.default_rng(31)
+    a = rng.normal(scale=50.0, size=(40, 5, 5))
+    a[3] = -np.inf  # a slice of impossible transitions: -inf, not nan
+    a[5, 2] = -np.inf
+    for axis in (0, 1, 2):
+        ours = _logsumexp(a, axis=axis)
+        with np.errstate(divide="ignore"):
+            ref = logsumexp(a, axis=axis)
+        np.testing.assert_array_equal(np.isneginf(ours), np.isneginf(ref))
+        finite = np.isfinite(ref)
+        np.testing.assert_allclose(ours[finite], ref[finite], rtol=1e-14, atol=0.0)
