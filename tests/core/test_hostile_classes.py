@@ -13,7 +13,7 @@ import re
 from collections import defaultdict
 from pathlib import Path
 
-TESTS = Path(__file__).resolve().parent
+TESTS = Path(__file__).resolve().parents[1]
 CLASSES = range(1, 26)
 _TAG = re.compile(r"\AIssue 29 class (\d+)\b")
 
