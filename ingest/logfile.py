@@ -41,6 +41,7 @@ import numpy as np
 from preshape.ingest.errors import IngestError
 from preshape.ingest.fastpath import FieldPath, decode_fields, is_string_array, resolve_path
 from preshape.ingest.frames import AlignedStream
+from preshape.ingest.parts import TrialMeta
 from preshape.ingest.quality import index_flags, order_and_flag, quaternion_norm, value_flags
 from preshape.ingest.readers.base import library_errors
 from preshape.ingest.readers.mcap_reader import McapReader
@@ -100,31 +101,6 @@ def safe_id(text: str) -> str:
     ``[A-Za-z0-9_.-]`` (others become ``_``), never ``.``/``..`` or a leading ``.``/``-``,
     at most 128 characters; it names replay figures and ``make replay-trial`` targets."""
     return safe_component(text, "trial")
-
-
-@dataclass
-class TrialMeta:
-    """What the start event (or sidecar / file name) says about a trial."""
-
-    trial_id: str
-    study: str | None
-    subject: str | None
-    trial_index: int | None
-    phase: str | None
-    mode: str | None
-    target: str | None
-    change_to: str | None
-    start_kind: str | None
-    seed: int | None
-    t_start_ns: int
-    t_end_ns: int | None = None
-    completed: bool = False
-    change_time_ns: int | None = None
-    events: list[tuple[int, str, str, str]] = field(default_factory=list)
-    flags: list[str] = field(default_factory=list)
-    whole_log: bool = False
-    #: events of a kind outside ``tables.EVENT_KINDS``: kind -> count (kept in the events table)
-    unknown_kinds: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -654,7 +630,17 @@ class _LogIngest:
         if trial.whole_log and len(clock_t):
             # a log without events: the trial spans the clock stream, not stray early messages
             trial.t_start_ns, t_end = int(clock_t[0]), int(clock_t[-1])
-        self.writer.write_trial(self, trial, t_end, clock_t, streams, flags)
+        self.writer.write_trial(
+            trial,
+            t_end,
+            clock_t,
+            streams,
+            flags,
+            source=self.rel_source,
+            source_format=self.source.format,
+            scene=self.scene,
+            scene_quats=self.scene_quats,
+        )
         self._done(trial, t_end)
 
     def _done(self, trial: TrialMeta, t_end: int) -> None:

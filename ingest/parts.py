@@ -18,6 +18,7 @@ buffers, as the Parquet parts were).
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import pyarrow as pa
@@ -33,13 +34,42 @@ if TYPE_CHECKING:
     import numpy as np
 
     from preshape.ingest.frames import AlignedStream
-    from preshape.ingest.logfile import TrialMeta, _LogIngest
+    from preshape.model import GraspConfigurations
 
-__all__ = ["PartFrames", "PartWriter", "is_complete_part", "read_part_table"]
+__all__ = ["PartFrames", "PartWriter", "TrialMeta", "is_complete_part", "read_part_table"]
 
 #: the file a part writes last: a part folder without it is not a part
 _REPORT = "report.arrow"
 _FRAMES_OPTIONS = pa.ipc.IpcWriteOptions(compression="lz4")
+
+
+@dataclass
+class TrialMeta:
+    """What the start event (or sidecar / file name) says about a trial.
+
+    Built by :mod:`ingest.logfile` as it segments a log, written by :meth:`PartWriter.write_trial`
+    (here, so that the writer need not import the module that reads the log).
+    """
+
+    trial_id: str
+    study: str | None
+    subject: str | None
+    trial_index: int | None
+    phase: str | None
+    mode: str | None
+    target: str | None
+    change_to: str | None
+    start_kind: str | None
+    seed: int | None
+    t_start_ns: int
+    t_end_ns: int | None = None
+    completed: bool = False
+    change_time_ns: int | None = None
+    events: list[tuple[int, str, str, str]] = field(default_factory=list)
+    flags: list[str] = field(default_factory=list)
+    whole_log: bool = False
+    #: events of a kind outside ``tables.EVENT_KINDS``: kind -> count (kept in the events table)
+    unknown_kinds: dict[str, int] = field(default_factory=dict)
 
 
 def _write_table(path: Path, table: pa.Table) -> None:
@@ -93,23 +123,37 @@ class PartWriter:
 
     def write_trial(
         self,
-        log: _LogIngest,
         trial: TrialMeta,
         t_end_ns: int,
         clock_t: np.ndarray,
         streams: dict[str, tuple[str, AlignedStream]],
         flags: list[str],
+        *,
+        source: str,
+        source_format: str,
+        scene: GraspConfigurations | None,
+        scene_quats: np.ndarray | None,
     ) -> None:
         """Append one trial: its frames row groups and its trials/events/configuration rows.
 
         A trial id the log already used is not written twice: it is noted in ``problems``.
+
+        Args:
+            trial: what the log says about the trial.
+            t_end_ns: its end (log time).
+            clock_t: (T,) the frame times.
+            streams: the aligned streams, by role.
+            flags: the trial's quality flags.
+            source: the log's path relative to the ingested folder (the ``source`` column).
+            source_format: the log's format (``source_format``).
+            scene: the grasp configurations in hand, if the log published them.
+            scene_quats: (N, 4) their desired orientations as logged (set with ``scene``).
         """
         if any(t["trial_id"] == trial.trial_id for t in self.trials):
             self.problems.append(
                 f"trial id {trial.trial_id} repeats in the log: later one left out"
             )
             return
-        scene = log.scene
         n_conf = scene.n if scene is not None else 0
         rate_hz = estimate_rate_hz(clock_t)
         for table in iter_frames(trial.trial_id, clock_t, streams, scene, n_conf):
@@ -143,8 +187,8 @@ class PartWriter:
                 "completed": trial.completed,
                 "n_frames": len(clock_t),
                 "rate_hz": None if rate_hz != rate_hz else rate_hz,
-                "source": log.rel_source,
-                "source_format": log.source.format,
+                "source": source,
+                "source_format": source_format,
                 "seed": trial.seed,
                 "has_arm": "arm_joints" in streams or "gripper_pose" in streams,
                 "quality_flags": ",".join(sorted(set(flags))),
@@ -163,7 +207,7 @@ class PartWriter:
                     "detail": detail,
                 }
             )
-        quats = log.scene_quats
+        quats = scene_quats
         if scene is not None and quats is not None:  # the /scene sink sets the two together
             for j, name in enumerate(scene.names):
                 c, p, q = scene.alignment_vectors[j], scene.desired_positions_m[j], quats[j]
