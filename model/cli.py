@@ -25,6 +25,7 @@ import numpy as np
 
 from preshape.model.errors import ModelError
 from preshape.model.hmm import GaussianHMM
+from preshape.text import for_terminal
 
 __all__ = ["AGREEMENT_TOL", "add_arguments", "compare_models", "run", "train"]
 
@@ -271,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not getattr(args, "quiet", False),  # the shared --quiet (preshape.cli)
         )
     except ModelError as exc:
-        print(f"preshape train: {exc}", file=sys.stderr)
+        print(f"preshape train: {for_terminal(str(exc))}", file=sys.stderr)
         return 1
     frames = ", ".join(
         f"{n}={k}" for n, k in zip(report["names"], report["n_train_frames"], strict=True)
@@ -287,5 +288,5 @@ def run(args: argparse.Namespace) -> int:
             line += f"; recorded model {verdict}: max |diff| = {rec['max_abs_diff_all']:.3g}"
         else:
             line += f"; recorded model not comparable: {rec['reason']}"
-    print(line)
+    print(for_terminal(line))  # configuration names come from the logs (issue 29 class 23)
     return 0
