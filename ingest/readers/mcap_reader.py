@@ -4,15 +4,16 @@ Why not ``make_reader(...).iter_messages(log_time_order=False)``: it decompresse
 before yielding the first message. And ``make_reader`` reads the footer first, so a truncated
 file fails before anything is read: here the summary is read up front only for the counts it
 declares (statistics), when the footer is intact (:func:`_read_summary`: its Channel and
-Statistics records only, the rest sought past). The records are then walked in file order
-by a small loop of our own rather than the ``mcap`` package's non-seeking ``StreamReader``,
-because that one parses every message-index entry with one read call each (two million calls
-for a million messages) and builds a record object per message, which together cost more than
-decoding the messages. The walk reads each record's opcode and length, decompresses chunks
-(zstd, lz4), checks their CRC when set, and splits their records into one batch per chunk,
-the messages as offsets into the chunk (:class:`~ingest.readers.raws.Raws`), not one ``bytes``
-each; small records (schema, channel, metadata, statistics) are parsed in Python with the
-``mcap`` package's layouts.
+Statistics records only, the rest sought past). The records are then walked in file order by a
+small loop of our own rather than the ``mcap`` package's non-seeking ``StreamReader``, because
+that one parses every message-index entry with one read call each (two million calls for a
+million messages) and builds a record object per message, which together cost more than decoding
+the messages: measured for issue 30, this reader ingests 1.2 M messages/s in 53 MB where
+``StreamReader`` reads 259 k/s in 190 MB. The walk reads each record's opcode and length,
+decompresses chunks (zstd, lz4), checks their CRC when set, and splits their records into one
+batch per chunk, the messages as offsets into the chunk (:class:`~ingest.readers.raws.Raws`),
+not one ``bytes`` each; small records (schema, channel, metadata, statistics) are parsed in
+Python with the ``mcap`` package's layouts.
 
 Only what is needed is read (issue 29 class 17): the bodies of messages on channels the caller
 does not want (:attr:`~ingest.readers.base.LogReader.wanted`, the topics the topic map does not
@@ -30,9 +31,10 @@ A chunk is split by its message index records (the ones after it; :func:`_scan_i
 only) when they place every message record of the chunk exactly: each listed offset holds a
 message record, the records and the non-message records walked between them tile the chunk
 from its first byte to its last. Anything else (no index, an index that misses, repeats or
-misplaces a message, damage) goes to the compiled walk of every record
-(:func:`ingest.readers.mcap_walk.scan_chunk`), which decides as before. The two give the same
+misplaces a message, damage) goes to the walk of every record (:func:`_walk`, Python; chunks
+of at most :data:`_SMALL_CHUNK` bytes go there directly), which decides. The two give the same
 arrays whenever the index is accepted: the tiling is the walk's own path through the chunk.
+Nothing in the read is compiled (no numba).
 
 Damage: a chunk that fails (CRC, compression, records that do not add up) is skipped and
 reported while the chunks after it are still read; a record stream that ends early (truncated
@@ -46,6 +48,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -292,20 +295,16 @@ class McapReader(LogReader):
 
         Messages come back as arrays of channel, log time, offset and length into ``data``,
         never one ``bytes`` each: from the chunk's message ``indexes`` where they place every
-        message exactly (:func:`_scan_indexed`), else from the compiled walk of every record.
+        message exactly (:func:`_scan_indexed`), else from the walk of every record (:func:`_walk`).
         Schema and channel records are parsed here, in order, before a walk error is raised
         (as a record-by-record walk would have registered them).
         """
-        buf = np.frombuffer(data, dtype=np.uint8)
         base = self._file_index << 16
-        if len(data) <= _SMALL_CHUNK:
-            scan: Scan | None = _walk_small(data, base)
-        else:
-            scan = _scan_indexed(buf, base, indexes)
+        scan: Scan | None = None
+        if len(data) > _SMALL_CHUNK:
+            scan = _scan_indexed(np.frombuffer(data, dtype=np.uint8), base, indexes)
         if scan is None:
-            from preshape.ingest.readers.mcap_walk import scan_chunk
-
-            scan = scan_chunk(buf, base)
+            scan = _walk(data, base)
         n, m, err, cids, times, offsets, lengths, others, other_ops = scan
         try:
             for pos, op in zip(others[:m].tolist(), other_ops[:m].tolist(), strict=True):
@@ -316,9 +315,7 @@ class McapReader(LogReader):
         except (struct.error, UnicodeDecodeError) as exc:
             raise _ChunkError(str(exc)) from exc
         if err:
-            from preshape.ingest.readers.mcap_walk import SCAN_ERRORS
-
-            raise _ChunkError(SCAN_ERRORS[err])
+            raise _ChunkError(_WALK_ERRORS[err])
         return (
             cids[:n].copy(),
             times[:n].copy(),
@@ -747,19 +744,50 @@ _MESSAGE_HEAD = 31
 _INT64_END = 2**63
 
 #: (n, m, err, cids, times, offsets, lengths, others, other_ops): the walk's result
-#: (:func:`ingest.readers.mcap_walk.scan_chunk`)
+#: (:func:`_walk`)
 Scan = tuple[int, int, int, "NDArray", "NDArray", "NDArray", "NDArray", "NDArray", "NDArray"]
 
 
-#: chunks of at most this many bytes are walked in Python (:func:`_walk_small`): a few
-#: records, for which numpy's cost per call (about 100 us a chunk) exceeds the walk's
+#: chunks of at most this many bytes are walked (:func:`_walk`) without looking at their index:
+#: a few records, for which numpy's cost per call (about 100 us a chunk) exceeds the walk's
 _SMALL_CHUNK = 1536
 
+#: what a non-zero error code of :func:`_walk` means
+_WALK_ERRORS = {
+    1: "a record header runs past the chunk end",
+    2: "a record runs past the chunk end",
+    3: "a message record shorter than its fixed fields",
+    4: "a message log time beyond the int64 range",
+}
+#: a run of zero bytes (empty records of opcode 0, as the walk reads them)
+_ZEROS = re.compile(rb"\x00+")
 
-def _walk_small(data: bytes, base: int) -> Scan:
-    """:func:`ingest.readers.mcap_walk.scan_chunk` in Python, record by record, for chunks of
-    a few records (issue 29 class 20: chunks under 4 KiB cost ~150 us each in numpy calls).
-    The same arrays and error codes as the compiled walk (tested on any bytes)."""
+
+def _walk(data: bytes, base: int) -> Scan:
+    """Walk the records of a decompressed chunk (opcode u8, length u64, body), one by one.
+
+    Returns ``(n, m, err, cids, times, offsets, lengths, others, other_ops)``: the ``n``
+    messages' channel ids (``base | id``), log times, and the offsets and lengths of their data
+    in ``data``; the body positions and opcodes of the ``m`` schema and channel records; an
+    error code (:data:`_WALK_ERRORS`, 0 when every record fitted). Message index and other
+    records are stepped over; the walk stops at the first error. A run of zeros (a zero-filled
+    region) is stepped over nine bytes at a time in one regular-expression match, not one loop
+    turn per empty record.
+
+    Used for small chunks and for every chunk whose message indexes do not place its messages
+    exactly (:func:`_scan_indexed`: none, wrong, or damage). Why not a compiled walk or the
+    ``mcap`` package's reader (measured on the smoke study's two per-session files, 410 k
+    messages in 63 chunks, 47 MB decompressed, issue 30): this loop walks 2.6 M messages/s of
+    CPU (0.16 s), the numba walk that preceded it (``mcap_walk.scan_chunk``) 31 M/s, but it
+    set up numba in each process that needed it (0.3 s) and was a second chunk splitter that
+    had to agree with this one; ``mcap``'s ``StreamReader`` reads 259 k/s, builds a record
+    object per message and raises its own errors, not the damage codes above. Read with their
+    indexes turned off, those files give 1.9 M messages/s through the reader (6.7 M/s with the
+    compiled walk, 5.5 M/s through the indexes) and ingest in 1.67 s of CPU against 1.63 s
+    with their indexes, the same tables. Index-less chunks are rare (every writer the project
+    knows writes message indexes). Worst case: a chunk packed with empty records of an opcode
+    other than 0 is walked at about 20 MB/s (a 256 MiB chunk, the largest allowed, in 13 s).
+    """
     end = len(data)
     cids: list[int] = []
     times: list[int] = []
@@ -767,13 +795,14 @@ def _walk_small(data: bytes, base: int) -> Scan:
     lengths: list[int] = []
     others: list[int] = []
     other_ops: list[int] = []
+    head, message, zeros = _HEAD.unpack_from, _MSG.unpack_from, _ZEROS.match
     err = 0
     pos = 0
     while pos < end:
         if end - pos < 9:
             err = 1
             break
-        op, length = _HEAD.unpack_from(data, pos)
+        op, length = head(data, pos)
         body = pos + 9
         if length > end - body:
             err = 2
@@ -782,7 +811,7 @@ def _walk_small(data: bytes, base: int) -> Scan:
             if length < 22:
                 err = 3
                 break
-            cid, _seq, log_time, _pub = _MSG.unpack_from(data, body)
+            cid, _seq, log_time, _pub = message(data, body)
             if log_time >= _INT64_END:
                 err = 4
                 break
@@ -793,6 +822,11 @@ def _walk_small(data: bytes, base: int) -> Scan:
         elif op in (_OP_SCHEMA, _OP_CHANNEL):
             others.append(body)
             other_ops.append(op)
+        elif op == 0 and length == 0:
+            run = zeros(data, pos)
+            assert run is not None  # nine zero bytes at pos
+            pos += 9 * ((run.end() - pos) // 9)
+            continue
         pos = body + length
 
     def array(values: list[int]) -> NDArray[np.int64]:
@@ -872,8 +906,8 @@ def _scan_indexed(buf: NDArray[np.uint8], base: int, indexes: list[bytes]) -> Sc
             op, length = _HEAD.unpack_from(buf.data, pos)
             at = pos + 9
             if length > stop - at or op in (_OP_MESSAGE, 0):
-                # a record across the next listed one, an unlisted message, or zeros (walked
-                # by the compiled walk, not nine bytes at a time here)
+                # a record across the next listed one, an unlisted message, or zeros (left
+                # to _walk, which steps over a run of zeros at once, not nine bytes a turn)
                 return None
             if op in (_OP_SCHEMA, _OP_CHANNEL):
                 others.append(at)

@@ -9,8 +9,8 @@ into a ``(k, length)`` array, gathered from each buffer by one fancy index (:fun
 A single message is still available as ``bytes`` (``raws[i]``), for the messages the library
 decodes.
 
-Nothing here is compiled: a process that ingests a well-formed MCAP never dispatches numba
-(its first dispatch sets up numba's registries, 0.3 s of every ingest process).
+Nothing here is compiled: a process that ingests an MCAP never dispatches numba (its first
+dispatch sets up numba's registries, 0.3 s of every ingest process).
 
 A stream that keeps a few messages from many chunks would keep every chunk alive; ``extend``
 therefore copies the messages out into a buffer of their own once the buffers it holds are much

@@ -486,19 +486,17 @@ def test_raws_length_is_kept_not_summed_and_rows_group_buffers_once() -> None:
     np.testing.assert_array_equal(few.rows(order, 12), Raws.from_list(messages).rows(order, 12))
 
 
-def test_zeros_before_an_indexed_message_are_left_to_the_compiled_walk() -> None:
+def test_zeros_before_an_indexed_message_are_left_to_the_walk() -> None:
     """Issue 29 class 17: a chunk of zeros whose index lists one message at its end is not
-    walked nine bytes at a time by the index check (in Python): it is refused there, and the
-    compiled walk finds the message after the zeros."""
+    walked nine bytes at a time by the index check: it is refused there, and the walk of every
+    record (which steps over the run of zeros at once) finds the message after the zeros."""
     message = _message(7, 1234, b"abc")
     zeros = 9 * (1 << 17)  # empty records of opcode 0, as the walk reads them
     chunk = bytes(zeros) + message
     index = struct.pack("<HI", 7, 16) + struct.pack("<QQ", 1234, zeros)
     buf = np.frombuffer(chunk, dtype=np.uint8)
     assert mcap_reader._scan_indexed(buf, 0, [index]) is None
-    from preshape.ingest.readers.mcap_walk import scan_chunk
-
-    n, _m, err, cids, times, _offsets, lengths, _others, _ops = scan_chunk(buf, 0)
+    n, _m, err, cids, times, _offsets, lengths, _others, _ops = mcap_reader._walk(chunk, 0)
     assert (n, err, int(cids[0]), int(times[0]), int(lengths[0])) == (1, 0, 7, 1234, 3)
 
 

@@ -1,6 +1,7 @@
-"""An MCAP chunk split by its message indexes gives exactly what the compiled walk of every
-record gives, and an index that does not place every message exactly is refused (the walk then
-decides); the numpy byte gathers equal slicing."""
+"""An MCAP chunk split by its message indexes gives exactly what the walk of every record gives,
+and an index that does not place every message exactly is refused (the walk then decides); the
+walk splits a chunk as the official ``mcap`` package does; the numpy byte gathers equal
+slicing."""
 
 from __future__ import annotations
 
@@ -13,12 +14,14 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from mcap.data_stream import RecordBuilder
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import breakup_chunk
 
 from preshape.ingest.readers import mcap_reader, raws
-from preshape.ingest.readers.mcap_reader import McapReader, _scan_indexed, _walk_small
-from preshape.ingest.readers.mcap_walk import scan_chunk
+from preshape.ingest.readers.mcap_reader import McapReader, _scan_indexed, _walk
 from preshape.ingest.readers.raws import gather_ranges, rows_at
-from tests.ingest.fixtures import RawMessage, write_mcap
+from tests.ingest.fixtures import RawMessage, read_mcap_messages, write_mcap
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -66,7 +69,7 @@ def _same(a: tuple, b: tuple) -> None:
 def test_an_exact_index_gives_the_walks_arrays(records, base) -> None:
     data, index = _chunk(records)
     buf = np.frombuffer(data, dtype=np.uint8)
-    walked = scan_chunk(buf, base)
+    walked = _walk(data, base)
     assert walked[2] == 0
     got = _scan_indexed(buf, base, _index_records(index))
     if not index:
@@ -114,21 +117,87 @@ def test_an_index_that_misplaces_a_message_is_refused(records, how, pick) -> Non
         assert _scan_indexed(np.frombuffer(data, dtype=np.uint8), 0, bodies) is None
 
 
+_text = st.text(max_size=8)
+_valid_record = st.one_of(
+    # records the official reader parses: messages, schemas, channels, metadata (skipped) and
+    # the nine zero bytes of an empty opcode-0 record (skipped)
+    st.tuples(st.just(5), st.integers(0, 5), st.integers(0, 2**63 - 1), st.binary(max_size=40)),
+    st.builds(Schema, id=st.integers(1, 5), data=st.binary(max_size=20), encoding=_text,
+              name=_text),
+    st.builds(Channel, id=st.integers(0, 5), topic=_text, message_encoding=_text,
+              metadata=st.dictionaries(_text, _text, max_size=2), schema_id=st.integers(0, 5)),
+    st.tuples(st.just(0x0C), st.just(0), st.just(0), st.binary(max_size=30)),
+    st.just((0, 0, 0, b"")),
+)  # fmt: skip
+
+
+def _valid_chunk(records: list) -> tuple[bytes, list[int]]:
+    """The records' bytes and the offset where each record ends."""
+    out = bytearray()
+    ends = []
+    for seq, record in enumerate(records):
+        if isinstance(record, (Schema, Channel)):
+            builder = RecordBuilder()
+            record.write(builder)
+            out += builder.end()
+        else:
+            op, cid, log_time, data = record
+            body = struct.pack("<HIQQ", cid, seq, log_time, log_time) + data if op == 5 else data
+            out += struct.pack("<BQ", op, len(body)) + body
+        ends.append(len(out))
+    return bytes(out), ends
+
+
+def _official(data: bytes) -> tuple[list[tuple[int, int, bytes]], list[int]]:
+    """The messages (channel, log time, data) and the schema / channel opcodes of a chunk's
+    records, as the ``mcap`` package splits a decompressed chunk."""
+    chunk = Chunk(compression="", data=data, message_start_time=0, message_end_time=0,
+                  uncompressed_crc=0, uncompressed_size=len(data))  # fmt: skip
+    records = breakup_chunk(chunk)
+    messages = [(r.channel_id, r.log_time, r.data) for r in records if isinstance(r, Message)]
+    ops = [3 if isinstance(r, Schema) else 4 for r in records if not isinstance(r, Message)]
+    return messages, ops
+
+
+def _walked(data: bytes, base: int) -> tuple[int, list[tuple[int, int, bytes]], list[int]]:
+    n, m, err, cids, times, offsets, lengths, _others, other_ops = _walk(data, base)
+    assert n == len(cids) == len(times) == len(offsets) == len(lengths)
+    assert m == len(other_ops)
+    assert ((cids >> 16) == base >> 16).all()
+    messages = [
+        (c & 0xFFFF, t, data[o : o + k])
+        for c, t, o, k in zip(cids.tolist(), times.tolist(), offsets.tolist(), lengths.tolist(),
+                              strict=True)
+    ]  # fmt: skip
+    return err, messages, other_ops.tolist()
+
+
 @settings(max_examples=200, deadline=None)
 @given(
-    records=st.lists(_record, max_size=25),
+    records=st.lists(_valid_record, max_size=25),
     cut=st.integers(0, 40),
-    noise=st.binary(max_size=40),
+    noise=st.one_of(st.binary(max_size=40), st.integers(0, 40).map(bytes)),
     base=st.sampled_from([0, 1 << 16]),
 )
-def test_the_python_walk_of_a_small_chunk_is_the_compiled_walk(records, cut, noise, base) -> None:
-    """Issue 29 class 20: small chunks are walked in Python (numpy's cost per call exceeds
-    the walk of a few records): the same arrays and error codes as the compiled walk, for
-    whole records, records cut short and random bytes after them."""
-    data, _ = _chunk(records)
-    for chunk in (data, data[: max(0, len(data) - cut)], data + noise):
-        buf = np.frombuffer(chunk, dtype=np.uint8)
-        _same(_walk_small(chunk, base), scan_chunk(buf, base))
+def test_the_walk_splits_a_chunk_as_the_official_reader(records, cut, noise, base) -> None:
+    """Issue 30: the walk of a chunk without a usable index (Python, in place of the compiled
+    walk) finds the messages, schemas and channels the ``mcap`` package's chunk split finds;
+    a chunk cut short gives the messages of its whole records and an error code unless it was
+    cut between records; bytes after the records (random, or zeros) leave those messages."""
+    data, ends = _valid_chunk(records)
+    messages, ops = _official(data)
+    assert _walked(data, base) == (0, messages, ops)
+    k = max(0, len(data) - cut)
+    err, got, _ = _walked(data[:k], base)
+    whole = sum(end <= k for end in ends)
+    assert got == _official(data[: ends[whole - 1]] if whole else b"")[0]
+    assert (err == 0) == (k == 0 or k in ends)
+    assert err in (0, 1, 2)
+    err, got, _ = _walked(data + noise, base)
+    assert got[: len(messages)] == messages
+    if not noise.strip(b"\x00"):  # zeros only: empty records, then a short tail or nothing
+        assert got == messages
+        assert (err == 0) == (len(noise) % 9 == 0)
 
 
 def test_a_damaged_record_under_an_exact_index_is_left_to_the_walk() -> None:
@@ -137,12 +206,16 @@ def test_a_damaged_record_under_an_exact_index_is_left_to_the_walk() -> None:
     damaged[1:9] = struct.pack("<Q", 2**40)  # the first message's length, past the chunk
     buf = np.frombuffer(bytes(damaged), dtype=np.uint8)
     assert _scan_indexed(buf, 0, _index_records(index)) is None
-    assert scan_chunk(buf, 0)[2] == 2  # "a record runs past the chunk end"
+    assert _walk(bytes(damaged), 0)[2] == 2  # "a record runs past the chunk end"
     late = bytearray(data)
     late[15:23] = struct.pack("<Q", 2**63)  # the first message's log time, beyond int64
     buf = np.frombuffer(bytes(late), dtype=np.uint8)
     assert _scan_indexed(buf, 0, _index_records(index)) is None
-    assert scan_chunk(buf, 0)[2] == 4  # "a message log time beyond the int64 range"
+    assert _walk(bytes(late), 0)[:3] == (0, 0, 4)  # "a message log time beyond the int64 range"
+    assert _walk(data[:5], 0)[2] == 1  # "a record header runs past the chunk end"
+    short = struct.pack("<BQ", 5, 21) + bytes(21) + data
+    assert _walk(short, 0)[:3] == (0, 0, 3)  # "a message record shorter than its fixed fields"
+    assert set(mcap_reader._WALK_ERRORS) == {1, 2, 3, 4}
 
 
 def _messages(n: int) -> list[RawMessage]:
@@ -164,7 +237,8 @@ def _read(path: Path) -> list[tuple[np.ndarray, np.ndarray, list[bytes]]]:
 
 def test_a_file_reads_the_same_with_its_indexes_and_without(tmp_path: Path, monkeypatch) -> None:
     """The official writer's file (chunks of about 2 kB with their message indexes) read
-    through the indexes, then with the index path turned off: the same batches."""
+    through the indexes, then with the index path turned off: the same batches, which are the
+    messages the official reader reads."""
     path = tmp_path / "indexed.mcap"
     write_mcap(path, _messages(3000), chunk_size=2048)
     calls = []
@@ -190,22 +264,28 @@ def test_a_file_reads_the_same_with_its_indexes_and_without(tmp_path: Path, monk
         np.testing.assert_array_equal(t1, t2)
         assert r1 == r2
     assert sum(len(r) for _, _, r in indexed) == 3000
+    official = read_mcap_messages(path)
+    assert [int(t) for _, times, _ in walked for t in times] == [m.log_time for m in official]
+    assert [raw for _, _, r in walked for raw in r] == [m.data for m in official]
 
 
-def test_a_well_formed_mcap_is_ingested_without_numba_dispatching(tmp_path: Path) -> None:
-    """A fresh process reads a whole file: the compiled walk is never imported (numba's
-    first dispatch costs 0.3 s of every ingest process)."""
+def test_an_mcap_is_ingested_without_numba_with_its_indexes_or_without(tmp_path: Path) -> None:
+    """A fresh process reads a whole file through its indexes, then with the index path turned
+    off (every chunk walked): numba is never imported (its first dispatch costs 0.3 s of every
+    ingest process; issue 30 removed the compiled walk)."""
     path = tmp_path / "indexed.mcap"
     write_mcap(path, _messages(500), chunk_size=1024)
     code = (
         "import sys\nfrom pathlib import Path\n"
-        "from preshape.ingest.readers.mcap_reader import McapReader\n"
-        f"r = McapReader(Path({str(path)!r})); r.open()\n"
-        "n = sum(len(b[0]) for b in r.batches())\n"
-        "print(n, 'preshape.ingest.readers.mcap_walk' in sys.modules)\n"
+        "from preshape.ingest.readers import mcap_reader\n"
+        "def read():\n"
+        f"    r = mcap_reader.McapReader(Path({str(path)!r})); r.open()\n"
+        "    return sum(len(b[0]) for b in r.batches())\n"
+        "n = read()\nmcap_reader._scan_indexed = lambda *args: None\n"
+        "print(n, read(), 'numba' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["500", "False"]
+    assert out.stdout.split() == ["500", "500", "False"]
 
 
 _ranges = st.lists(st.tuples(st.integers(0, 200), st.integers(0, 40)), max_size=60)
