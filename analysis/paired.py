@@ -5,7 +5,8 @@ assisted. On the differences d_i (assisted − unassisted):
 
 - paired t test, df = n − 1, with Holm's correction across tasks;
 - Cohen's d_z = mean(d) / sd(d) (sd with n − 1);
-- the time ratio exp(mean d) and saving 1 − exp(mean d) with its t-based 95 % CI;
+- the time ratio exp(mean d) and saving 1 − exp(mean d) with its t-based 95 % CI (scipy's
+  ``ttest_rel(...).confidence_interval()`` of the mean difference, mapped through exp);
 - exact two-sided Wilcoxon signed-rank test as a sensitivity check. With n pairs and no ties or
   zeros, its smallest attainable two-sided p is 2 / 2**n (0.0625 at n = 5): it can never reach
   0.05 with five subjects, whatever the data;
@@ -191,13 +192,12 @@ def paired_test(after: np.ndarray, before: np.ndarray, level: float = 0.95) -> P
     out["sd_diff"] = sd
     if sd > 0:
         res = sps.ttest_rel(after, before)
-        se = sd / np.sqrt(n)
-        q = float(sps.t.ppf(0.5 + level / 2, n - 1))
+        ci = res.confidence_interval(confidence_level=level)
         d_z = float(d.mean() / sd)
         out["t"] = float(res.statistic)
         out["p"] = float(res.pvalue)
-        out["ci_low"] = float(d.mean() - q * se)
-        out["ci_high"] = float(d.mean() + q * se)
+        out["ci_low"] = float(ci.low)
+        out["ci_high"] = float(ci.high)
         out["d_z"] = d_z
         out["n_needed_80"] = n_needed(d_z)
     if np.any(d != 0):

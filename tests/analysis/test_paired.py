@@ -58,6 +58,7 @@ def test_paired_tests_equal_scipy_on_subject_mean_log_times() -> None:
         assert r["d_z"] == pytest.approx(d.mean() / d.std(ddof=1), rel=1e-12)
         assert r["saving"] == pytest.approx(1 - np.exp(d.mean()), rel=1e-12)
         lo, hi = sps.t.interval(0.95, 4, loc=d.mean(), scale=sps.sem(d))
+        assert (r["ci_low"], r["ci_high"]) == pytest.approx((lo, hi), rel=1e-12)
         assert r["saving_ci_low"] == pytest.approx(1 - np.exp(hi), rel=1e-12)
         assert r["saving_ci_high"] == pytest.approx(1 - np.exp(lo), rel=1e-12)
         w = sps.wilcoxon(m["assisted"], m["unassisted"], method="exact")
