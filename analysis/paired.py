@@ -12,6 +12,10 @@ assisted. On the differences d_i (assisted − unassisted):
   0.05 with five subjects, whatever the data;
 - sensitivity power: the smallest |d_z| a two-sided paired t test at α = 0.05 detects with 80 %
   power at this n, and the n needed for the observed |d_z| (statsmodels ``TTestPower``).
+
+Why not statsmodels' ``multipletests(..., method="holm")`` for Holm's correction: it runs a full
+garbage collection on every call (0.1 s each in a loaded process); :func:`holm` is the same
+arithmetic in five lines, held to ``multipletests`` by the tests.
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@ Baselines, measured in the same run on the first trials: rosbags' own per-messag
 the message dataclass, ``serialize_cdr`` / ``serialize_ros1``, then the container library's
 per-message write: ``mcap.writer.Writer.add_message``, ``rosbags.rosbag1.Writer.write``,
 ``rosbags.rosbag2.Writer.write``), and for MCAP also the library's bare ``add_message`` loop fed
-with already serialised bytes (the container cost alone).
+with already serialised bytes (the container cost alone). ``LogWriter``'s ROS 1 bags are written
+by ``rosbags.rosbag1.Writer`` too (issue 30), so the bag ratio is the serialisers' alone.
 
 Prints ``bench: <name> = <value> <unit>`` lines: wall-clock rates, and rates over the process's
 CPU time (the writer is single-threaded; on a shared machine the CPU-time rate is the stable

@@ -14,6 +14,14 @@ when numpy loads, so the variables are set before a worker process is spawned (D
 does by default for the three BLAS ones) and again in the worker's environment. Workers of an
 existing cluster are started by someone else: start them with ``--nthreads 1`` and the variables
 of :data:`PINNED_ENV`.
+
+Why not ``distributed.Client(...)`` at each call site: a bare ``Client()`` starts a
+``LocalCluster`` with the threads per worker it derives from the core count (2 per worker on 8
+cores) and no pinned thread pools (the oversubscription above); ``Client(address)`` waits for
+an unreachable scheduler as long as ``distributed.comm.timeouts.connect`` says (30 s by
+default) and raises Dask's own errors, which name neither the address nor the stage. This
+helper is the one place the workers are pinned, the time-out is applied
+(:data:`CONNECT_TIMEOUT_S`) and a failure becomes the caller's error.
 """
 
 from __future__ import annotations

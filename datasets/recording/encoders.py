@@ -4,6 +4,13 @@ Each function serialises ``n`` messages of one type at once into an ``(n, length
 array (see :mod:`datasets.recording.rows`); the rows are byte-for-byte what rosbags'
 ``serialize_cdr`` / ``serialize_ros1`` give for the same message (the tests check this with
 random messages). Field order follows the message definitions of ROS 2 Humble and ROS 1 Noetic.
+
+Why not rosbags' ``serialize_cdr`` / ``serialize_ros1`` per message: building a message
+object and serialising it one at a time costs microseconds per message. ``bench/bench_write.py``
+(4 trials of 10 s, 109 k messages, on a shared two-core machine, issue 30): the ``bag`` format,
+these encoders with rosbags' own ``rosbag1.Writer``, wrote 197 k messages/s of CPU against
+41 k/s for rosbags' per-message serialise and the same writer (4.8×); MCAP 323 k/s against
+37 k/s.
 """
 
 from __future__ import annotations

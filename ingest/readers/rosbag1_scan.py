@@ -7,6 +7,12 @@ before the damage are still whole: ``header_len, header, data_len, data``, the h
 connection records (op 7: topic, type, message definition) and message data records (op 2:
 connection id and time). This scanner reads them in file order until the bytes end or stop
 making sense; a chunk that does not decompress is skipped and reported.
+
+Why not rosbags' ``rosbag1.Reader``: it opens a bag by its index (the bag header's
+``index_pos``, then the connection and chunk-info records), so a bag without one is refused as
+a whole (``ReaderError``, nothing read) rather than read up to the damage; rosbags has no
+scan-from-the-start mode. Indexed bags are still read by rosbags
+(:mod:`ingest.readers.rosbag_readers`); this scan runs only where the index is gone.
 """
 
 from __future__ import annotations
