@@ -496,3 +496,36 @@ def test_file_order_is_the_stable_time_merge_of_the_write_calls(calls, chunk_siz
     expected.sort()
     assert got == [(t, call) for t, call, _ in expected]
     assert stats.message_count == len(expected)
+
+
+@pytest.mark.parametrize(("compression", "chunk_size"), [(None, 1 << 20), ("bz2", 20_000)])
+def test_ros1_bags_ingest_to_the_tables_of_the_same_trials_as_mcap(
+    tmp_path, compression, chunk_size
+):
+    """Issue 30 (the bag writer is rosbags'): trials recorded as a ROS 1 bag and as an MCAP
+    ingest to the same frames, events and configurations, byte for byte (the trials and report
+    tables name the file and its format)."""
+    from preshape.ingest.run import ingest_paths
+    from preshape.ingest.topicmap import load_topic_map
+    from tests.ingest.fixtures import TrialSpec, write_log
+
+    specs = [
+        TrialSpec("S01-test-000", n_frames=300, target="knob", trial_index=4, seed=21),
+        TrialSpec("S01-compare-001", n_frames=200, phase="compare", mode="unassisted",
+                  target="plate", change_to="knob", change_frame=50, completed=False, trial_index=5,
+                  seed=22, t0_ns=1_700_000_010_000_000_000),
+    ]  # fmt: skip
+    write_log(tmp_path / "mcap" / "s.mcap", specs, "mcap")
+    write_log(tmp_path / "bag" / "s.bag", specs, "bag", compression=compression,
+              chunk_size=chunk_size)  # fmt: skip
+    tables = {}
+    for fmt in ("mcap", "bag"):
+        out = tmp_path / f"tables_{fmt}"
+        summary = ingest_paths([tmp_path / fmt], out, load_topic_map("default"), progress=False)
+        assert summary.all_ingested, summary.files
+        tables[fmt] = {
+            name: (out / f"{name}.parquet").read_bytes()
+            for name in ("frames", "events", "configurations")
+        }
+    assert tables["bag"] == tables["mcap"]
+    assert len(tables["bag"]["frames"]) > 1000
