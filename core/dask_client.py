@@ -1,4 +1,4 @@
-"""One way to get a Dask client, for every stage that runs work on Dask (``replay``, ``sweeps``).
+"""One way to get a Dask client: the Dask executor of :mod:`preshape.executors` (every stage).
 
 :func:`dask_client` either starts a ``LocalCluster`` of single-threaded worker processes or
 connects, with a time-out, to an existing scheduler by address; a failure to do either is raised
