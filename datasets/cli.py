@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from preshape.cli import positive_int, worker_count
+from preshape.executors import EXECUTORS
 
 __all__ = ["add_arguments", "run"]
 
@@ -31,9 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="study seed (default: the file's)")
     parser.add_argument(
         "--executor",
-        choices=["sequential", "processes", "dask"],
-        default="sequential",
-        help="how the lockstep batches run (results are identical)",
+        choices=EXECUTORS,
+        default=None,
+        help="how the lockstep batches run (default: sequential; results are identical)",
     )
     parser.add_argument(
         "--workers",

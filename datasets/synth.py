@@ -49,6 +49,7 @@ from preshape.datasets.startposes import sample_design_start_poses
 from preshape.datasets.study import Study, TrialSpec
 from preshape.datasets.trial_log import TOPICS, TrialTimes, record_trial
 from preshape.datasets.write_behind import WriteBehind
+from preshape.executors import AnyExecutor, ExecutorOptions, executor_options, open_executor
 from preshape.io import (
     OutputPathError,
     atomic_dir,
@@ -59,7 +60,7 @@ from preshape.io import (
 )
 from preshape.model import GaussianHMM, GraspConfigurations
 from preshape.replay.errors import ReplayError
-from preshape.replay.executors import EngineFactory, Finish, ProcessPool, iter_trials
+from preshape.replay.executors import EngineFactory, Finish, iter_trials
 from preshape.replay.omni import MASTER_TO_WMRA
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
 from preshape.replay.wmra import WMRA
@@ -201,11 +202,9 @@ def operator_rows(
 class _ExecutorOptions(TypedDict):
     """How :func:`_run_phase` runs its trials; the same for both phases of a study."""
 
-    executor: str
-    workers: int | None
-    scheduler: str | None
+    options: ExecutorOptions
     chunk_size: int | None
-    pool: ProcessPool | None
+    pool: AnyExecutor
 
 
 #: trials per lockstep batch at most: a batch's record is its trials' frames, so a large study
@@ -227,13 +226,11 @@ def _run_phase(
     prep: Prepared,
     study: Study,
     *,
-    executor: str,
-    workers: int | None,
-    scheduler: str | None,
+    options: ExecutorOptions,
     chunk_size: int | None,
     progress: Progress | None,
+    pool: AnyExecutor,
     finish: Finish | None = None,
-    pool: ProcessPool | None = None,
 ) -> Iterator[tuple[TrialSpec, TrialResult]]:
     """The phase's trials and their results, batch by batch as the batches end."""
     if not specs:
@@ -246,16 +243,13 @@ def _run_phase(
     trials = prep.closed_loop_trials(ordered, study)
     if chunk_size:
         size = chunk_size
-    elif executor == "sequential":
+    elif not options.parallel:
         size = _SEQUENTIAL_BATCH
     else:
-        size = -(-len(trials) // (2 * (workers or os.cpu_count() or 1)))
+        size = -(-len(trials) // (2 * (options.workers or os.cpu_count() or 1)))
     results = iter_trials(
         factory,
         trials,
-        executor=executor,
-        workers=workers,
-        scheduler=scheduler,
         chunk_size=min(size, _MAX_BATCH),
         operator_factory=prep.operators,
         progress=progress,
@@ -425,7 +419,7 @@ def start_poses(
 def simulate(
     study: Study,
     *,
-    executor: str = "sequential",
+    executor: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
     chunk_size: int | None = None,
@@ -439,10 +433,10 @@ def simulate(
 
     Args:
         study: the protocol.
-        executor: ``sequential`` | ``processes`` | ``dask`` (``replay.run_trials``).
+        executor: one of :data:`preshape.executors.EXECUTORS` (default: ``dask`` with a
+            ``scheduler``, else ``sequential``); both phases run on the one executor.
         workers: worker count for the parallel executors.
-        scheduler: a Dask scheduler's address (``tcp://host:8786``): run there (implies the
-            Dask executor).
+        scheduler: a Dask scheduler's address (``tcp://host:8786``): run there.
         chunk_size: trials per lockstep batch (default: batches of 64 when sequential, else a
             phase split in 2 × workers batches; at most 256).
         engine_overrides: ``EngineConfig`` fields to change (tests: absurd scaling factors).
@@ -460,20 +454,18 @@ def simulate(
         The run, in memory (results without frames where a ``sink`` took them).
 
     Raises:
-        DatasetError: no start pose, or no training data.
+        DatasetError: no start pose, or no training data; bad executor options, or no pool
+            or cluster.
     """
     t_begin = time.perf_counter()
     prep = prepared if prepared is not None else prepare(study, engine_overrides=engine_overrides)
     specs, conf, cfg = prep.specs, prep.configurations, prep.engine_config
-    # both phases run on one pool of local workers: the test phase reuses the training
-    # phase's workers (and the pipeline they imported) while the HMM is fitted here
-    local = executor == "processes" and not scheduler
+    options = executor_options(executor, workers, scheduler, error=DatasetError)
+    # both phases run on one executor: the test phase reuses the training phase's workers
+    # (and the pipeline they imported) while the HMM is fitted here
     with contextlib.ExitStack() as stack:
-        pool = stack.enter_context(ProcessPool(workers)) if local else None
-        opts: _ExecutorOptions = {
-            "executor": "dask" if scheduler else executor, "workers": workers,
-            "scheduler": scheduler, "chunk_size": chunk_size, "pool": pool,
-        }  # fmt: skip
+        pool = stack.enter_context(open_executor(options, error=DatasetError))
+        opts: _ExecutorOptions = {"options": options, "chunk_size": chunk_size, "pool": pool}
         train_specs = [s for s in specs if s.phase == "train"]
         results: dict[str, TrialResult] = {}
         for spec, r in _run_phase(
@@ -803,7 +795,7 @@ def synthesize(
     *,
     fmt: str | None = None,
     layout: str | None = None,
-    executor: str = "sequential",
+    executor: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
     chunk_size: int | None = None,
@@ -859,6 +851,7 @@ def synthesize(
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DatasetError(f"{out}: cannot create its parent folder ({exc})") from None
+    options = executor_options(executor, workers, scheduler, error=DatasetError, prefix="--")
     t0 = time.perf_counter()
     n = len(study.trials())
     run_options: dict[str, Any] = {
@@ -878,18 +871,18 @@ def synthesize(
 
                 with contextlib.ExitStack() as stack:
                     behind: WriteBehind[tuple[dict[str, str], dict[str, int]]] | None = None
-                    if executor == "sequential" and (workers or 1) > 1:
+                    if not options.parallel and (workers or 1) > 1:
                         behind = stack.enter_context(WriteBehind(logs, "write_trial"))
                     # with local worker processes each writes the logs of the trials it ran
                     # (a Dask cluster's workers may not share this file system)
-                    where_run = executor == "processes" and not scheduler
+                    where_run = options.local_processes
                     by_id = {s.trial_id: s for s in prep.specs}
 
                     def finish(hmm: GaussianHMM | None) -> _LogWhereRun:
                         return _LogWhereRun(logs, by_id, None if hmm is None else hmm.to_json())
 
                     def sink(spec: TrialSpec, result: TrialResult, hmm: GaussianHMM | None) -> None:
-                        if where_run:
+                        if where_run and "files" in result.outputs:  # not when its worker was lost
                             logs.merge(result.outputs["files"], result.outputs["counts"])
                             return
                         model = None if hmm is None else hmm.to_json()

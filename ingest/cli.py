@@ -17,6 +17,7 @@ import sys
 from typing import TYPE_CHECKING
 
 from preshape.cli import worker_count
+from preshape.executors import EXECUTORS
 from preshape.ingest.errors import IngestError
 from preshape.text import for_terminal
 
@@ -43,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--verbose", action="store_true", help="one line per log, also the ok ones")
     parser.add_argument(
         "--executor",
-        choices=("sequential", "processes", "dask"),
+        choices=EXECUTORS,
         default=None,
         help="how logs are read (default: processes with --workers > 1, dask with --scheduler)",
     )

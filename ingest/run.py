@@ -7,8 +7,13 @@ renamed when complete. A log whose part exists is not read again (``skipped``). 
 from the parts in the order of the logs' relative paths (deterministic row order; frames keep
 one row group per trial), each written to a temporary file and renamed, ``trials.parquet``
 last (it is the stage's make target). One bad log never stops the others unless ``strict``. Logs
-are read in parallel with ``executor`` ``processes`` or ``dask`` (:mod:`ingest.parallel`); the
-tables do not depend on it.
+are read ahead in parallel with a parallel executor of :mod:`preshape.executors` (``processes``
+or ``dask``, whose workers must see the logs and the table folder at the same paths), one task
+per log (:func:`_ingest_job`: read, decode, segment, align, write the part under a temporary name,
+rename it); the loop takes their outcomes in the logs' order. The tables do not depend on the
+executor, the number of workers or the order the tasks finish in: a part is a function of its
+log alone. A log whose worker fails (killed, a lost connection) is that log's failure, reported
+like a log that cannot be read.
 """
 
 from __future__ import annotations
@@ -30,11 +35,19 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from preshape.arrow import int64_column, repeated_string, string_column, table_from_rows
+from preshape.executors import (
+    PROCESSES,
+    SEQUENTIAL,
+    ExecutorOptions,
+    Outcome,
+    executor_options,
+    open_executor,
+    stream,
+)
 from preshape.ingest.detect import LogSource, Problem, discover
 from preshape.ingest.errors import IngestError
 from preshape.ingest.limits import check_environment
 from preshape.ingest.logfile import LogResult, ingest_log
-from preshape.ingest.parallel import choose_executor, iter_jobs
 from preshape.ingest.parts import PartFrames, PartWriter, is_complete_part, read_part_table
 from preshape.io import OutputPathError, atomic_path, atomic_write_json, file_sha256, output_dir
 from preshape.tables import CONFIGURATIONS, EVENTS, INGEST_REPORT, TRIALS, frames_schema
@@ -44,7 +57,7 @@ if TYPE_CHECKING:
 
     from preshape.ingest.topicmap import TopicMap
 
-__all__ = ["INGEST_VERSION", "Executor", "IngestSummary", "ingest_paths"]
+__all__ = ["INGEST_VERSION", "IngestJob", "IngestSummary", "ingest_paths"]
 
 #: bump when the tables a log gives change, so cached parts are not reused
 INGEST_VERSION = "ingest-2"  # 2: the trials design columns (pair_id, start errors, onset)
@@ -475,30 +488,46 @@ def _is_cached(cached: dict[str, str] | None, key: str, part: Path) -> bool:
     return cached is not None and cached.get("key") == key and is_complete_part(part)
 
 
-@dataclass(frozen=True)
-class Executor:
-    """How the logs are read: ``sequential`` (in turn, here), ``processes`` or ``dask``
-    (:mod:`ingest.parallel`), with the worker count and the Dask scheduler's address."""
+#: the arguments of one log's task: source, relative path, content hash, part folder, topic
+#: map, study name
+IngestJob = tuple[LogSource, str, str, Path, "TopicMap", "str | None"]
 
-    name: str = "sequential"
-    workers: int | None = None
-    scheduler: str | None = None
+
+def _ingest_job(job: IngestJob) -> FileOutcome:
+    """One log's task (in a worker)."""
+    return _ingest_one(*job)
+
+
+def _job_name(job: IngestJob) -> str:
+    return str(job[0].path)
+
+
+def _job_outcome(outcome: Outcome[IngestJob, FileOutcome]) -> FileOutcome:
+    """The log's outcome, or its failure when its task did not return one."""
+    if outcome.ok and outcome.value is not None:
+        return outcome.value
+    return FileOutcome(outcome.item[1], outcome.item[0].format, "failed", outcome.failure())
+
+
+def _read_jobs(jobs: list[IngestJob], run: ExecutorOptions) -> Iterator[FileOutcome]:
+    """The outcomes of ``jobs``, in order, every job submitted at once (a job's result is a
+    part on disk: only its small outcome comes back)."""
+    with open_executor(run, error=IngestError, tasks=len(jobs)) as pool:
+        for outcome in stream(pool, _ingest_job, jobs, window=len(jobs), name=_job_name):
+            yield _job_outcome(outcome)
 
 
 class _Ahead:
     """The logs read by workers while the loop takes the parts in order: :meth:`get` waits
-    for a log's outcome (keeping those that finish first), so the loop, and the frames
-    written as it goes (:class:`_StreamedFrames`), keep pace with the workers."""
+    for a log's outcome, so the loop, and the frames written as it goes
+    (:class:`_StreamedFrames`), keep pace with the workers."""
 
     def __init__(
-        self,
-        rels: list[str],
-        outcomes: Iterator[tuple[int, FileOutcome]] | None,
-        on_done: Callable[[int], None],
+        self, jobs: list[IngestJob], run: ExecutorOptions, on_done: Callable[[int], None]
     ) -> None:
-        self._rels = rels
-        self._jobs = set(rels)
-        self._outcomes = outcomes
+        self._rels = [job[1] for job in jobs]
+        self._jobs = set(self._rels)
+        self._outcomes = _read_jobs(jobs, run) if jobs else None
         self._done: dict[str, FileOutcome] = {}
         self._on_done = on_done
 
@@ -509,11 +538,11 @@ class _Ahead:
         """The outcome of ``rel`` once its worker is done; None if no worker reads it."""
         if rel not in self._jobs or self._outcomes is None:
             return None
-        while rel not in self._done:
-            i, outcome = next(self._outcomes)
-            self._done[self._rels[i]] = outcome
+        while rel not in self._done:  # in the jobs' order, which is the loop's
+            i = len(self._done)
+            self._done[self._rels[i]] = next(self._outcomes)
             self._on_done(i)
-        return self._done.pop(rel)
+        return self._done[rel]
 
     def close(self) -> None:
         """Shut the pool or cluster down (logs not started are not read)."""
@@ -528,14 +557,14 @@ def _read_ahead(
     state: Path,
     topic_map: TopicMap,
     study: str,
-    run: Executor,
+    run: ExecutorOptions,
     bar: tqdm,
 ) -> _Ahead:
     """With a parallel executor, start reading every log whose part is not cached, all at once,
     for the loop that takes the parts in order; sequentially, nothing (each log is then read
     in its turn, so ``strict`` stops at the first one that fails)."""
-    jobs = []
-    if run.name != "sequential":
+    jobs: list[IngestJob] = []
+    if run.parallel:
         for rel, entry in entries:
             if isinstance(entry, LogSource):
                 sha, key = keys[rel]
@@ -543,8 +572,7 @@ def _read_ahead(
                 if not _is_cached(manifest.get(rel), key, part):
                     jobs.append((entry, rel, sha, part, topic_map, study))
     sizes = [sum(f.stat().st_size for f in job[0].files) for job in jobs]
-    outcomes = iter_jobs(jobs, run.name, run.workers, run.scheduler) if jobs else None
-    return _Ahead([job[1] for job in jobs], outcomes, lambda i: bar.update(sizes[i]))
+    return _Ahead(jobs, run, lambda i: bar.update(sizes[i]))
 
 
 def _load_manifest(path: Path) -> dict[str, dict[str, str]]:
@@ -589,7 +617,11 @@ def ingest_paths(
             in the environment that is not a whole number (:mod:`ingest.limits`).
     """
     check_environment()  # a bad limit is one error for the run, before any log is read
-    run = Executor(choose_executor(executor, workers, scheduler), workers, scheduler)
+    # one worker reads sequentially, more read in processes, unless an executor is named
+    default = PROCESSES if (workers or 1) > 1 else SEQUENTIAL
+    run = executor_options(
+        executor, workers, scheduler, error=IngestError, default=default, prefix="--"
+    )
     out_dir = Path(out)
     if out_dir.exists() and not out_dir.is_dir():
         raise IngestError(f"{out_dir}: cannot create the table folder (it is a file)")
@@ -609,7 +641,7 @@ def _ingest_locked(
     strict: bool,
     study: str | None,
     progress: bool,
-    run: Executor,
+    run: ExecutorOptions,
 ) -> IngestSummary:
     """:func:`ingest_paths` once the table folder is checked, made and locked."""
     # data/tables/<study>: the table folder is named after the study (Makefile convention)

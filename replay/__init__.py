@@ -17,7 +17,6 @@ if TYPE_CHECKING:
     from preshape.replay.engine import Engine
     from preshape.replay.executors import (
         EngineFactory,
-        ProcessPool,
         iter_trial_batches,
         iter_trials,
         run_trials,
@@ -40,7 +39,6 @@ if TYPE_CHECKING:
 _EXPORTS: dict[str, str] = {
     "Engine": "preshape.replay.engine",
     "EngineFactory": "preshape.replay.executors",
-    "ProcessPool": "preshape.replay.executors",
     "iter_trial_batches": "preshape.replay.executors",
     "iter_trials": "preshape.replay.executors",
     "run_trials": "preshape.replay.executors",
@@ -73,7 +71,6 @@ __all__ = [
     "Omni",
     "OpenLoopTrial",
     "OperatorView",
-    "ProcessPool",
     "ReplayError",
     "StepInfo",
     "TrialResult",

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from preshape.cli import positive_int, worker_count
+from preshape.executors import EXECUTORS, executor_options
 from preshape.io import (
     OutputPathError,
     atomic_path,
@@ -38,7 +39,7 @@ from preshape.io import (
     safe_component,
 )
 from preshape.replay.errors import ReplayError
-from preshape.replay.executors import EXECUTORS, EngineFactory
+from preshape.replay.executors import EngineFactory
 from preshape.replay.resample import MASTER_ESTIMATORS
 from preshape.replay.types import DECODERS, MAX_SCALE, SCALING_MODES, EngineConfig, TrialResult
 from preshape.text import for_terminal
@@ -76,7 +77,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tables", required=True, type=Path, help="ingested tables directory")
     parser.add_argument("--model", required=True, type=Path, help="the HMM (hmm.json)")
     parser.add_argument("--out", required=True, type=Path, help="run directory to write")
-    parser.add_argument("--executor", choices=EXECUTORS, default="sequential")
+    parser.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default=None,
+        help="where the trials run (default: sequential; dask with --scheduler)",
+    )
     parser.add_argument("--workers", type=worker_count, default=None, help="worker processes")
     parser.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://…)")
     parser.add_argument(
@@ -419,7 +425,9 @@ def _meta(
     studies = sorted({str(i.get("study")) for i in infos if i.get("study")})
     return {
         "replay_mode": mode,
-        "executor": "dask" if args.scheduler else args.executor,
+        "executor": executor_options(
+            args.executor, args.workers, args.scheduler, error=ReplayError, prefix="--"
+        ).name,
         "workers": args.workers,
         "chunk_size": args.chunk_size,
         "config": config.to_dict(),

@@ -1,10 +1,12 @@
-"""Run many trials: sequentially, on local processes, or on Dask (DESIGN §6).
+"""Run many trials on any executor of :mod:`preshape.executors` (DESIGN §6).
 
-Trials are cut into chunks (default 32) that advance in lockstep inside one task; results come
-back in input order whatever the executor and worker count, and are bit-identical across them,
+Trials are cut into chunks (default 32) that advance in lockstep inside one task
+(:func:`run_chunk`), streamed in order by :func:`preshape.executors.stream`; results come back
+in input order whatever the executor and worker count, and are bit-identical across them,
 because each trial's numbers do not depend on the batch it ran in (see ``replay.engine``).
 A chunk that raises is retried trial by trial, so a bad trial is recorded as ``failed`` with
-its error while the others finish.
+its error while the others finish; a chunk whose worker was lost is recorded as ``failed`` for
+each of its trials, with the executor's error (the one rule of :mod:`preshape.executors`).
 
 Everything sent to a worker is picklable by construction: the engine travels as an
 :class:`EngineFactory` (the HMM as its canonical JSON, the configurations and config as plain
@@ -13,15 +15,15 @@ dicts), and closed-loop operators are built inside the task by ``operator_factor
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import itertools
-import multiprocessing
-from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from preshape.dask_client import bounded_workers, dask_client, error_text
+from preshape.dask_client import bounded_workers, error_text
+from preshape.executors import AnyExecutor, Outcome, executor_options, open_executor, stream
 from preshape.replay.errors import ReplayError
 from preshape.replay.types import (
     BatchOperator,
@@ -36,16 +38,12 @@ if TYPE_CHECKING:
     from preshape.replay.engine import Engine
 
 __all__ = [
-    "EXECUTORS",
     "EngineFactory",
-    "ProcessPool",
     "iter_trial_batches",
     "iter_trials",
     "run_chunk",
     "run_trials",
 ]
-
-EXECUTORS = ("sequential", "processes", "dask")
 
 Trial = OpenLoopTrial | ClosedLoopTrial
 OperatorFactory = Callable[[list[ClosedLoopTrial]], BatchOperator]
@@ -168,10 +166,8 @@ class _Checked:
     """The trials of every batch checked as a batch is drawn (:func:`_check`), and across
     batches: one kind of trial, and no trial id twice."""
 
-    def __init__(
-        self, executor: str, chunk_size: int, replay_mode: str, operator_factory: Any
-    ) -> None:
-        self.args = (executor, chunk_size, replay_mode, operator_factory)
+    def __init__(self, chunk_size: int, replay_mode: str, operator_factory: Any) -> None:
+        self.args = (chunk_size, replay_mode, operator_factory)
         self.kind: type | None = None
         self.seen: set[str] = set()
 
@@ -187,18 +183,15 @@ class _Checked:
                 if t.trial_id in self.seen:
                     raise ReplayError(f"trials: duplicate trial ids {[t.trial_id]}")
                 self.seen.add(t.trial_id)
-            yield from _chunks(batch, int(self.args[1]))
+            yield from _chunks(batch, int(self.args[0]))
 
 
 def _check(
     trials: Sequence[Trial],
-    executor: str,
     chunk_size: int,
     replay_mode: str,
     operator_factory: OperatorFactory | None,
 ) -> None:
-    if executor not in EXECUTORS:
-        raise ReplayError(f"executor: expected one of {EXECUTORS}, got {executor!r}")
     if int(chunk_size) != chunk_size or chunk_size < 1:
         raise ReplayError(f"chunk_size: expected an integer ≥ 1, got {chunk_size!r}")
     kinds = {type(t) for t in trials}
@@ -222,7 +215,7 @@ def iter_trials(
     engine_factory: Callable[[], Engine],
     trials: Sequence[Trial],
     *,
-    executor: str = "sequential",
+    executor: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
     chunk_size: int = 32,
@@ -230,7 +223,7 @@ def iter_trials(
     replay_mode: str = "fidelity",
     progress: Callable[[int], None] | None = None,
     finish: Finish | None = None,
-    pool: ProcessPool | None = None,
+    pool: AnyExecutor | None = None,
 ) -> Iterator[TrialResult]:
     """Run trials and yield their results in input order, as soon as each is ready in order.
 
@@ -238,11 +231,10 @@ def iter_trials(
         engine_factory: a picklable zero-argument callable returning the engine (e.g. an
             :class:`EngineFactory`).
         trials: all open-loop or all closed-loop trials.
-        executor: ``"sequential"``, ``"processes"`` (a local process pool, forkserver start)
-            or ``"dask"`` (a ``LocalCluster`` of ``workers`` single-threaded processes, or the
-            cluster at ``scheduler``).
+        executor: one of :data:`preshape.executors.EXECUTORS` (default: ``dask`` with a
+            ``scheduler``, else ``sequential``).
         workers: number of worker processes (default: the CPU count).
-        scheduler: Dask scheduler address (``tcp://host:8786``); implies ``executor="dask"``.
+        scheduler: Dask scheduler address (``tcp://host:8786``).
         chunk_size: trials per task (advanced in lockstep).
         operator_factory: closed loop: ``operator_factory(chunk_trials) -> BatchOperator``,
             picklable for the parallel executors.
@@ -253,15 +245,16 @@ def iter_trials(
             write a trial's log there and return the result without its frames, so that they
             never cross a process boundary. Picklable for the parallel executors; it must not
             depend on which process calls it, or the outputs would depend on the executor.
-        pool: with ``executor="processes"``, a :class:`ProcessPool` to run on (kept up
-            after the run; ``workers`` is then its size) instead of a pool made for this
-            run alone. Ignored by the other executors.
+            A trial whose worker was lost comes back failed, without ``finish``.
+        pool: an executor of :func:`preshape.executors.open_executor` to run on, kept up
+            after the run (a study's phases share one), instead of one made for this run
+            alone from ``executor``, ``workers`` and ``scheduler`` (then only checked).
 
     Yields:
         One :class:`TrialResult` per trial (``finish``'s, when given), in input order.
 
     Raises:
-        ReplayError: invalid arguments, or the executor itself failed (pool or cluster).
+        ReplayError: invalid arguments, or the executor could not start (pool or cluster).
     """
     yield from iter_trial_batches(
         engine_factory,
@@ -282,7 +275,7 @@ def iter_trial_batches(
     engine_factory: Callable[[], Engine],
     batches: Iterable[Sequence[Trial]],
     *,
-    executor: str = "sequential",
+    executor: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
     chunk_size: int = 32,
@@ -290,7 +283,7 @@ def iter_trial_batches(
     replay_mode: str = "fidelity",
     progress: Callable[[int], None] | None = None,
     finish: Finish | None = None,
-    pool: ProcessPool | None = None,
+    pool: AnyExecutor | None = None,
 ) -> Iterator[TrialResult]:
     """:func:`iter_trials` over trials that come in batches, drawn only as the run needs them.
 
@@ -300,165 +293,60 @@ def iter_trial_batches(
     batch is cut into chunks of ``chunk_size`` on its own (the results do not depend on the
     chunks). Arguments and errors as :func:`iter_trials`.
     """
-    if scheduler is not None:
-        executor = "dask"
-    checked = _Checked(executor, chunk_size, replay_mode, operator_factory)
-    chunks = checked.chunks(batches)
-    # 0 is refused, not read as "the default" (None); so is more than the machine runs
-    n_workers = bounded_workers(workers, error=ReplayError, below_one="≥ 1")
-    args = (replay_mode, operator_factory, finish)
-    if executor == "sequential":
-        for chunk in chunks:
-            results = run_chunk(engine_factory, chunk, *args)
+    options = executor_options(executor, workers, scheduler, error=ReplayError)
+    chunks = _Checked(chunk_size, replay_mode, operator_factory).chunks(batches)
+    task = functools.partial(
+        run_chunk, engine_factory, replay_mode=replay_mode,
+        operator_factory=operator_factory, finish=finish,
+    )  # fmt: skip
+    with contextlib.ExitStack() as stack:
+        if pool is None:
+            tasks = None
+            if options.parallel:
+                # a pool or cluster no larger than the work: the first chunks tell whether the
+                # work is smaller (0 workers is refused, not read as "the default")
+                n = bounded_workers(workers, error=ReplayError, below_one="≥ 1")
+                first = list(itertools.islice(chunks, n))
+                if not first:
+                    return
+                tasks = len(first) if len(first) < n else None
+                chunks = itertools.chain(first, chunks)
+            pool = stack.enter_context(open_executor(options, error=ReplayError, tasks=tasks))
+        for outcome in stream(pool, task, chunks, name=_chunk_name):
+            results = _results(outcome, replay_mode)
             if progress is not None:
                 progress(len(results))
             yield from results
-        return
-    # a pool or cluster no larger than the work: the first chunks tell whether it is smaller
-    first = list(itertools.islice(chunks, n_workers))
-    if not first:
-        return
-    todo = itertools.chain(first, chunks)
-    if executor == "processes":
-        size = min(n_workers, len(first))
-        yield from _iter_processes(engine_factory, todo, args, size, progress, pool)
-        return
-    size = min(n_workers, len(first))
-    yield from _iter_dask(engine_factory, todo, args, size, scheduler, progress)
 
 
-def _iter_in_order(
-    submit: Callable[[list[Trial]], Any],
-    result: Callable[[Any], list[TrialResult]],
-    chunks: Iterable[list[Trial]],
-    in_flight: int,
-    progress: Callable[[int], None] | None,
-) -> Iterator[TrialResult]:
-    """Keep ``in_flight`` chunks submitted; yield results in chunk order."""
-    pending: deque[Any] = deque()
-    todo = iter(chunks)
-    for chunk in todo:
-        pending.append(submit(chunk))
-        if len(pending) >= in_flight:
-            break
-    while pending:
-        results = result(pending.popleft())
-        nxt = next(todo, None)
-        if nxt is not None:
-            pending.append(submit(nxt))
-        if progress is not None:
-            progress(len(results))
-        yield from results
+def _chunk_name(chunk: list[Trial]) -> str:
+    return f"trials {chunk[0].trial_id}..{chunk[-1].trial_id}"
 
 
-class ProcessPool:
-    """The processes executor's pool of local worker processes (forkserver start), to keep up
-    across several runs: a study's phases, each a run of :func:`iter_trials`, then share
-    one pool instead of starting (and importing the pipeline in) new workers for each.
-
-    Workers start as the first tasks are submitted, at most ``workers`` of them. Results do
-    not depend on the pool: a task carries its engine, trials and operator.
-
-    Use as a context manager (the workers stop on exit), and pass it as ``pool=`` to
-    :func:`iter_trials` with ``executor="processes"``.
-
-    Args:
-        workers: the most worker processes (≥ 1 and at most
-            :func:`preshape.dask_client.max_workers`; default: the CPU count).
-
-    Raises:
-        ReplayError: a worker count out of range, or the pool could not be made.
-    """
-
-    def __init__(self, workers: int | None = None) -> None:
-        self.workers = bounded_workers(workers, error=ReplayError, below_one="≥ 1")
-        method = (
-            "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-        )
-        try:
-            self.pool = ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=multiprocessing.get_context(method)
-            )
-        except (OSError, ValueError) as exc:
-            raise ReplayError(f"processes executor: could not start the pool ({exc})") from exc
-
-    def __enter__(self) -> ProcessPool:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _iter_processes(
-    engine_factory: Callable[[], Engine],
-    chunks: Iterable[list[Trial]],
-    args: tuple[str, OperatorFactory | None, Finish | None],
-    n_workers: int,
-    progress: Callable[[int], None] | None,
-    shared: ProcessPool | None = None,
-) -> Iterator[TrialResult]:
-    """The results of ``chunks`` run on ``shared``, or on a pool of ``n_workers`` made (and
-    stopped) here."""
-
-    def get(fut: Future[list[TrialResult]]) -> list[TrialResult]:
-        try:
-            return fut.result()
-        except Exception as exc:
-            raise ReplayError(f"processes executor: a worker failed ({error_text(exc)})") from exc
-
-    def run(pool: ProcessPool) -> Iterator[TrialResult]:
-        yield from _iter_in_order(
-            lambda c: pool.pool.submit(run_chunk, engine_factory, c, *args),
-            get,
-            chunks,
-            2 * pool.workers,
-            progress,
-        )
-
-    if shared is not None:
-        yield from run(shared)
-        return
-    with ProcessPool(n_workers) as pool:
-        yield from run(pool)
-
-
-def _iter_dask(
-    engine_factory: Callable[[], Engine],
-    chunks: Iterable[list[Trial]],
-    args: tuple[str, OperatorFactory | None, Finish | None],
-    n_workers: int,
-    scheduler: str | None,
-    progress: Callable[[int], None] | None,
-) -> Iterator[TrialResult]:
-    def get(fut: Any) -> list[TrialResult]:
-        try:
-            return fut.result()
-        except Exception as exc:
-            raise ReplayError(f"dask executor: a task failed ({error_text(exc)})") from exc
-
-    with dask_client(n_workers, scheduler, error=ReplayError) as client:
-        n_slots = sum(client.nthreads().values()) or n_workers
-        yield from _iter_in_order(
-            lambda c: client.submit(run_chunk, engine_factory, c, *args, pure=False),
-            get,
-            chunks,
-            2 * n_slots,
-            progress,
-        )
+def _results(
+    outcome: Outcome[list[Trial], list[TrialResult]], replay_mode: str
+) -> list[TrialResult]:
+    """A chunk's results; each of its trials ``failed`` with the error when its task failed."""
+    if outcome.ok and outcome.value is not None:
+        return outcome.value
+    chunk = outcome.item
+    mode = "closed-loop" if isinstance(chunk[0], ClosedLoopTrial) else replay_mode
+    error = f"worker lost: {outcome.error}" if outcome.lost else str(outcome.error)
+    return [TrialResult.failed(t.trial_id, mode, error, t.seed) for t in chunk]
 
 
 def run_trials(
     engine_factory: Callable[[], Engine],
     trials: Sequence[Trial],
     *,
-    executor: str = "sequential",
+    executor: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
     chunk_size: int = 32,
     operator_factory: OperatorFactory | None = None,
     replay_mode: str = "fidelity",
     progress: Callable[[int], None] | None = None,
-    pool: ProcessPool | None = None,
+    pool: AnyExecutor | None = None,
 ) -> list[TrialResult]:
     """All results of :func:`iter_trials` as a list, in input order."""
     return list(

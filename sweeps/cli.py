@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from preshape.cli import worker_count
+from preshape.executors import EXECUTORS
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.results import sweep_status
 from preshape.sweeps.spec import load_sweep
@@ -44,9 +45,9 @@ def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
     """Where the runs go and how far they are: shared by ``preshape sweep`` and ``sensitivity``."""
     parser.add_argument(
         "--executor",
-        choices=("dask", "sequential"),
-        default="dask",
-        help="dask (default: a LocalCluster, or --scheduler) or sequential (one process)",
+        choices=EXECUTORS,
+        default=None,
+        help="where the tasks run (default: dask, a LocalCluster or --scheduler)",
     )
     parser.add_argument(
         "--workers",

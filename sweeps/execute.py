@@ -1,11 +1,12 @@
-"""Run a sweep's tasks sequentially or on Dask, writing each task's rows as it finishes.
+"""Run a sweep's tasks on any executor of :mod:`preshape.executors`, writing each task's rows
+as it finishes (in the plan's order: :func:`preshape.executors.stream`).
 
 The task function is pluggable: any importable ``fn(context, task) -> pyarrow.Table`` whose
 rows conform to :data:`~preshape.sweeps.results.RESULTS` (the closed- and open-loop runners, or
-a toy function in the tests). ``context`` is shipped to every worker once (``scatter``, not
-once per task). A task that raises is recorded as failed rows carrying the error, on the worker
-itself, so one bad point never stops the others; a worker that dies mid-task is recorded the
-same way by the client.
+a toy function in the tests). ``context`` is shipped to every Dask worker once (``scatter``,
+not once per task). A task that raises, or whose worker dies, is recorded as failed rows
+carrying the error (the one rule of :mod:`preshape.executors`), so one bad point never stops
+the others.
 
 Results do not depend on the executor, the number of workers or the completion order: rows are
 keyed by (point hash, trial) and each trial's randomness by its trial index.
@@ -13,26 +14,22 @@ keyed by (point hash, trial) and each trial's randomness by its trial index.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import pyarrow as pa
 from tqdm import tqdm
 
-from preshape.dask_client import bounded_workers, dask_client, error_text
+from preshape.executors import SEQUENTIAL, Outcome, executor_options, open_executor, stream
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.results import failed_rows, write_task_result
 from preshape.sweeps.tasks import Task
 
-if TYPE_CHECKING:
-    from dask.distributed import Client
-
-__all__ = ["EXECUTORS", "ExecSummary", "TaskFn", "execute", "run_guarded"]
-
-EXECUTORS = ("sequential", "dask")
+__all__ = ["ExecSummary", "TaskFn", "execute"]
 
 TaskFn = Callable[[Mapping[str, Any], Task], pa.Table]
 
@@ -47,12 +44,12 @@ class ExecSummary:
         trials_failed: trials with status ``failed``.
         interrupted: stopped before every task was written (``stop_after`` or Ctrl-C).
         elapsed_s: wall time of the execution, including cluster start-up.
-        workers: number of Dask workers used (0 when sequential).
-        startup_s: of ``elapsed_s``, the time to start (or connect to) the cluster and ship
-            the context, before the first task was submitted.
-        worker_cpu_s: CPU seconds the Dask workers spent after start-up (0 when sequential);
-            compared with ``workers × (elapsed_s − startup_s)`` it shows how much of the
-            machine the workers actually got.
+        workers: number of parallel workers used (0 when sequential).
+        startup_s: of ``elapsed_s``, the time to start (or connect to) the pool or cluster and
+            ship the context, before the first task was submitted.
+        worker_cpu_s: CPU seconds the Dask workers spent after start-up (NaN where not
+            measured: sequential, local processes); compared with ``workers × (elapsed_s −
+            startup_s)`` it shows how much of the machine the workers actually got.
     """
 
     tasks: int
@@ -62,48 +59,25 @@ class ExecSummary:
     elapsed_s: float
     workers: int
     startup_s: float = 0.0
-    worker_cpu_s: float = 0.0
+    worker_cpu_s: float = float("nan")
 
     @property
     def worker_utilisation(self) -> float:
-        """Share of the workers' wall time they spent on a CPU (NaN when sequential)."""
+        """Share of the workers' wall time they spent on a CPU (NaN where not measured)."""
         wall = self.workers * (self.elapsed_s - self.startup_s)
         return self.worker_cpu_s / wall if self.workers and wall > 0 else float("nan")
 
     def summary(self, name: str) -> str:
         """One line for the terminal."""
         rate = (self.trials_ok + self.trials_failed) / self.elapsed_s if self.elapsed_s else 0.0
-        where = (
-            f"{self.workers} Dask worker(s), {100 * self.worker_utilisation:.0f}% busy"
-            if self.workers
-            else "sequential"
-        )
+        busy = self.worker_utilisation
+        where = f"{self.workers} worker(s)" if self.workers else "one process"
+        where += f", {100 * busy:.0f}% busy" if math.isfinite(busy) else ""
         stop = ", interrupted (re-run to resume)" if self.interrupted else ""
         return (
             f"sweep {name}: {self.tasks} task(s), {self.trials_ok} ok, {self.trials_failed} "
             f"failed in {self.elapsed_s:.1f} s ({rate:.1f} trials/s, {where}){stop}"
         )
-
-
-def run_guarded(fn: TaskFn, context: Mapping[str, Any], task: Task) -> pa.Table:
-    """Run ``fn`` on one task; if it raises, return failed rows that carry the error.
-
-    This runs on the worker, so the error text is all that crosses the network.
-    """
-    kind = str(context.get("kind", ""))
-    seed = int(context.get("seed", 0))
-    try:
-        table = fn(context, task)
-    except Exception as exc:
-        return failed_rows(
-            task.point.hash, task.trials, kind=kind, seed=seed, error=error_text(exc)
-        )
-    return table
-
-
-def _worker_cpu_s(client: Client) -> float:
-    """Total CPU seconds the workers' processes have used so far."""
-    return float(sum(client.run(time.process_time).values()))
 
 
 def _record(out: Path, task: Task, table: pa.Table, kind: str, seed: int) -> tuple[int, int]:
@@ -117,18 +91,32 @@ def _record(out: Path, task: Task, table: pa.Table, kind: str, seed: int) -> tup
     return ok, len(status) - ok
 
 
+def _table(outcome: Outcome[Task, pa.Table], kind: str, seed: int) -> pa.Table:
+    """A task's rows: its function's, or failed rows carrying the error."""
+    if outcome.ok and outcome.value is not None:
+        return outcome.value
+    task = outcome.item
+    error = f"worker lost: {outcome.error}" if outcome.lost else str(outcome.error)
+    return failed_rows(task.point.hash, task.trials, kind=kind, seed=seed, error=error)
+
+
+def _task_name(task: Task) -> str:
+    return str(task.key)
+
+
 def execute(
     tasks: Sequence[Task],
     fn: TaskFn,
     context: Mapping[str, Any],
     out: str | Path,
     *,
-    executor: str = "sequential",
+    executor: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
     stop_after: int | None = None,
     progress: bool = True,
     name: str = "sweep",
+    default: str = SEQUENTIAL,
 ) -> ExecSummary:
     """Run ``tasks`` and write each one's rows under ``out/results`` as soon as it finishes.
 
@@ -137,83 +125,54 @@ def execute(
         fn: the task function, importable by the workers (module-level).
         context: what every task needs besides its own point and trials; JSON-like values.
         out: the sweep's output directory.
-        executor: ``sequential`` (in this process) or ``dask``.
-        workers: Dask ``LocalCluster`` workers (default: one per CPU); ignored with
-            ``scheduler``.
+        executor: one of :data:`preshape.executors.EXECUTORS` (default: ``dask`` with a
+            ``scheduler``, else ``default``).
+        workers: worker processes (default: one per CPU, no more than the tasks); ignored
+            with ``scheduler``.
         scheduler: address of an existing Dask scheduler (``tcp://HOST:PORT``).
         stop_after: stop after this many tasks have been written (a deliberate interruption,
             for tests and for splitting a long sweep over sessions).
         progress: show a progress bar (trials).
         name: the sweep's name, for the bar and the summary.
+        default: the executor when none is named.
 
     Raises:
         SweepError: unknown executor, ``workers`` < 1 or above
-            :func:`preshape.dask_client.max_workers`, or the Dask cluster could not be
-            started or reached (names the scheduler's address).
+            :func:`preshape.dask_client.max_workers`, or the pool or Dask cluster could not
+            be started or reached (names the scheduler's address).
     """
-    if executor not in EXECUTORS:
-        raise SweepError(f"executor must be one of {list(EXECUTORS)}, got {executor!r}")
+    options = executor_options(executor, workers, scheduler, error=SweepError, default=default)
     out = Path(out)
     kind = str(context.get("kind", ""))
     seed = int(context.get("seed", 0))
-    limit = len(tasks) if stop_after is None else min(stop_after, len(tasks))
-    total = (
-        sum(len(t.trials) for t in tasks[:limit])
-        if stop_after is not None
-        else sum(len(t.trials) for t in tasks)
-    )
+    todo = list(tasks) if stop_after is None else list(tasks[: max(0, stop_after)])
     start = time.perf_counter()
     written = ok = failed = 0
     n_workers = 0
     startup_s = 0.0
-    cpu_s = 0.0
-    interrupted = False
-    bar = tqdm(total=total, unit="trial", desc=f"sweep {name}", disable=not progress, leave=False)
+    cpu_s = float("nan")
+    interrupted = len(todo) < len(tasks)
+    bar = tqdm(
+        total=sum(len(t.trials) for t in todo),
+        unit="trial",
+        desc=f"sweep {name}",
+        disable=not progress,
+        leave=False,
+    )
     try:
-        if executor == "sequential":
-            for task in tasks:
-                if written >= limit:
-                    interrupted = True
-                    break
-                a, b = _record(out, task, run_guarded(fn, context, task), kind, seed)
-                written, ok, failed = written + 1, ok + a, failed + b
-                bar.update(len(task.trials))
-        elif tasks:
-            # no more local workers than tasks, and none beyond what the machine runs
-            n = None if scheduler else bounded_workers(workers, len(tasks), error=SweepError)
-            with dask_client(n, scheduler, error=SweepError) as client:
-                # lazy, as in preshape.dask_client: only the dask executor needs the library
-                from dask.distributed import as_completed
-
-                n_workers = len(client.scheduler_info()["workers"])
-                ctx = client.scatter(dict(context), broadcast=True, hash=False)
-                cpu0 = _worker_cpu_s(client)
+        if todo:
+            with open_executor(options, error=SweepError, tasks=len(todo)) as pool:
+                n_workers = pool.slots if options.parallel else 0
+                ctx = pool.share(dict(context))
+                cpu0 = pool.worker_cpu_s()
                 startup_s = time.perf_counter() - start
-                futures = {
-                    client.submit(run_guarded, fn, ctx, task, key=task.key, pure=False): task
-                    for task in tasks
-                }
-                for fut in as_completed(futures):
-                    task = futures.pop(fut)
-                    try:
-                        table = fut.result()
-                    except Exception as exc:
-                        table = failed_rows(
-                            task.point.hash,
-                            task.trials,
-                            kind=kind,
-                            seed=seed,
-                            error=f"worker lost: {error_text(exc)}",
-                        )
-                    a, b = _record(out, task, table, kind, seed)
-                    fut.release()  # the rows are on disk: let the cluster forget them
+                for outcome in stream(pool, fn, todo, shared=(ctx,), name=_task_name):
+                    a, b = _record(out, outcome.item, _table(outcome, kind, seed), kind, seed)
                     written, ok, failed = written + 1, ok + a, failed + b
-                    bar.update(len(task.trials))
-                    if written >= limit and written < len(tasks):
-                        interrupted = True
-                        client.cancel(list(futures))
-                        break
-                cpu_s = _worker_cpu_s(client) - cpu0
+                    bar.update(len(outcome.item.trials))
+                cpu1 = pool.worker_cpu_s()
+                if cpu0 is not None and cpu1 is not None:
+                    cpu_s = cpu1 - cpu0
     except KeyboardInterrupt:
         interrupted = True
     finally:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from preshape.executors import DASK
 from preshape.sweeps.closed_loop import prepare_closed_loop, run_closed_loop_task
 from preshape.sweeps.execute import ExecSummary, TaskFn, execute
 from preshape.sweeps.open_loop import prepare_open_loop, run_open_loop_task
@@ -86,7 +87,7 @@ def run_sweep(
     plan: SweepPlan,
     out: str | Path,
     *,
-    executor: str = "dask",
+    executor: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
     stop_after: int | None = None,
@@ -98,8 +99,8 @@ def run_sweep(
     Args:
         plan: from :func:`prepare`.
         out: the sweep's output directory.
-        executor: ``dask`` (default) or ``sequential``.
-        workers: ``LocalCluster`` size (default: one per CPU).
+        executor: one of :data:`preshape.executors.EXECUTORS` (default: ``dask``).
+        workers: worker processes (default: one per CPU).
         scheduler: an existing Dask scheduler's address instead of a local cluster.
         stop_after: stop after this many tasks (resumable).
         retry_failed: redo the tasks that recorded a failed trial.
@@ -116,7 +117,8 @@ def run_sweep(
         plan.task_fn,
         plan.context,
         out,
-        executor="dask" if scheduler else executor,
+        executor=executor,
+        default=DASK,
         workers=workers,
         scheduler=scheduler,
         stop_after=stop_after,

@@ -71,6 +71,7 @@ from preshape.datasets.synth import (
     OperatorFactory,
     operator_settings,
 )
+from preshape.executors import DASK
 from preshape.model.hmm import GaussianHMM
 from preshape.replay.engine import Engine
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult, config_problem
@@ -562,14 +563,15 @@ def run_sensitivity(
     plan: SensitivityPlan,
     out: str | Path,
     *,
-    executor: str = "dask",
+    executor: str | None = None,
     workers: int | None = None,
     scheduler: str | None = None,
     stop_after: int | None = None,
     retry_failed: bool = False,
     progress: bool = True,
 ) -> ExecSummary:
-    """Run (or resume) every sample's trials into ``out`` (the sweep results layout)."""
+    """Run (or resume) every sample's trials into ``out`` (the sweep results layout; the
+    executor: as :func:`preshape.sweeps.runner.run_sweep`)."""
     write_manifest(out, plan.manifest(), [p.to_dict() for p in plan.points])
     if retry_failed:
         drop_failed(out)
@@ -579,7 +581,8 @@ def run_sensitivity(
         run_sensitivity_task,
         plan.context,
         out,
-        executor="dask" if scheduler else executor,
+        executor=executor,
+        default=DASK,
         workers=workers,
         scheduler=scheduler,
         stop_after=stop_after,

@@ -135,7 +135,7 @@ def test_issue_29_class_21_every_executor_refuses_100000_workers_before_starting
     helper, before a pool or cluster is made (none is: the stand-ins below would record it)."""
     import importlib
 
-    parallel = importlib.import_module("preshape.ingest.parallel")
+    layer = importlib.import_module("preshape.executors")
     executors = importlib.import_module("preshape.replay.executors")
     # the module, not the function preshape.sweeps exports under the same name
     sweep_execute = importlib.import_module("preshape.sweeps.execute")
@@ -148,14 +148,18 @@ def test_issue_29_class_21_every_executor_refuses_100000_workers_before_starting
 
     started: list[str] = []
     monkeypatch.delenv("PRESHAPE_MAX_WORKERS", raising=False)
-    monkeypatch.setattr(parallel, "ProcessPoolExecutor", lambda **kw: started.append("ingest"))
-    monkeypatch.setattr(executors, "ProcessPoolExecutor", lambda **kw: started.append("replay"))
-    monkeypatch.setattr(sweep_execute, "dask_client", lambda *a, **kw: started.append("sweep"))
+    monkeypatch.setattr(layer, "ProcessesExecutor", lambda *a: started.append("processes"))
+    monkeypatch.setattr(layer, "dask_client", lambda *a, **kw: started.append("dask"))
+    from preshape.ingest.run import ingest_paths
+    from preshape.ingest.topicmap import load_topic_map
+
     with pytest.raises(IngestError, match="--workers: 100000 worker processes"):
-        parallel.choose_executor(None, 100_000, None)
-    jobs: Any = [("a", "a.mcap")] * 3
+        ingest_paths([tmp_path], tmp_path / "t", load_topic_map("default"), workers=100_000)
     with pytest.raises(IngestError, match="--workers: 100000 worker processes"):
-        list(parallel.iter_jobs(jobs, "processes", 100_000))
+        ingest_paths(
+            [tmp_path], tmp_path / "t", load_topic_map("default"), executor="processes",
+            workers=100_000,
+        )  # fmt: skip
     conf = kit.configurations()
     factory = executors.EngineFactory.from_parts(kit.hmm(conf), conf)
     with pytest.raises(ReplayError, match="workers: 100000 worker processes"):
@@ -166,8 +170,11 @@ def test_issue_29_class_21_every_executor_refuses_100000_workers_before_starting
             workers=100_000,
             operator_factory=kit.proportional_operator_factory,
         )
-    with pytest.raises(ReplayError, match="workers: 100000 worker processes"):
-        executors.ProcessPool(100_000)
+    with (
+        pytest.raises(ReplayError, match="workers: 100000 worker processes"),
+        layer.open_executor(layer.ExecutorOptions("processes", 100_000), error=ReplayError),
+    ):
+        pass
     task = Task(Point(0, {}, {}, "h"), (0,))
     fn: Any = lambda context, task: None  # noqa: E731  (never called)
     with pytest.raises(SweepError, match="workers: 100000 worker processes"):

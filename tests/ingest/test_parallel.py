@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 
 from preshape.ingest import IngestError
-from preshape.ingest.parallel import choose_executor
 from preshape.ingest.run import ingest_paths
 from preshape.ingest.topicmap import load_topic_map
 from tests.ingest.fixtures import TrialSpec, write_log
@@ -82,14 +81,17 @@ def test_dask_gives_the_same_tables(tmp_path: Path, dask_scheduler: str) -> None
     assert _digests(tmp_path / "seq") == _digests(tmp_path / "dask")
 
 
-def test_executor_options_are_checked() -> None:
-    assert choose_executor(None, None, None) == "sequential"
-    assert choose_executor(None, 1, None) == "sequential"
-    assert choose_executor(None, 3, None) == "processes"
-    assert choose_executor(None, None, "tcp://127.0.0.1:8786") == "dask"
-    with pytest.raises(IngestError, match="--workers"):
-        choose_executor(None, 0, None)
-    with pytest.raises(IngestError, match="--scheduler"):
-        choose_executor("processes", 2, "tcp://127.0.0.1:8786")
-    with pytest.raises(IngestError, match="--executor"):
-        choose_executor("threads", 2, None)
+def test_executor_options_are_checked_before_any_log_is_read(tmp_path: Path) -> None:
+    """The options of preshape.executors, named as the command line spells them; nothing is
+    written."""
+    logs = _study(tmp_path)
+    out = tmp_path / "tables"
+    with pytest.raises(IngestError, match="--workers: expected ≥ 1, got 0"):
+        _ingest(logs, out, workers=0)
+    with pytest.raises(IngestError, match="--scheduler needs --executor dask"):
+        _ingest(logs, out, executor="processes", workers=2, scheduler="tcp://127.0.0.1:8786")
+    with pytest.raises(
+        IngestError, match=r"--executor: expected one of \['sequential', 'processes', 'dask'\]"
+    ):
+        _ingest(logs, out, executor="threads", workers=2)
+    assert not out.exists()

@@ -8,10 +8,10 @@ import os
 import numpy as np
 import pytest
 
+from preshape.executors import PROCESSES, ExecutorOptions, open_executor
 from preshape.replay import (
     EngineConfig,
     EngineFactory,
-    ProcessPool,
     ReplayError,
     iter_trial_batches,
     iter_trials,
@@ -62,7 +62,7 @@ def sequential(factory, trials):
 def pool():
     """Two local workers kept up for the file's processes-executor tests, as synth keeps them
     for a study's phases (a pool made per run has its own test)."""
-    with ProcessPool(2) as shared:
+    with open_executor(ExecutorOptions(PROCESSES, 2), error=ReplayError) as shared:
         yield shared
 
 
@@ -138,14 +138,12 @@ def test_the_finish_hook_runs_where_each_trial_ran(
 
 
 def test_one_pool_serves_several_runs_with_the_same_workers(sequential, factory, trials, pool):
-    """A :class:`ProcessPool` kept up across runs (synth's two phases): each run gives the
-    sequential bits, the second in the workers the first started, and a closed pool takes
-    no more work."""
-    first = list(iter_trials(factory, trials, executor="processes", chunk_size=2,
-                             finish=_Summarise(), pool=pool))  # fmt: skip
-    second = list(iter_trials(factory, trials, executor="processes", chunk_size=3,
-                              finish=_Summarise(), pool=pool))  # fmt: skip
-    workers = {p.pid for p in pool.pool._processes.values()}
+    """A pool of :func:`preshape.executors.open_executor` kept up across runs (synth's two
+    phases): each run gives the sequential bits, the second in the workers the first
+    started, and a closed pool takes no more work."""
+    first = list(iter_trials(factory, trials, chunk_size=2, finish=_Summarise(), pool=pool))
+    second = list(iter_trials(factory, trials, chunk_size=3, finish=_Summarise(), pool=pool))
+    workers = {p.pid for p in pool._processes.values()}
     for got in (first, second):
         assert [r.trial_id for r in got] == [r.trial_id for r in sequential]
         for r, ref in zip(got, sequential, strict=True):
@@ -155,19 +153,22 @@ def test_one_pool_serves_several_runs_with_the_same_workers(sequential, factory,
     assert os.getpid() not in pids
     assert pids <= workers  # both runs ran in the pool's workers, none started anew
     assert len(workers) <= 2
-    with ProcessPool(1) as closed:
+    with open_executor(ExecutorOptions(PROCESSES, 1), error=ReplayError) as closed:
         pass
     with pytest.raises(RuntimeError):  # closed: it takes no more work
-        closed.pool.submit(os.getpid)
-    with pytest.raises(ReplayError, match=r"workers: expected ≥ 1, got 0"):
-        ProcessPool(0)
+        closed.submit(os.getpid)
+    with (
+        pytest.raises(ReplayError, match=r"workers: expected ≥ 1, got 0"),
+        open_executor(ExecutorOptions(PROCESSES, 0), error=ReplayError),
+    ):
+        pass
 
 
 def test_closed_loop_through_processes_equals_sequential(factory, pool):
     trials = kit.closed_loop_trials(3, max_duration_s=1.0)
     kw = {"operator_factory": kit.proportional_operator_factory, "chunk_size": 2}
     seq = run_trials(factory, trials, **kw)
-    par = run_trials(factory, trials, executor="processes", pool=pool, **kw)
+    par = run_trials(factory, trials, pool=pool, **kw)
     _same(par, seq)
     assert all(r.replay_mode == "closed-loop" and r.status == "ok" for r in seq)
     assert seq[0].events[0] == (0.0, "start", "knob")
@@ -227,7 +228,7 @@ def test_batches_are_drawn_only_as_the_run_needs_them(sequential, factory, trial
     assert drawn == [0]  # three results: the first batch only
     _same(first + list(it), sequential)
     assert drawn == list(range(0, len(trials), 3))
-    par = list(iter_trial_batches(factory, batches(), executor="processes", pool=pool))
+    par = list(iter_trial_batches(factory, batches(), pool=pool))
     _same(par, sequential)
 
 
