@@ -29,7 +29,7 @@ as null, elsewhere); it is eq. 10's value (sin θ · axis), whose direction is w
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -64,6 +64,8 @@ Array = NDArray[np.float64]
 _STAGE_MIN = 4
 _STAGE_MAX = 64
 _STAGE_BYTES = 32 << 20
+#: most frames per trial of one call of the fused closed loop
+_CHUNK_FRAMES = 4096
 _MM_PER_M = 1000.0
 #: frame-trials per span of the open-loop master mapping (keeps its temporaries in cache)
 _TWIST_SPAN = 8192
@@ -478,19 +480,23 @@ class Engine:
         n_frames = np.zeros(B, dtype=np.int64)
         completed = np.zeros(B, dtype=bool)
         state = _BatchState(self, q0, available)
-        stylus = _Stylus(B, self.config.dt, self._M, compiled=self._kernel is not None)
-        t = 0
-        while active.any():
-            view = state.view(t, active)
-            cmd = operator.reset(view) if t == 0 else operator(view)
-            R_cmd, p_cmd, clutch, toggle, done = _check_command(cmd, B, ids, active)
-            quat, p, omega_i, v_mm = stylus.step(R_cmd, p_cmd, active, clutch)
-            state.frame(t, omega_i, v_mm, p, quat, clutch, toggle, active)
-            t += 1
-            ended = active & (done | (t >= max_frames))
-            completed |= active & done
-            n_frames[ended] = t
-            active = active & ~ended
+        fused = getattr(operator, "run_in_kernel", None)
+        if fused is not None and state.kernel is not None:
+            self._closed_loop_fused(state, fused, max_frames, n_frames, completed)
+        else:
+            stylus = _Stylus(B, self.config.dt, self._M, compiled=self._kernel is not None)
+            t = 0
+            while active.any():
+                view = state.view(t, active)
+                cmd = operator.reset(view) if t == 0 else operator(view)
+                R_cmd, p_cmd, clutch, toggle, done = _check_command(cmd, B, ids, active)
+                quat, p, omega_i, v_mm = stylus.step(R_cmd, p_cmd, active, clutch)
+                state.frame(t, omega_i, v_mm, p, quat, clutch, toggle, active)
+                t += 1
+                ended = active & (done | (t >= max_frames))
+                completed |= active & done
+                n_frames[ended] = t
+                active = active & ~ended
         state.recorder.finish()
         events = operator.events()
         if len(events) != B:
@@ -509,6 +515,43 @@ class Engine:
             )
             for b, tr in enumerate(trials)
         ]
+
+    def _closed_loop_fused(
+        self,
+        state: _BatchState,
+        run_in_kernel: Callable[..., None],
+        max_frames: NDArray[np.int64],
+        n_frames: NDArray[np.int64],
+        completed: NDArray[np.bool_],
+    ) -> None:
+        """The closed loop of an operator that runs inside the compiled frame loop (the
+        simulated operator, ``datasets.operator.loop``): chunks of frames per call, each
+        trial's frames copied out into its record chunks after each call (the memory of a
+        chunk, not of B × the longest trial)."""
+        B = state.B
+        rec = state.recorder
+        width = self._layout.width
+        K = max(_STAGE_MAX, min(_CHUNK_FRAMES, _STAGE_BYTES // max(1, B * width * 8)))
+        rec_f = np.empty((B, width, K))
+        rec_i = np.empty((B, 2, K), dtype=np.int64)
+        rec_b = np.empty((B, 3, K), dtype=bool)
+        t0 = np.zeros(B, dtype=np.int64)
+        active = np.ones(B, dtype=bool)
+        n_run = np.zeros(B, dtype=np.int64)
+        while active.any():
+            run_in_kernel(
+                state.kernel, t0, max_frames, self.config.rate_hz, active, completed, n_run,
+                rec_f, rec_i, rec_b,
+            )  # fmt: skip
+            for b in np.flatnonzero(n_run):
+                n = int(n_run[b])
+                rec.chunks[b].append(
+                    (rec_f[b, :, :n].copy(), rec_i[b, :, :n].copy(), rec_b[b, :, :n].copy())
+                )
+            t0 += n_run
+        n_frames[:] = t0
+        rec.n_frames = int(t0.max(initial=0))
+        rec.finished = True
 
     # ---- results ---------------------------------------------------------------------------------
 

@@ -115,11 +115,12 @@ accept / stop thresholds   0.8 × / 0.5 × tolerance       assumption; tolerance
                                                          §IV)
 =========================  ============================  ===========================================
 
-Randomness. Subject parameters come from the subject's stream, trial variation and every event
-draw from the trial's own streams (:mod:`datasets.operator.params`), through per-row pools
-(:class:`~datasets.operator.streams.RowStreams`); every per-frame computation is row-wise
-(:mod:`datasets.operator.rowmath`). A trial's commands are therefore identical whatever other
-trials share its batch.
+Randomness. Subject parameters come from the subject's stream, trial variation from the
+trial's ``params`` stream (:mod:`datasets.operator.params`), every event draw from a per-trial
+SplitMix64 stream seeded by the trial's ``events`` stream (:mod:`datasets.operator.laws`). Every
+law is compiled scalar code over one trial's row, so a trial's commands are identical whatever
+other trials share its batch, and the engine's compiled closed loop runs the operator inside its
+frame loop (:mod:`datasets.operator.loop`) with the same functions, so with the same bits.
 """
 
 from __future__ import annotations
@@ -127,46 +128,24 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
-from preshape.datasets.operator.frame import (
-    BRAKE,
-    DONE,
-    HOLD,
-    MOVE,
-    PRESS,
-    RELEASE,
-    RETURN,
-    WAIT,
-    advance_brakes,
-    advance_segments,
-    advance_timers,
-    command,
-    perceived_error,
-)
+from preshape.datasets.operator import laws
 from preshape.datasets.operator.gimbal import half_ranges
+from preshape.datasets.operator.laws import EVENT_ONSET, WAIT, OperatorConstants, OperatorState
 from preshape.datasets.operator.params import SubjectParams, TrialParams
-from preshape.datasets.operator.rowmath import (
-    dot3,
-    exp_map,
-    log_map,
-    matmul,
-    matmul_t,
-    matvec,
-    norm3,
-)
-from preshape.datasets.operator.streams import RowStreams
 from preshape.replay.types import MasterCommand, OperatorView
+
+if TYPE_CHECKING:
+    from preshape.replay.kernel import KernelState
 
 __all__ = ["OperatorSettings", "OperatorTrial", "SimulatedOperators"]
 
 Array = NDArray[np.float64]
 _DEG = math.pi / 180.0
-
-#: a submovement that achieved less than this share of what was wanted found the arm blocked
-_BLOCKED = 0.2
 
 
 @dataclass(frozen=True)
@@ -237,10 +216,11 @@ class OperatorTrial:
 class SimulatedOperators:
     """The operator model for B trials (module docstring); a ``replay.BatchOperator``.
 
-    The stylus moves in segments about a fixed axis (a submovement, its brake, a clutched
-    return), so its orientation is R_seg + sin φ·K R_seg + (1 − cos φ)·K² R_seg (Rodrigues,
-    K the skew matrix of the unit axis) with only the angle φ changing per frame; tremor is an
-    oscillation of φ about the current axis.
+    The laws are :mod:`datasets.operator.laws`, compiled, over the rows of :attr:`constants`
+    and :attr:`state`. The engine calls :meth:`reset` and then the operator once per frame
+    with what the users see (:class:`~replay.types.OperatorView`); a compiled engine runs the
+    operator inside its own frame loop instead (:meth:`run_in_kernel`), with the same laws
+    and the same bits.
 
     Args:
         trials: one row per trial, in the engine's order.
@@ -259,112 +239,27 @@ class SimulatedOperators:
     ) -> None:
         self.settings = settings
         self.names = list(names)
-        self._goals = np.ascontiguousarray(desired_rotations, dtype=np.float64)
-        B = len(trials)
-        self.B = B
-        self.dt = 1.0 / settings.rate_hz
-        self._every = max(1, round(settings.rate_hz / settings.perception_hz))
-        M = np.asarray(settings.master_to_wmra, dtype=np.float64)
-        self._M_inv = np.ascontiguousarray(np.linalg.inv(M))  # the mental inverse
-        self._limits = settings.comfort_fraction * half_ranges()
-        self._streams = RowStreams([tr.events_rng for tr in trials])
-
-        def col(get: Callable[[OperatorTrial], float]) -> Array:
-            return np.array([get(tr) for tr in trials], dtype=np.float64)
-
-        self._delay = np.array(
-            [round(tr.subject.feedback_delay_s * settings.rate_hz) for tr in trials],
-            dtype=np.int64,
-        )
-        self._H = int(self._delay.max(initial=0)) + 2
-        self._key_rt = col(lambda tr: tr.subject.key_rt_s)
-        self._pause = col(lambda tr: tr.subject.replan_pause_s)
-        self._sub_a = col(lambda tr: tr.subject.sub_a_s / tr.params.speed_factor)
-        self._sub_b = col(lambda tr: tr.subject.sub_b_s / tr.params.speed_factor)
-        self._peak = col(lambda tr: tr.subject.peak_speed * tr.params.speed_factor)
-        self._gain = col(lambda tr: tr.subject.primary_gain * tr.params.gain_factor)
-        self._adapt = col(lambda tr: tr.subject.gain_adaptation)
-        self._noise_k = col(lambda tr: tr.subject.endpoint_noise_s)
-        self._noise_floor = col(lambda tr: tr.subject.endpoint_floor)
-        self._map_sd = col(lambda tr: tr.subject.mapping_sd)
-        self._map_tau = col(lambda tr: tr.subject.mapping_tau_s)
-        self._press = col(lambda tr: tr.subject.clutch_press_s)
-        self._key_press = col(lambda tr: tr.subject.key_press_s)
-        # the two tremor components' sum scaled by amp / √2 (an RMS of amp about the axis)
-        self._tremor_scale = col(lambda tr: tr.subject.tremor_amp) / math.sqrt(2.0)
-        self._start_rt = col(lambda tr: tr.params.start_rt_s)
-        self._change_frac = col(lambda tr: tr.params.change_fraction)
-        self._tremor_f = np.stack([tr.params.tremor_freq_hz for tr in trials]) * (2.0 * math.pi)
-        self._tremor_ph = np.stack([tr.params.tremor_phase for tr in trials])
-        self._drift_a = np.stack([tr.params.drift_amp_m for tr in trials])
-        self._drift_f = np.stack([tr.params.drift_freq_hz for tr in trials]) * (2.0 * math.pi)
-        self._drift_ph = np.stack([tr.params.drift_phase for tr in trials])
-        self._map = np.stack([tr.params.mapping0 for tr in trials])
-
-        self.goal = np.array([tr.target for tr in trials], dtype=np.int64)
-        self.change_to = np.array([tr.change_to for tr in trials], dtype=np.int64)
-        self.available = np.array([tr.assist_available for tr in trials], dtype=bool)
-        self._events: list[list[tuple[float, str, str]]] = [[] for _ in range(B)]
-        self._rows = np.arange(B)
-
-        self.phase = np.full(B, WAIT, dtype=np.int64)
-        self.timer = np.zeros(B)
-        self.extra_wait = np.zeros(B)
-        # the current segment: R_seg, its Rodrigues terms, the angle and its plan
-        eye = np.broadcast_to(np.eye(3), (B, 3, 3))
-        self.seg_R = eye.copy()
-        self.seg_K1 = np.zeros((B, 3, 3))
-        self.seg_K2 = np.zeros((B, 3, 3))
-        self.phi = np.zeros(B)
-        self.phi_rate = np.zeros(B)
-        self.sub_t = np.zeros(B)
-        self.sub_T = np.ones(B)
-        self.sub_A = np.zeros(B)
-        self.sub_min = np.zeros(B)
-        self.brake_rate = np.zeros(B)
-        self.pending_dir = np.zeros((B, 3))
-        self.hold = np.zeros(B)
-        # what the operator perceives (refreshed at the perception rate)
-        self.err_vec = np.zeros((B, 3))
-        self.err = np.zeros(B)
-        self.err_prev = np.zeros(B)
-        self.shown = np.full(B, -1, dtype=np.int64)
-        self.R_seen = eye.copy()
-        # internal model of the master→gripper gain, learnt from each submovement
-        self.log_gain = np.zeros(B)
-        self.plan_R_seen = eye.copy()
-        self.plan_want = np.zeros((B, 3))
-        self.learn = np.zeros(B, dtype=bool)
-        self.blocked = np.zeros(B, dtype=np.int64)
-        self.clutch = np.zeros(B, dtype=bool)
-        self.toggle = self.available & settings.key_initially_on
-        self.onset = np.zeros(B, dtype=bool)
-        self.key_pending = np.zeros(B, dtype=bool)
-        self.key_due = np.zeros(B)
-        self.changed = self.change_to < 0
-        self.e0 = np.zeros(B)
-        self.map_t = np.zeros(B)
-        self._k = 0
-        self._hist_R = np.zeros((self._H, B, 3, 3))
-        self._hist_I = np.full((self._H, B), -1, dtype=np.int64)
-        # the compiled frame update's per-row outcomes (datasets.operator.frame)
-        self._ended = np.empty(B, dtype=np.int64)
-        self._stopped = np.empty(B, dtype=bool)
-        self._expired = np.empty(B, dtype=bool)
+        self.B = B = len(trials)
+        self.constants = _constants(trials, desired_rotations, settings)
+        self.state = _state(trials, self.constants, settings)
+        #: the stylus pose of the previous frame, as a log holds it (the fused loop's)
+        self.stylus_R = np.empty((B, 3, 3))
+        self.stylus_p = np.empty((B, 3))
 
     # ---- the BatchOperator protocol ---------------------------------------------------------
 
     def reset(self, view: OperatorView) -> MasterCommand:
         """Frame 0: stylus at its neutral pose; the operator starts after its reaction time."""
-        self._k = 0
-        self._hist_R[:] = view.gripper_R[None]
-        self._hist_I[:] = view.intention[None]
-        self.phase[:] = WAIT
-        self.timer[:] = self._start_rt
-        self._perceive(view.t_s, np.ones(self.B, dtype=bool))
-        self.e0 = self.err.copy()
-        self.err_prev = self.err.copy()
-        return self._command(view.t_s)
+        t, R, intention = _seen(view)
+        laws.reset_rows(self.constants, self.state, t, R, intention)
+        return self._command()
+
+    def __call__(self, view: OperatorView) -> MasterCommand:
+        """Advance every running row by one frame (module docstring)."""
+        t, R, intention = _seen(view)
+        active = np.ascontiguousarray(view.active, dtype=np.bool_)
+        laws.step_rows(self.constants, self.state, t, R, intention, active)
+        return self._command()
 
     def act(self, view: OperatorView) -> MasterCommand:
         """The command for the current frame (the protocol's ``__call__``)."""
@@ -373,339 +268,189 @@ class SimulatedOperators:
     def events(self) -> list[list[tuple[float, str, str]]]:
         """Per trial, ``(t_s, "movement_onset", goal)`` at the first action after the start
         signal and ``(t_s, "intention_change", new_target)`` when the goal changed."""
-        return [list(e) for e in self._events]
+        s = self.state
+        kinds = {EVENT_ONSET: "movement_onset"}
+        return [
+            [
+                (
+                    float(s.ev_t[b, e]),
+                    kinds.get(int(s.ev_kind[b, e]), "intention_change"),
+                    self.names[int(s.ev_goal[b, e])],
+                )
+                for e in range(int(s.ev_n[b]))
+            ]
+            for b in range(self.B)
+        ]
 
-    def __call__(self, view: OperatorView) -> MasterCommand:
-        """Advance every running row by one frame (module docstring)."""
-        st = self.settings
-        dt = self.dt
-        t = view.t_s
-        self._k += 1
-        slot = self._k % self._H
-        self._hist_R[slot] = view.gripper_R
-        self._hist_I[slot] = view.intention
-        live = view.active & (self.phase != DONE)
-        ph = self.phase
-        if self._k % self._every == 0:
-            self._perceive(t, live)
-
-        # submovements and clutched returns: minimum-jerk angle along the segment's axis
-        # (compiled: datasets.operator.frame, the numpy expressions' bits row by row)
-        ended = self._ended
-        if advance_segments(
-            live, ph, self.sub_t, self.sub_T, self.sub_A, self.phi, self.phi_rate, dt, ended
-        ):
-            done_move = ended == MOVE
-            if done_move.any():
-                self._wait(np.flatnonzero(done_move))
-            done_return = ended == RETURN
-            if done_return.any():
-                ph[done_return] = RELEASE
-                self.timer[done_return] = self._press[done_return]
-
-        stopped = self._stopped
-        if advance_brakes(live, ph, self.sub_t, self.phi, self.brake_rate, dt, st.brake_s, stopped):
-            self._wait(np.flatnonzero(stopped))
-
-        expired = self._expired
-        if advance_timers(live, ph, self.timer, dt, expired):
-            pressed = expired & (ph == PRESS)
-            if pressed.any():
-                self._start_return(np.flatnonzero(pressed))
-            released = expired & (ph == RELEASE)
-            if released.any():
-                self.clutch[released] = False
-                self._wait(np.flatnonzero(released))
-            plan = expired & (ph == WAIT)
-            if plan.any():
-                self._plan(np.flatnonzero(plan), t)
-        return self._command(t)
-
-    # ---- perception and decisions (at the perception rate) ---------------------------------
-
-    def _perceive(self, t: Array, live: NDArray[np.bool_]) -> None:
-        """Look at the (delayed) gripper and display; react to what is seen."""
-        st = self.settings
-        seen = np.maximum(self._k - self._delay, 0) % self._H
-        self.R_seen = self._hist_R[seen, self._rows]
-        self.shown = self._hist_I[seen, self._rows]
-        self._error()
-        err_rate = self._error_rate(live)
-
-        # the supervisor asks for the other part once enough of the first error is gone
-        ask = live & ~self.changed
-        if ask.any():
-            ask &= (self.err <= (1.0 - self._change_frac) * self.e0) | (
-                t >= st.change_deadline_fraction * st.max_duration_s
-            )
-            if ask.any():
-                self._change_goal(np.flatnonzero(ask), t)
-                self._error()
-                self.err_prev = np.where(ask, self.err, self.err_prev)
-                err_rate = np.where(ask, 0.0, err_rate)
-
-        if self.available.any():
-            self._assistance_key(live & self.available, t)
-
-        ph = self.phase
-        err = self.err
-        watch = live & (ph == MOVE)
-        if watch.any():
-            self.sub_min = np.where(watch, np.minimum(self.sub_min, err), self.sub_min)
-            # predictive stop: where will the error be when a brake begun now has ended, given
-            # what is seen now is feedback_delay old (a forward model, Miall et al. 1993)
-            ahead = self._delay * self.dt + 0.5 * st.brake_s
-            predicted = err + np.minimum(err_rate, 0.0) * ahead
-            aligned = watch & (predicted < st.stop_fraction * st.tolerance_rad)
-            past = watch & (err > self.sub_min + st.overshoot_margin_rad)
-            brake = aligned | past
-            if brake.any():
-                self.brake_rate = np.where(brake, self.phi_rate, self.brake_rate)
-                self.sub_t = np.where(brake, 0.0, self.sub_t)
-                ph[brake] = BRAKE
-
-        holding = live & (ph == HOLD)
-        if holding.any():
-            inside = err < st.tolerance_rad
-            self.hold = np.where(holding & inside, self.hold + self._every * self.dt, self.hold)
-            ph[holding & inside & (self.hold >= st.dwell_s)] = DONE
-            slipped = holding & ~inside
-            if slipped.any():
-                ph[slipped] = WAIT
-                self.timer[slipped] = 0.0
-
-    def _error(self) -> None:
-        """The perceived error, ``log_map(matmul_t(goal, R_seen))``, and its norm (compiled:
-        ``frame.perceived_error``, the same bits)."""
-        self.err_vec, self.err = perceived_error(self._goals, self.goal, self.R_seen)
-
-    def _error_rate(self, live: NDArray[np.bool_]) -> Array:
-        """How fast the perceived error shrinks or grows (rad/s), from the last two looks."""
-        rate = (self.err - self.err_prev) / (self._every * self.dt)
-        self.err_prev = np.where(live, self.err, self.err_prev)
-        return rate
-
-    def _lognormal(self, rows: NDArray[np.intp], median: Array, sigma: float) -> Array:
-        return median * np.exp(sigma * self._streams.normal(rows, 1)[:, 0])
-
-    def _wait(self, rows: NDArray[np.intp]) -> None:
-        """Pause to re-plan (intermittent control), plus any reaction still owed."""
-        self.phase[rows] = WAIT
-        self.timer[rows] = self._lognormal(rows, self._pause[rows], 0.3) + self.extra_wait[rows]
-        self.extra_wait[rows] = 0.0
-
-    def _change_goal(self, rows: NDArray[np.intp], t: Array) -> None:
-        """The supervisor asks for the other part: brake, react, go on to the new goal."""
-        self.changed[rows] = True
-        self.goal[rows] = self.change_to[rows]
-        for b in rows:
-            self._events[b].append((float(t[b]), "intention_change", self.names[self.goal[b]]))
-        react = self._lognormal(rows, self._start_rt[rows], 0.2)
-        ph = self.phase[rows]
-        moving = rows[ph == MOVE]
-        if moving.size:
-            self.brake_rate[moving] = self.phi_rate[moving]
-            self.sub_t[moving] = 0.0
-            self.phase[moving] = BRAKE
-        self.learn[rows] = False
-        idle = (ph == WAIT) | (ph == HOLD)
-        r = rows[idle]
-        if r.size:
-            self.phase[r] = WAIT
-            self.timer[r] = np.maximum(self.timer[r], 0.0) + react[idle]
-        # braking or clutching rows react at their next pause
-        self.extra_wait[rows[~idle]] = react[~idle]
-        self.hold[rows] = 0.0
-
-    def _assistance_key(self, rows_mask: NDArray[np.bool_], t: Array) -> None:
-        """Toggle assistance off when the shown intention is wrong, on when it is right."""
-        shown = self.shown
-        decided = shown >= 0
-        wrong = decided & (shown != self.goal)
-        right = decided & (shown == self.goal)
-        want = rows_mask & ((self.toggle & wrong) | (~self.toggle & right))
-        self.key_pending &= want  # the display changed back before the key was pressed
-        start = want & ~self.key_pending
-        if start.any():
-            rows = np.flatnonzero(start)
-            self.key_pending[rows] = True
-            self.key_due[rows] = t[rows] + self._lognormal(rows, self._key_rt[rows], 0.3)
-        press = self.key_pending & (t >= self.key_due)
-        if press.any():
-            self.toggle[press] = ~self.toggle[press]
-            self.key_pending[press] = False
-            self._key_pause(np.flatnonzero(press))
-
-    def _key_pause(self, rows: NDArray[np.intp]) -> None:
-        """Pressing the key pauses the movement: a moving stylus brakes, the next plan waits."""
-        ph = self.phase[rows]
-        moving = rows[ph == MOVE]
-        if moving.size:
-            self.brake_rate[moving] = self.phi_rate[moving]
-            self.sub_t[moving] = 0.0
-            self.phase[moving] = BRAKE
-        waiting = rows[ph == WAIT]
-        if waiting.size:
-            self.timer[waiting] = np.maximum(self.timer[waiting], 0.0) + self._key_press[waiting]
-        busy = rows[(ph != WAIT) & (ph != HOLD) & (ph != DONE)]
-        if busy.size:
-            self.extra_wait[busy] += self._key_press[busy]
-
-    # ---- planning --------------------------------------------------------------------------
-
-    def _stylus(self, rows: NDArray[np.intp]) -> Array:
-        """Current stylus orientation (without tremor) of some rows."""
-        phi = self.phi[rows][:, None, None]
-        return (
-            self.seg_R[rows]
-            + np.sin(phi) * self.seg_K1[rows]
-            + (1.0 - np.cos(phi)) * (self.seg_K2[rows])
-        )
-
-    def _new_segment(self, rows: NDArray[np.intp], axis_vec: Array) -> Array:
-        """Start a segment about ``axis_vec`` from the current orientation; returns |axis_vec|."""
-        R = self._stylus(rows)
-        n = norm3(axis_vec)
-        u = axis_vec / np.where(n > 0.0, n, 1.0)[:, None]
-        K = np.zeros((len(rows), 3, 3))
-        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -u[:, 2], u[:, 1], -u[:, 0]
-        K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = u[:, 2], -u[:, 1], u[:, 0]
-        K1 = matmul(K, R)
-        self.seg_R[rows] = R
-        self.seg_K1[rows] = K1
-        self.seg_K2[rows] = matmul(K, K1)
-        self.phi[rows] = 0.0
-        self.phi_rate[rows] = 0.0
-        self.sub_t[rows] = 0.0
-        return n
-
-    def _plan(self, rows: NDArray[np.intp], t: Array) -> None:
-        """Plan the next submovement of ``rows`` on the perceived error."""
-        st = self.settings
-        first = rows[~self.onset[rows]]
-        if first.size:
-            self.onset[first] = True
-            for b in first.tolist():
-                self._events[b].append((float(t[b]), "movement_onset", self.names[self.goal[b]]))
-        self._learn_gain(rows)
-        e = self.err[rows]
-        # aligned: well inside the tolerance, or inside it with the arm not getting any closer
-        aligned = (e < st.accept_fraction * st.tolerance_rad) | (
-            (e < st.tolerance_rad) & (self.blocked[rows] >= 1)
-        )
-        if aligned.any():
-            r = rows[aligned]
-            self.phase[r] = HOLD
-            self.hold[r] = 0.0
-        rows = rows[~aligned]
-        if rows.size == 0:
-            return
-        e = e[~aligned]
-        z = self._streams.normal(rows, 7)
-        # direction error: exact OU update over the time since the last plan
-        rho = np.exp(-np.maximum(t[rows] - self.map_t[rows], 0.0) / self._map_tau[rows])
-        self._map[rows] = (
-            rho[:, None] * self._map[rows]
-            + (self._map_sd[rows] * np.sqrt(1.0 - rho * rho))[:, None] * z[:, 0:3]
-        )
-        self.map_t[rows] = t[rows]
-        gain = np.clip(self._gain[rows] * (1.0 + 0.05 * z[:, 3]), 0.6, 1.1)
-        A = np.minimum(gain * e, st.max_amplitude_rad)
-        want = self.err_vec[rows] * (A / e)[:, None]  # gripper rotation wanted, base frame
-        detour = self.blocked[rows] >= 2
-        if detour.any():
-            # a way around: turn across the error (random side), then head for the goal again
-            u = self.err_vec[rows[detour]] / e[detour, None]
-            side = np.cross(u, z[detour, 4:7])
-            side /= np.maximum(norm3(side), 1e-12)[:, None]
-            want[detour] = st.detour_rad * side
-            self.blocked[rows[detour]] = 0
-        # through the learnt gain and the imperfect mental inverse of the axis map
-        cmd = want * np.exp(-self.log_gain[rows])[:, None]
-        a = matvec(self._M_inv[None], matvec(exp_map(self._map[rows]), cmd))
-        # gimbal: shorten what does not fit; clutch when too little fits
-        d = log_map(self._stylus(rows))
-        L = self._limits[None, :]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            room = np.where(a > 0, (L - d) / a, np.where(a < 0, (-L - d) / a, np.inf))
-        f = np.clip(room.min(axis=1), 0.0, 1.0)
-        clutch = f < 0.5
-        if clutch.any():
-            r = rows[clutch]
-            self.pending_dir[r] = a[clutch] / norm3(a[clutch])[:, None]
-            self.phase[r] = PRESS
-            self.clutch[r] = True
-            self.timer[r] = self._press[r] * np.exp(0.2 * z[clutch, 4])
-            self.learn[r] = False
-        go = ~clutch
-        if not go.any():
-            return
-        r = rows[go]
-        a = a[go] * f[go, None]
-        A_cmd = norm3(a)
-        # Fitts in one space: the gripper rotation wanted against the gripper's tolerance; the
-        # stylus amplitude only bounds the duration through the peak speed
-        A_grip = f[go] * norm3(want[go])
-        W = 2.0 * st.tolerance_rad
-        T = np.maximum(
-            self._sub_a[r] + self._sub_b[r] * np.sqrt(A_grip / W),
-            1.875 * A_cmd / self._peak[r],
-        )
-        # signal-dependent endpoint noise, proportional to the mean speed
-        sd = self._noise_k[r] * A_cmd / T + self._noise_floor[r]
-        a = a + sd[:, None] * z[go, 4:7]
-        self.sub_A[r] = self._new_segment(r, a)
-        self.phase[r] = MOVE
-        self.sub_T[r] = T
-        self.sub_min[r] = self.err[r]
-        self.plan_R_seen[r] = self.R_seen[r]
-        self.plan_want[r] = want[go] * f[go, None]
-        self.learn[r] = True
-
-    def _learn_gain(self, rows: NDArray[np.intp]) -> None:
-        """Compare what the last submovement did to the gripper with what was wanted."""
-        r = rows[self.learn[rows]]
-        self.learn[rows] = False
-        if r.size == 0:
-            return
-        want = self.plan_want[r]
-        w2 = dot3(want, want)
-        seen = log_map(matmul_t(self.R_seen[r], self.plan_R_seen[r]))
-        ok = w2 > (2.0 * _DEG) ** 2
-        raw = dot3(seen, want) / np.where(ok, w2, 1.0)
-        # hardly any progress: the arm is blocked (a joint limit, a singularity), which is no
-        # gain to learn; twice in a row and the operator tries a way around
-        blocked = ok & (raw < _BLOCKED)
-        self.blocked[r] = np.where(blocked, self.blocked[r] + 1, np.where(ok, 0, self.blocked[r]))
-        learn = ok & ~blocked
-        ratio = np.clip(raw, 0.5, 4.0)
-        new = self.log_gain[r] + self._adapt[r] * (np.log(ratio) - self.log_gain[r])
-        self.log_gain[r] = np.where(learn, new, self.log_gain[r])
-
-    def _start_return(self, rows: NDArray[np.intp]) -> None:
-        """Clutch pressed: turn the stylus back past the centre, away from the coming motion."""
-        target = -0.25 * self._limits[None, :] * self.pending_dir[rows]
-        a = log_map(matmul_t(exp_map(target), self._stylus(rows)))
-        n = self._new_segment(rows, a)
-        T = np.clip(
-            1.875 * n / (self.settings.return_speed_factor * self._peak[rows]),
-            0.3,
-            self.settings.return_max_s,
-        )
-        self.phase[rows] = RETURN
-        self.sub_T[rows] = T
-        self.sub_A[rows] = n
-
-    def _command(self, t: Array) -> MasterCommand:
-        """Stylus pose with tremor and postural drift, clutch, key and done."""
-        R, p = command(
-            t, self.phi, self._tremor_f, self._tremor_ph, self._tremor_scale, self.seg_R,
-            self.seg_K1, self.seg_K2, self._drift_a, self._drift_f, self._drift_ph,
-        )  # fmt: skip
+    def _command(self) -> MasterCommand:
+        s = self.state
         return MasterCommand(
-            stylus_R=R,
-            stylus_p_m=p,
-            clutch=self.clutch.copy(),
-            assist_toggle=self.toggle.copy(),
-            done=self.phase == DONE,
+            stylus_R=s.cmd_R.copy(),
+            stylus_p_m=s.cmd_p.copy(),
+            clutch=s.clutch.copy(),
+            assist_toggle=s.toggle.copy(),
+            done=s.done.copy(),
         )
+
+    # ---- the fused closed loop ----------------------------------------------------------------
+
+    def run_in_kernel(
+        self,
+        kernel: KernelState,
+        t0: NDArray[np.int64],
+        limit: NDArray[np.int64],
+        rate_hz: float,
+        active: NDArray[np.bool_],
+        completed: NDArray[np.bool_],
+        n_run: NDArray[np.int64],
+        rec_f: Array,
+        rec_i: NDArray[np.int64],
+        rec_b: NDArray[np.bool_],
+    ) -> None:
+        """Up to ``rec_f.shape[2]`` frames of every ``active`` trial in one compiled call: the
+        operator (:func:`~datasets.operator.laws.operator_step`, from the pose and intention
+        the trial shows) and the engine's frame (``replay.kernel``), frame after frame
+        (:func:`datasets.operator.loop.closed_loop_chunk`, which documents the arguments)."""
+        from preshape.datasets.operator.loop import run_chunk
+
+        run_chunk(self, kernel, t0, limit, rate_hz, active, completed, n_run, rec_f, rec_i, rec_b)
+
+
+def _seen(view: OperatorView) -> tuple[Array, Array, NDArray[np.int64]]:
+    """The view's fields a user sees, as the compiled rows take them."""
+    c = np.ascontiguousarray
+    return (
+        c(view.t_s, dtype=np.float64),
+        c(view.gripper_R, dtype=np.float64),
+        c(view.intention, dtype=np.int64),
+    )
+
+
+def _constants(
+    trials: Sequence[OperatorTrial], goals: Array, st: OperatorSettings
+) -> OperatorConstants:
+    """The trials' parameters and the task's settings as the compiled laws take them."""
+
+    def col(get: Callable[[OperatorTrial], float]) -> Array:
+        return np.array([get(tr) for tr in trials], dtype=np.float64)
+
+    delay = np.array(
+        [round(tr.subject.feedback_delay_s * st.rate_hz) for tr in trials], dtype=np.int64
+    )
+
+    def stack(get: Callable[[OperatorTrial], Array], shape: tuple[int, ...]) -> Array:
+        out = np.empty((len(trials), *shape))
+        for b, tr in enumerate(trials):
+            out[b] = get(tr)
+        return out
+
+    two_pi = 2.0 * math.pi
+    return OperatorConstants(
+        delay=delay,
+        hist=delay + 2,
+        key_rt=col(lambda tr: tr.subject.key_rt_s),
+        pause=col(lambda tr: tr.subject.replan_pause_s),
+        sub_a=col(lambda tr: tr.subject.sub_a_s / tr.params.speed_factor),
+        sub_b=col(lambda tr: tr.subject.sub_b_s / tr.params.speed_factor),
+        peak=col(lambda tr: tr.subject.peak_speed * tr.params.speed_factor),
+        gain=col(lambda tr: tr.subject.primary_gain * tr.params.gain_factor),
+        adapt=col(lambda tr: tr.subject.gain_adaptation),
+        noise_k=col(lambda tr: tr.subject.endpoint_noise_s),
+        noise_floor=col(lambda tr: tr.subject.endpoint_floor),
+        map_sd=col(lambda tr: tr.subject.mapping_sd),
+        map_tau=col(lambda tr: tr.subject.mapping_tau_s),
+        press=col(lambda tr: tr.subject.clutch_press_s),
+        key_press=col(lambda tr: tr.subject.key_press_s),
+        # the two tremor components' sum scaled by amp / √2 (an RMS of amp about the axis)
+        tremor_scale=col(lambda tr: tr.subject.tremor_amp) / math.sqrt(2.0),
+        start_rt=col(lambda tr: tr.params.start_rt_s),
+        change_frac=col(lambda tr: tr.params.change_fraction),
+        tremor_f=stack(lambda tr: tr.params.tremor_freq_hz, (2,)) * two_pi,
+        tremor_ph=stack(lambda tr: tr.params.tremor_phase, (2,)),
+        drift_a=stack(lambda tr: tr.params.drift_amp_m, (3, 3)),
+        drift_f=stack(lambda tr: tr.params.drift_freq_hz, (3, 3)) * two_pi,
+        drift_ph=stack(lambda tr: tr.params.drift_phase, (3, 3)),
+        change_to=np.array([tr.change_to for tr in trials], dtype=np.int64),
+        available=np.array([tr.assist_available for tr in trials], dtype=np.bool_),
+        dt=1.0 / st.rate_hz,
+        every=max(1, round(st.rate_hz / st.perception_hz)),
+        tolerance=float(st.tolerance_rad),
+        dwell=float(st.dwell_s),
+        max_duration=float(st.max_duration_s),
+        accept_fraction=float(st.accept_fraction),
+        stop_fraction=float(st.stop_fraction),
+        overshoot_margin=float(st.overshoot_margin_rad),
+        brake_s=float(st.brake_s),
+        return_speed_factor=float(st.return_speed_factor),
+        return_max_s=float(st.return_max_s),
+        max_amplitude=float(st.max_amplitude_rad),
+        change_deadline_fraction=float(st.change_deadline_fraction),
+        detour=float(st.detour_rad),
+        goals=np.ascontiguousarray(goals, dtype=np.float64),
+        # the mental inverse of the axis map
+        m_inv=np.ascontiguousarray(np.linalg.inv(np.asarray(st.master_to_wmra, dtype=float))),
+        limits=st.comfort_fraction * half_ranges(),
+    )
+
+
+def _state(
+    trials: Sequence[OperatorTrial], c: OperatorConstants, st: OperatorSettings
+) -> OperatorState:
+    """The operators' initial memory: at rest at the neutral pose, waiting for the start."""
+    B = len(trials)
+    eye = np.ascontiguousarray(np.broadcast_to(np.eye(3), (B, 3, 3)))
+    H = int(c.hist.max(initial=2))
+    available = c.available
+    return OperatorState(
+        phase=np.full(B, WAIT, dtype=np.int64),
+        k=np.zeros(B, dtype=np.int64),
+        timer=np.zeros(B),
+        extra_wait=np.zeros(B),
+        seg_R=eye.copy(),
+        seg_K1=np.zeros((B, 3, 3)),
+        seg_K2=np.zeros((B, 3, 3)),
+        phi=np.zeros(B),
+        phi_rate=np.zeros(B),
+        sub_t=np.zeros(B),
+        sub_T=np.ones(B),
+        sub_A=np.zeros(B),
+        sub_min=np.zeros(B),
+        brake_rate=np.zeros(B),
+        pending_dir=np.zeros((B, 3)),
+        hold=np.zeros(B),
+        err_vec=np.zeros((B, 3)),
+        err=np.zeros(B),
+        err_prev=np.zeros(B),
+        shown=np.full(B, -1, dtype=np.int64),
+        R_seen=eye.copy(),
+        log_gain=np.zeros(B),
+        plan_R_seen=eye.copy(),
+        plan_want=np.zeros((B, 3)),
+        learn=np.zeros(B, dtype=np.bool_),
+        blocked=np.zeros(B, dtype=np.int64),
+        onset=np.zeros(B, dtype=np.bool_),
+        key_pending=np.zeros(B, dtype=np.bool_),
+        key_due=np.zeros(B),
+        changed=c.change_to < 0,
+        e0=np.zeros(B),
+        map_t=np.zeros(B),
+        mapping=np.stack([tr.params.mapping0 for tr in trials]).astype(np.float64)
+        if B
+        else np.zeros((0, 3)),
+        goal=np.array([tr.target for tr in trials], dtype=np.int64),
+        hist_R=np.zeros((B, H, 3, 3)),
+        hist_I=np.full((B, H), -1, dtype=np.int64),
+        # each trial's SplitMix64 seed: the first raw word of its own events stream
+        rng=np.array([tr.events_rng.bit_generator.random_raw() for tr in trials], dtype=np.uint64),
+        z=np.zeros((B, 7)),
+        work=np.zeros((B, 4, 3, 3)),
+        cmd_R=eye.copy(),
+        cmd_p=np.zeros((B, 3)),
+        clutch=np.zeros(B, dtype=np.bool_),
+        toggle=available & bool(st.key_initially_on),
+        done=np.zeros(B, dtype=np.bool_),
+        ev_n=np.zeros(B, dtype=np.int64),
+        ev_t=np.zeros((B, 2)),
+        ev_kind=np.zeros((B, 2), dtype=np.int64),
+        ev_goal=np.zeros((B, 2), dtype=np.int64),
+    )

@@ -15,17 +15,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from preshape.datasets.errors import DatasetError
-from preshape.datasets.operator.frame import advance_segments
+from preshape.datasets.operator import laws
 from preshape.datasets.operator.gimbal import GIMBAL_JOINT_LIMITS_RAD, half_ranges, limits_from_urdf
-from preshape.datasets.operator.model import (
-    MOVE,
-    OperatorSettings,
-    OperatorTrial,
-    SimulatedOperators,
-)
+from preshape.datasets.operator.model import OperatorSettings, OperatorTrial, SimulatedOperators
 from preshape.datasets.operator.params import draw_subject, draw_trial, subject_rng, trial_streams
-from preshape.datasets.operator.streams import RowStreams
 from preshape.model import scale_angular_velocity
 from preshape.replay.omni import MASTER_TO_WMRA
 from preshape.replay.types import BatchOperator, OperatorView
@@ -94,7 +87,7 @@ def _loop(
     k = 0
     while active.any() and k < max_s * RATE:
         intention = (
-            np.full(B, -1, dtype=np.int64) if display is None else display(op.goal.copy(), R)
+            np.full(B, -1, dtype=np.int64) if display is None else display(op.state.goal.copy(), R)
         )
         view = OperatorView(
             t_s=np.full(B, k / RATE),
@@ -270,12 +263,15 @@ def test_the_duration_law_reads_the_gripper_amplitude_not_the_stylus_one() -> No
             active=np.ones(n, dtype=bool),
         )
         op.reset(view)
-        op.log_gain[:] = log_gain
-        op._plan(np.arange(n), np.zeros(n))
-        amplitude = np.linalg.norm(op.plan_want, axis=1)  # the gripper rotation wanted
-        fitts = op._sub_a + op._sub_b * np.sqrt(amplitude / (2.0 * TOL))
-        assert np.all(op.sub_T >= fitts - 1e-12)
-        plans.append((op.plan_want.copy(), fitts, op.sub_T.copy()))
+        s, c = op.state, op.constants
+        s.log_gain[:] = log_gain
+        for b in range(n):
+            laws._plan(c, s, b, 0.0)
+        assert (s.phase == laws.MOVE).all()
+        amplitude = np.linalg.norm(s.plan_want, axis=1)  # the gripper rotation wanted
+        fitts = c.sub_a + c.sub_b * np.sqrt(amplitude / (2.0 * TOL))
+        assert np.all(s.sub_T >= fitts - 1e-12)
+        plans.append((s.plan_want.copy(), fitts, s.sub_T.copy()))
     (want0, fitts0, T0), (want1, fitts1, T1) = plans
     assert np.allclose(want0, want1)
     assert np.allclose(fitts0, fitts1)  # the gain does not make the task easier
@@ -375,40 +371,6 @@ def test_scaled_motion_saves_time_and_can_overshoot_without_the_operator_knowing
     assert np.isfinite(fast["done_t"]).all()
     assert fast["done_t"].mean() < plain["done_t"].mean()
     assert overshoot_deg(fast).max() > max(3.0, overshoot_deg(plain).max())
-
-
-def test_minimum_jerk_profile_is_bell_shaped_with_peak_1_875() -> None:
-    """One unit submovement (T = 1 s, A = 1) stepped at 10 kHz: the angle goes 0 → 1 with a
-    symmetric bell of speed peaking at 1.875 A/T halfway (Flash & Hogan 1985)."""
-    n, dt = 10_000, 1e-4
-    live, phase = np.ones(1, dtype=bool), np.full(1, MOVE)
-    sub_t, sub_T, sub_A = np.zeros(1), np.ones(1), np.ones(1)
-    phi, rate, ended = np.zeros(1), np.zeros(1), np.empty(1, dtype=np.int64)
-    s, v = np.empty(n), np.empty(n)
-    for k in range(n):
-        assert advance_segments(live, phase, sub_t, sub_T, sub_A, phi, rate, dt, ended) == 1
-        s[k], v[k] = phi[0], rate[0]
-        assert (ended[0] == MOVE) == (sub_t[0] >= 1.0)
-    tau = (np.arange(n) + 1) * dt
-    assert s[-1] == pytest.approx(1.0)
-    assert v.max() == pytest.approx(1.875, rel=1e-6)
-    assert tau[np.argmax(v)] == pytest.approx(0.5, abs=2e-4)
-    np.testing.assert_allclose(v[:-1], v[-2::-1], atol=1e-3)  # symmetric bell
-
-
-def test_row_streams_give_each_row_its_own_sequence() -> None:
-    def gens() -> list[np.random.Generator]:
-        return [np.random.default_rng(i) for i in range(4)]
-
-    a = RowStreams(gens(), block=8)
-    b = RowStreams(gens()[2:3], block=8)
-    got_a = [a.normal(np.array([0, 2]), 3)[1] for _ in range(5)]
-    got_b = [b.normal(np.array([0]), 3)[0] for _ in range(5)]
-    np.testing.assert_array_equal(np.concatenate(got_a), np.concatenate(got_b))
-    # within a block the values are the generator's own sequence
-    np.testing.assert_array_equal(got_b[0], np.random.default_rng(2).standard_normal(8)[:3])
-    with pytest.raises(DatasetError, match="exceeds the block size 8"):
-        b.normal(np.array([0]), 9)
 
 
 def test_subjects_differ_and_their_draws_are_reproducible() -> None:

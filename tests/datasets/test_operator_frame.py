@@ -1,171 +1,130 @@
-"""The operator's compiled frame update gives the bits of the numpy expressions it replaced.
+"""The operator's compiled laws (``datasets.operator.laws``) against hand-checked cases.
 
-``datasets.operator.frame`` does the model's per-frame elementwise work row by row. A trial's
-numbers must not depend on whether this is done by numpy over the batch or by the compiled
-loop (the study's bits, and each trial's independence of its batch), so each function is held
-equal, exactly, to the numpy form (the expressions the model evaluated before), on drawn rows
-with every phase, live and not, and with NaN and boundary values.
+Each law is compiled scalar code over one trial's row; its ``.py_func`` is the readable form
+and both are held to values worked out by hand or by an independent reference: the published
+SplitMix64 outputs, scipy's normal distribution, the minimum-jerk profile's closed form, the
+feedback delay in frames, the key's reaction time, a trial's independence of its batch.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from hypothesis.extra.numpy import arrays
+import pytest
+from scipy import stats
+from scipy.spatial.transform import Rotation
 
-from preshape.datasets.operator.frame import (
-    advance_brakes,
-    advance_segments,
-    advance_timers,
-    command,
-    perceived_error,
-)
-from preshape.datasets.operator.model import BRAKE, MOVE, PRESS, RELEASE, RETURN, WAIT
-from preshape.datasets.operator.rowmath import exp_map, log_map, matmul, matmul_t, norm3
+from preshape.datasets.operator import laws
+from preshape.datasets.operator.model import OperatorSettings, OperatorTrial, SimulatedOperators
+from preshape.datasets.operator.params import draw_subject, draw_trial, subject_rng, trial_streams
+from preshape.replay.omni import MASTER_TO_WMRA
 
-DT = 1.0 / 450.0
-_f = st.floats(-3.0, 3.0, allow_nan=False, width=64)
+RATE = 450.0
+TOL = math.radians(6.0)
+GOALS = Rotation.from_rotvec([[0.3, 0.2, -0.5], [-0.6, 0.4, 0.2]]).as_matrix()
 
 
-@st.composite
-def _rows(draw: st.DrawFn) -> dict[str, np.ndarray]:
-    B = draw(st.integers(1, 9))
-
-    def vec(strategy: st.SearchStrategy[float] = _f) -> np.ndarray:
-        return draw(arrays(np.float64, B, elements=strategy))
-
-    return {
-        "live": draw(arrays(np.bool_, B)),
-        "phase": draw(arrays(np.int64, B, elements=st.integers(0, 7))),
-        # sub_t near sub_T and brake_s, so segments and brakes end in some rows
-        "sub_t": vec(st.floats(0.0, 1.2)),
-        "sub_T": vec(st.floats(0.05, 1.2)),
-        "sub_A": vec(),
-        "phi": vec(),
-        "phi_rate": vec(),
-        "brake_rate": vec(),
-        "timer": vec(st.floats(-0.01, 0.02)),
-    }
+class _Rng(NamedTuple):
+    rng: np.ndarray
 
 
-def _with_nan(r: dict[str, np.ndarray], name: str) -> dict[str, np.ndarray]:
-    r = {k: v.copy() for k, v in r.items()}
-    r[name][0] = math.nan
-    return r
+def _operators(
+    n: int, *, assisted: bool = False, perception_hz: float = 90.0
+) -> SimulatedOperators:
+    trials = []
+    for i in range(n):
+        sub = draw_subject(subject_rng(4, i))
+        st = trial_streams(4, i)
+        params = draw_trial(st.params, sub, (0.4, 0.6))
+        trials.append(OperatorTrial(i % 2, -1, assisted, sub, params, st.events))
+    settings = OperatorSettings(RATE, TOL, 0.5, 30.0, MASTER_TO_WMRA, perception_hz=perception_hz)
+    return SimulatedOperators(trials, GOALS, ["a", "b"], settings)
 
 
-def _segments_numpy(r: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """The model's former numpy form of the submovement update."""
-    ph = r["phase"]
-    moving = r["live"] & ((ph == MOVE) | (ph == RETURN))
-    sub_t = np.where(moving, r["sub_t"] + DT, r["sub_t"])
-    t = np.clip(sub_t / r["sub_T"], 0.0, 1.0)
-    t3 = t * t * t
-    phi = t3 * (10.0 + t * (-15.0 + 6.0 * t)) * r["sub_A"]
-    out = {
-        "sub_t": sub_t,
-        "phi_rate": np.where(moving, (phi - r["phi"]) / DT, r["phi_rate"]),
-        "phi": np.where(moving, phi, r["phi"]),
-    }
-    ended = np.where(moving & (sub_t >= r["sub_T"]), ph, -1)
-    return out, ended
+def test_splitmix64_gives_the_published_sequence() -> None:
+    """Seed 0: 0xE220A8397B1DCDAF, 0x6E789E6AA1B965F4, 0x06C45D188009454F (Vigna's
+    reference implementation, splitmix64.c); the compiled and the Python form agree."""
+    want = [0xE220A8397B1DCDAF, 0x6E789E6AA1B965F4, 0x06C45D188009454F]
+    for fn in (laws._next_u64, laws._next_u64.py_func):
+        s = _Rng(np.zeros(2, dtype=np.uint64))
+        with np.errstate(over="ignore"):  # the Python form wraps as the compiled one does
+            got = [int(fn(s, 1)) for _ in range(3)]
+        assert got == want
+        assert s.rng[0] == 0  # another row's counter is not touched
 
 
-@settings(max_examples=200, deadline=None)
-@given(_rows(), st.sampled_from([None, "sub_t", "sub_T", "sub_A", "phi"]))
-def test_segments_advance_as_the_numpy_form(rows, nan_in) -> None:
-    r = rows if nan_in is None else _with_nan(rows, nan_in)
-    want, want_ended = _segments_numpy(r)
-    got = {k: r[k].copy() for k in ("sub_t", "phi", "phi_rate")}
-    ended = np.empty(len(r["phase"]), dtype=np.int64)
-    with np.errstate(all="ignore"):
-        moved = advance_segments(
-            r["live"], r["phase"], got["sub_t"], r["sub_T"], r["sub_A"], got["phi"],
-            got["phi_rate"], DT, ended,
-        )  # fmt: skip
-    for k, v in want.items():
-        np.testing.assert_array_equal(got[k], v, err_msg=k)
-    np.testing.assert_array_equal(ended, want_ended)
-    assert moved == int((r["live"] & np.isin(r["phase"], [MOVE, RETURN])).sum())
+def test_the_normals_are_standard_normal_and_each_rows_own() -> None:
+    s = _Rng(np.array([7, 99], dtype=np.uint64))
+    x = np.array([laws.standard_normal(s, 0) for _ in range(20_000)])
+    assert stats.kstest(x, "norm").pvalue > 1e-3
+    # row 1 drawn alone from the same seed gives what it gives beside row 0
+    a = _Rng(np.array([99], dtype=np.uint64))
+    b = _Rng(np.array([7, 99], dtype=np.uint64))
+    laws.standard_normal(b, 0)
+    with np.errstate(over="ignore"):
+        assert [laws.standard_normal(a, 0) for _ in range(5)] == [
+            laws.standard_normal.py_func(b, 1) for _ in range(5)
+        ]
 
 
-@settings(max_examples=200, deadline=None)
-@given(_rows(), st.floats(0.05, 0.5), st.sampled_from([None, "sub_t", "phi", "brake_rate"]))
-def test_brakes_advance_as_the_numpy_form(rows, brake_s, nan_in) -> None:
-    r = rows if nan_in is None else _with_nan(rows, nan_in)
-    braking = r["live"] & (r["phase"] == BRAKE)
-    sub_t = np.where(braking, r["sub_t"] + DT, r["sub_t"])
-    rate = r["brake_rate"] * np.maximum(0.0, 1.0 - sub_t / brake_s)
-    phi = np.where(braking, r["phi"] + rate * DT, r["phi"])
-    want_stopped = braking & (sub_t >= brake_s)
-    got_t, got_phi = r["sub_t"].copy(), r["phi"].copy()
-    stopped = np.empty(len(sub_t), dtype=bool)
-    n = advance_brakes(r["live"], r["phase"], got_t, got_phi, r["brake_rate"], DT, brake_s, stopped)
-    np.testing.assert_array_equal(got_t, sub_t)
-    np.testing.assert_array_equal(got_phi, phi)
-    np.testing.assert_array_equal(stopped, want_stopped)
-    assert n == int(want_stopped.sum())
+@pytest.mark.parametrize("fn", [laws.min_jerk, laws.min_jerk.py_func], ids=["compiled", "py"])
+def test_minimum_jerk_profile_is_bell_shaped_with_peak_1_875(fn) -> None:
+    """s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ on [0, 1] (Flash & Hogan 1985): 0 → 1, a symmetric bell of
+    speed peaking at 1.875 A/T halfway, clipped outside [0, 1]."""
+    tau = np.linspace(0.0, 1.0, 10_001)
+    s = np.array([fn(x) for x in tau])
+    np.testing.assert_allclose(s, 10 * tau**3 - 15 * tau**4 + 6 * tau**5, atol=1e-15)
+    v = np.diff(s) / np.diff(tau)
+    assert v.max() == pytest.approx(1.875, rel=1e-6)
+    assert tau[np.argmax(v)] == pytest.approx(0.5, abs=2e-4)
+    np.testing.assert_allclose(v, v[::-1], atol=1e-9)
+    assert (fn(-0.5), fn(1.5)) == (0.0, 1.0)
 
 
-@settings(max_examples=200, deadline=None)
-@given(_rows(), st.booleans())
-def test_timers_run_down_as_the_numpy_form(rows, nan_timer) -> None:
-    r = _with_nan(rows, "timer") if nan_timer else rows
-    ph = r["phase"]
-    timed = r["live"] & ((ph == WAIT) | (ph == PRESS) | (ph == RELEASE))
-    timer = np.where(timed, r["timer"] - DT, r["timer"])
-    want_expired = timed & (timer <= 0.0)
-    got = r["timer"].copy()
-    expired = np.empty(len(ph), dtype=bool)
-    assert advance_timers(r["live"], ph, got, DT, expired) == int(want_expired.sum())
-    np.testing.assert_array_equal(got, timer)
-    np.testing.assert_array_equal(expired, want_expired)
+def test_the_operator_sees_the_gripper_exactly_its_delay_in_frames_late() -> None:
+    op = _operators(3, perception_hz=RATE)  # perceives every frame
+    c, s = op.constants, op.state
+    assert c.every == 1
+    # a distinct gripper orientation per frame: a turn of 1 mrad per frame about z
+    poses = Rotation.from_rotvec(np.outer(np.arange(200), [0.0, 0.0, 1e-3])).as_matrix()
+    intention = np.full(3, -1, dtype=np.int64)
+    laws.reset_rows(c, s, np.zeros(3), np.stack([poses[0]] * 3), intention)
+    for k in range(1, 200):
+        t = np.full(3, k / RATE)
+        laws.step_rows(c, s, t, np.stack([poses[k]] * 3), intention, np.ones(3, dtype=bool))
+        for b in range(3):
+            d = int(c.delay[b])
+            assert d == round(draw_subject(subject_rng(4, b)).feedback_delay_s * RATE)
+            np.testing.assert_array_equal(s.R_seen[b], poses[max(k - d, 0)])
 
 
-@settings(max_examples=100, deadline=None)
-@given(st.integers(1, 6), st.integers(0, 2**32 - 1), st.floats(0.0, 60.0))
-def test_the_stylus_command_is_the_numpy_form(B, seed, t_s) -> None:
-    """Tremor and drift (the C library's sin and cos, as numpy's float64 sin and cos)."""
-    rng = np.random.default_rng(seed)
-    t = np.full(B, t_s)
-    phi = rng.normal(0.0, 1.0, B)
-    tremor_f = rng.uniform(8.0, 12.0, (B, 2)) * (2.0 * math.pi)
-    tremor_ph = rng.uniform(0.0, 2.0 * math.pi, (B, 2))
-    scale = rng.uniform(0.0, 0.01, B) / math.sqrt(2.0)
-    seg_R, K1, K2 = (rng.normal(0.0, 1.0, (B, 3, 3)) for _ in range(3))
-    drift_a = rng.uniform(0.0, 0.002, (B, 3, 3))
-    drift_f = rng.uniform(0.05, 0.5, (B, 3, 3)) * (2.0 * math.pi)
-    drift_ph = rng.uniform(0.0, 2.0 * math.pi, (B, 3, 3))
-    R, p = command(t, phi, tremor_f, tremor_ph, scale, seg_R, K1, K2, drift_a, drift_f, drift_ph)
-
-    tt = t[:, None]
-    osc = np.sin(tremor_f * tt + tremor_ph)
-    a = (phi + (osc[:, 0] + osc[:, 1]) * scale)[:, None, None]
-    want_R = seg_R + np.sin(a) * K1 + (1.0 - np.cos(a)) * K2
-    w = drift_a * np.sin(drift_f * tt[:, :, None] + drift_ph)
-    np.testing.assert_array_equal(R, want_R)
-    np.testing.assert_array_equal(p, w[:, :, 0] + w[:, :, 1] + w[:, :, 2])
-
-
-@settings(max_examples=100, deadline=None)
-@given(st.integers(1, 8), st.integers(0, 2**32 - 1))
-def test_the_perceived_error_is_log_map_of_the_goal_against_the_seen_pose(B, seed) -> None:
-    """``log_map(matmul_t(goals[goal], R_seen))`` and its norm, bit for bit, with rows at the
-    goal (θ = 0), just off it (the series branch), at and near π (log_map's own branch)."""
-    rng = np.random.default_rng(seed)
-    goals = exp_map(rng.normal(0.0, 1.5, (3, 3)))
-    goal = rng.integers(0, 3, B)
-    angle = rng.choice([0.0, 1e-7, 0.3, 2.0, math.pi - 1e-8, math.pi], B)
-    axis = rng.normal(0.0, 1.0, (B, 3))
-    axis /= norm3(axis)[:, None]
-    # R_seen = exp(angle·axis)ᵀ G: the error rotation G R_seenᵀ is that angle about that axis
-    E = exp_map(angle[:, None] * axis)
-    R_seen = np.ascontiguousarray(matmul(np.swapaxes(E, -1, -2), goals[goal]))
-    want = log_map(matmul_t(goals[goal], R_seen))
-    err_vec, err = perceived_error(goals, goal, R_seen)
-    np.testing.assert_array_equal(err_vec, want)
-    np.testing.assert_array_equal(err, norm3(want))
-    np.testing.assert_allclose(err, angle, atol=1e-6)
+def test_the_key_is_pressed_a_reaction_time_after_the_goal_is_seen() -> None:
+    """The goal is displayed from frame 50 on: the operator sees it its delay later, draws a
+    key reaction time then, and the toggle flips at the first look at or after it."""
+    n = 4
+    op = _operators(n, assisted=True)
+    c, s = op.constants, op.state
+    goal = s.goal.copy()
+    tilt = Rotation.from_rotvec([math.radians(40.0), 0.0, 0.0]).as_matrix()
+    R0 = np.stack([tilt @ GOALS[g] for g in goal])
+    laws.reset_rows(c, s, np.zeros(n), R0, np.full(n, -1, dtype=np.int64))
+    seen_at = np.full(n, np.nan)
+    due = np.full(n, np.nan)
+    flipped = np.full(n, np.nan)
+    for k in range(1, 2000):
+        shown = goal if k >= 50 else np.full(n, -1, dtype=np.int64)
+        laws.step_rows(c, s, np.full(n, k / RATE), R0, shown, np.ones(n, dtype=bool))
+        for b in range(n):
+            if np.isnan(seen_at[b]) and s.key_pending[b]:
+                seen_at[b], due[b] = k, s.key_due[b]
+            if np.isnan(flipped[b]) and s.toggle[b]:
+                flipped[b] = k
+    every = c.every
+    for b in range(n):
+        first_look = next(k for k in range(50 + int(c.delay[b]), 2000) if k % every == 0)
+        assert seen_at[b] == first_look
+        assert 0.1 < due[b] - first_look / RATE < 3.0  # a lognormal choice reaction time
+        press = next(k for k in range(first_look, 2000) if k % every == 0 and k / RATE >= due[b])
+        assert flipped[b] == press

@@ -464,11 +464,9 @@ def test_comparison_trials_come_in_pairs_sharing_start_pose_and_streams(smoke_ru
         assert oa[3] is True
         # the same operator: same trial variation, same event stream
         ops = prep.operators(prep.closed_loop_trials([u, a], study))
-        for name in ("_start_rt", "_change_frac", "_peak", "_map", "_tremor_ph", "_drift_ph"):
-            v = getattr(ops, name)
+        c, s = ops.constants, ops.state
+        for v in (c.start_rt, c.change_frac, c.peak, s.mapping, c.tremor_ph, c.drift_ph, s.rng):
             np.testing.assert_array_equal(v[0], v[1])
-        z = ops._streams.normal(np.array([0, 1]), 5)
-        np.testing.assert_array_equal(z[0], z[1])
         # the unassisted run and its twin start alike (same frame 0 of the arm)
         for k in range(7):
             ru, ra = smoke_run.results[u.trial_id], smoke_run.results[a.trial_id]

@@ -82,8 +82,14 @@ def test_closed_loop_with_changed_scaling_prints_both_times_and_draws_both(
     assert float(logged.group(1)) == pytest.approx(row["duration_s"], abs=0.01)
     run = pq.read_table(out_dir / "trials.parquet").to_pylist()[0]
     assert float(new.group(1)) == pytest.approx(run["duration_s"], abs=0.01)
-    # without the scaling the re-simulated operator needs a different time than the logged one
-    assert run["duration_s"] != pytest.approx(row["duration_s"], abs=1e-6)
+    # without the scaling the re-simulated operator moves the arm otherwise than the logged
+    # one (its time may still land on the same frame by chance, as in this trial's draw)
+    q_new = pq.read_table(out_dir / "frames.parquet", columns=["q_0"]).column("q_0").to_numpy()
+    only = [("trial_id", "==", row["trial_id"])]
+    logged = pq.read_table(synth["tables"] / "frames.parquet", columns=["q_0"], filters=only)
+    q_old = logged.column("q_0").to_numpy()
+    n = min(len(q_new), len(q_old))
+    assert np.abs(q_new[:n] - q_old[:n]).max() > 1e-3
     meta = json.loads((out_dir / "run.json").read_text())
     assert meta["changes"] == "s_up = 1, s_down = 1"
     png = out_dir / f"{row['trial_id']}.png"

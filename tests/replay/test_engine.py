@@ -389,3 +389,64 @@ def test_the_lockstep_record_keeps_each_trials_frames_and_only_those(width):
         assert b.all()
     with pytest.raises(ReplayError, match="after frame"):
         _Recorder(2, layout).row(3, np.ones(2, dtype=bool))
+
+
+class _Lockstep:
+    """The simulated operators through the frame-by-frame protocol only (no fused loop)."""
+
+    def __init__(self, op):
+        self.op = op
+
+    def reset(self, view):
+        return self.op.reset(view)
+
+    def __call__(self, view):
+        return self.op(view)
+
+    def events(self):
+        return self.op.events()
+
+
+def _simulated(conf, trials, targets, change=False):
+    from preshape.datasets.operator.model import OperatorSettings, OperatorTrial, SimulatedOperators
+    from preshape.datasets.operator.params import (
+        draw_subject,
+        draw_trial,
+        subject_rng,
+        trial_streams,
+    )
+    from preshape.replay.omni import MASTER_TO_WMRA
+
+    rows = []
+    for tr, target in zip(trials, targets, strict=True):
+        sub = draw_subject(subject_rng(5, tr.trial_index % 2))
+        st = trial_streams(5, tr.trial_index)
+        params = draw_trial(st.params, sub, (0.4, 0.6))
+        rows.append(
+            OperatorTrial(target, 1 - target if change else -1, True, sub, params, st.events)
+        )
+    settings = OperatorSettings(450.0, np.radians(6.0), 0.5, 3.0, MASTER_TO_WMRA)
+    return SimulatedOperators(rows, conf.desired_rotations, conf.names, settings)
+
+
+def test_the_fused_closed_loop_is_the_lockstep_protocol_bit_for_bit(engine, conf, monkeypatch):
+    """The simulated operator run inside the compiled frame loop (``run_in_kernel``, in
+    chunks of 64 frames here) gives the bits of the same operators called frame by frame
+    through the protocol, and a trial's bits do not depend on its batch."""
+    from preshape.replay import engine as engine_module
+
+    monkeypatch.setattr(engine_module, "_CHUNK_FRAMES", 64)
+    trials = kit.closed_loop_trials(4, max_duration_s=3.0)
+    targets = [0, 1, 1, 0]
+    fused = engine.run_closed_loop(trials, _simulated(conf, trials, targets, change=True))
+    lock = engine.run_closed_loop(trials, _Lockstep(_simulated(conf, trials, targets, True)))
+    alone = engine.run_closed_loop(trials[2:3], _simulated(conf, trials[2:3], targets[2:3], True))
+    assert any(r.frames["assist_enabled"].any() for r in fused)  # the key was used
+    assert any(len(r.events) == 2 for r in fused)  # an onset and a change of goal
+    for a, b in zip(fused, lock, strict=True):
+        assert a.status == b.status == "ok"
+        assert (a.n_frames, a.completed, a.events) == (b.n_frames, b.completed, b.events)
+        assert a.n_frames > 64
+        assert kit.frames_equal_bitwise(a.frames, b.frames) == []
+    assert kit.frames_equal_bitwise(fused[2].frames, alone[0].frames) == []
+    assert fused[2].events == alone[0].events
