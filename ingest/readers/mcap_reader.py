@@ -758,7 +758,13 @@ _WALK_ERRORS = {
     2: "a record runs past the chunk end",
     3: "a message record shorter than its fixed fields",
     4: "a message log time beyond the int64 range",
+    5: "more than 65536 records that are not messages (a writer puts a few in a chunk)",
 }
+#: records other than messages that one chunk may hold before the walk calls it damage (error
+#: 5): a writer puts a chunk's few schema and channel records in it (and a reader skips the
+#: rare record it does not know), so a chunk of millions of them is crafted, and walking them
+#: one loop turn each would cost seconds per chunk (a zero-filled run counts once)
+_MAX_OTHER_RECORDS = 1 << 16
 #: a run of zero bytes (empty records of opcode 0, as the walk reads them)
 _ZEROS = re.compile(rb"\x00+")
 
@@ -785,8 +791,10 @@ def _walk(data: bytes, base: int) -> Scan:
     indexes turned off, those files give 1.9 M messages/s through the reader (6.7 M/s with the
     compiled walk, 5.5 M/s through the indexes) and ingest in 1.67 s of CPU against 1.63 s
     with their indexes, the same tables. Index-less chunks are rare (every writer the project
-    knows writes message indexes). Worst case: a chunk packed with empty records of an opcode
-    other than 0 is walked at about 20 MB/s (a 256 MiB chunk, the largest allowed, in 13 s).
+    knows writes message indexes). Records that are not messages are bounded per chunk
+    (:data:`_MAX_OTHER_RECORDS`, error 5), so a chunk crafted of millions of empty records costs
+    no more than its messages would: without the bound, such a chunk walked at about 20 MB/s (a
+    256 MiB chunk, the largest allowed, in 13 s).
     """
     end = len(data)
     cids: list[int] = []
@@ -798,6 +806,7 @@ def _walk(data: bytes, base: int) -> Scan:
     head, message, zeros = _HEAD.unpack_from, _MSG.unpack_from, _ZEROS.match
     err = 0
     pos = 0
+    budget = _MAX_OTHER_RECORDS
     while pos < end:
         if end - pos < 9:
             err = 1
@@ -819,7 +828,13 @@ def _walk(data: bytes, base: int) -> Scan:
             times.append(log_time)
             offsets.append(body + 22)
             lengths.append(length - 22)
-        elif op in (_OP_SCHEMA, _OP_CHANNEL):
+            pos = body + length
+            continue
+        budget -= 1
+        if budget < 0:
+            err = 5
+            break
+        if op in (_OP_SCHEMA, _OP_CHANNEL):
             others.append(body)
             other_ops.append(op)
         elif op == 0 and length == 0:

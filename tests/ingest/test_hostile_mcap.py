@@ -541,3 +541,24 @@ def test_a_schema_id_declared_again_differently_is_that_files_error(
     (tmp_path / "schema.mcap").write_bytes(data)
     with pytest.raises(IngestError, match=rf"schema\.mcap: schema id {sid} is declared twice"):
         _read(tmp_path / "schema.mcap")
+
+
+def test_a_chunk_of_millions_of_empty_records_is_damage_after_the_bound() -> None:
+    """Issue 29 class 17: a chunk crafted of empty records of an opcode the reader does not know
+    (each stepped over by the walk, one loop turn apiece) is damage once it holds more records
+    that are not messages than any writer puts in a chunk; the messages before them are kept,
+    and a chunk with a few such records beside its messages reads as before."""
+    message = _message(7, 1234, b"abc")
+    unknown = struct.pack("<BQ", 0x80, 0)  # a private opcode, empty: readers skip it
+    bound = mcap_reader._MAX_OTHER_RECORDS
+    crafted = message + unknown * (bound + 1) + message
+    n, _m, err, cids, _times, _offsets, _lengths, _others, _ops = mcap_reader._walk(crafted, 0)
+    assert err == 5
+    assert "not messages" in mcap_reader._WALK_ERRORS[err]
+    assert (n, int(cids[0])) == (1, 7)  # the walk stopped at the bound, before the second
+    ordinary = message + unknown * 3 + message
+    n, _m, err, *_ = mcap_reader._walk(ordinary, 0)
+    assert (n, err) == (2, 0)
+    zeros_then_message = bytes(9 * (bound + 5)) + message  # one zero run counts once
+    n, _m, err, *_ = mcap_reader._walk(zeros_then_message, 0)
+    assert (n, err) == (1, 0)

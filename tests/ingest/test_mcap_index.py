@@ -215,7 +215,7 @@ def test_a_damaged_record_under_an_exact_index_is_left_to_the_walk() -> None:
     assert _walk(data[:5], 0)[2] == 1  # "a record header runs past the chunk end"
     short = struct.pack("<BQ", 5, 21) + bytes(21) + data
     assert _walk(short, 0)[:3] == (0, 0, 3)  # "a message record shorter than its fixed fields"
-    assert set(mcap_reader._WALK_ERRORS) == {1, 2, 3, 4}
+    assert set(mcap_reader._WALK_ERRORS) == {1, 2, 3, 4, 5}  # 5: tests/ingest/test_hostile_mcap.py
 
 
 def _messages(n: int) -> list[RawMessage]:
