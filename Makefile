@@ -31,7 +31,7 @@ HOLDOUT ?=
 # cluster are one group, and tests/conftest.py orders the groups (--no-loadscope-reorder)
 TEST_WORKERS ?= auto
 
-.PHONY: help setup browser test lint typecheck format bench clean clean-data analysis data tables model replay stats figures report replay-trial sensitivity
+.PHONY: help setup browser test lint typecheck imports format bench clean clean-data analysis data tables model replay stats figures report replay-trial sensitivity
 
 # colour only on a terminal (and not with NO_COLOR): piped or logged help is plain text
 help: ## list the targets
@@ -61,27 +61,41 @@ browser: ## install Debian's chromium for the report's browser test, if missing 
 	  { apt-get update -qq >/dev/null && apt-get install -y -qq chromium >/dev/null; } || \
 	  echo "make: chromium not installed; the report's browser test will be skipped" >&2; }
 
-test: $(STAMP) browser ## run ruff, mypy and the test suite
+test: $(STAMP) browser ## run ruff, mypy, the import rules and the test suite
 	$(BIN)/ruff check --quiet .
 	$(BIN)/ruff format --check --quiet .
 	@$(MAKE) --no-print-directory typecheck
+	@$(MAKE) --no-print-directory imports
 	@$(BYTECODE)
 	$(BIN)/python -m pytest -q -p no:cacheprovider -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=15
 
-lint: $(STAMP) ## ruff check and format check, then mypy
+lint: $(STAMP) ## ruff check and format check, then mypy and the import rules
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	@$(MAKE) --no-print-directory typecheck
+	@$(MAKE) --no-print-directory imports
 
-# mypy does not follow setuptools' package-dir mapping, so it checks a tree of links laid out as
-# the installed package: build/typecheck/preshape/{core's files, model, replay, ...}.
+# mypy and import-linter (grimp) find modules by path and do not follow setuptools' package-dir
+# mapping, so they read a tree of links laid out as the installed package:
+# build/typecheck/preshape/{core's files, model, replay, ...} (grimp follows the folder links: it
+# sees every stage's modules and imports; tests/test_layout.py holds it to that).
 TYPECHECK_TREE := build/typecheck
 STAGES := model replay ingest datasets analysis sweeps
+define link_tree
+rm -rf $(TYPECHECK_TREE)/preshape && mkdir -p $(TYPECHECK_TREE)/preshape
+for f in core/*.py; do ln -s ../../../$$f $(TYPECHECK_TREE)/preshape/; done
+for d in $(STAGES); do ln -s ../../../$$d $(TYPECHECK_TREE)/preshape/$$d; done
+endef
+
 typecheck: $(STAMP) ## mypy over the package, as it is installed (preshape.*)
-	@rm -rf $(TYPECHECK_TREE)/preshape && mkdir -p $(TYPECHECK_TREE)/preshape
-	@for f in core/*.py; do ln -s ../../../$$f $(TYPECHECK_TREE)/preshape/; done
-	@for d in $(STAGES); do ln -s ../../../$$d $(TYPECHECK_TREE)/preshape/$$d; done
+	@$(link_tree)
 	cd $(TYPECHECK_TREE) && ../../$(BIN)/mypy --config-file ../../pyproject.toml -p preshape
+
+# The import rules between the stages, stated once: the contracts of [tool.importlinter] in
+# pyproject.toml (layers of the stages, no circle inside a package, model is math).
+imports: $(STAMP) ## check the import rules (import-linter's contracts in pyproject.toml)
+	@$(link_tree)
+	cd $(TYPECHECK_TREE) && PYTHONPATH=. ../../$(BIN)/lint-imports --no-logo --no-cache ../../pyproject.toml
 
 format: $(STAMP) ## apply ruff's fixes and formatter
 	$(BIN)/ruff check --fix .
@@ -139,7 +153,7 @@ endif
 SYNTH_EXECUTOR := $(if $(filter sequential,$(EXECUTOR)),$(if $(filter-out 0 1,$(WORKERS)),processes,sequential),$(EXECUTOR))
 $(RAW_DONE): $(STUDY_FILE) $(call code,datasets replay model) | $(STAMP)
 	@test -z "$(LOGS)" || { echo "make: LOGS is set; the synthetic study is not generated" >&2; exit 2; }
-	$(PRESHAPE) synth --study $(STUDY_FILE) --out $(abspath $(DATA)/raw/$(STUDY)) --executor $(SYNTH_EXECUTOR) --workers $(WORKERS) $(if $(SCHEDULER),--scheduler $(SCHEDULER),)
+	$(PRESHAPE) synth --study $(STUDY_FILE) --out $(abspath $(DATA)/raw/$(STUDY)) --workers $(WORKERS) $(if $(SCHEDULER),--scheduler $(SCHEDULER),--executor $(SYNTH_EXECUTOR))
 	@$(call stamp_done)
 
 data: $(if $(LOGS),,$(RAW_DONE)) ## generate the embedded synthetic study (skipped when LOGS is given)
@@ -164,7 +178,7 @@ model: $(MODEL) ## train the HMM on the training trials (HOLDOUT=S leaves subjec
 
 $(REPLAY)/.complete: $(MODEL) $(TABLES)/.complete $(call code,replay model) | $(STAMP)
 	@rm -f $@
-	$(PRESHAPE) replay --all --tables $(TABLES) --model $(MODEL) --out $(REPLAY) --executor $(EXECUTOR) --workers $(WORKERS) $(if $(SCHEDULER),--scheduler $(SCHEDULER),)
+	$(PRESHAPE) replay --all --tables $(TABLES) --model $(MODEL) --out $(REPLAY) --workers $(WORKERS) $(if $(SCHEDULER),--scheduler $(SCHEDULER),--executor $(EXECUTOR))
 	@$(call stamp_done)
 
 replay: $(REPLAY)/.complete ## replay every trial against the kinematic WMRA
