@@ -53,10 +53,8 @@ __all__ = [
 
 #: the thread pools of a worker process, each pinned to one thread (see the module docstring)
 PINNED_ENV: dict[str, str] = {
-    # numpy's huge-page advice off and Arrow's system allocator (preshape.pages), set before
-    # the worker imports either
-    "NUMPY_MADVISE_HUGEPAGE": "0",
-    "ARROW_DEFAULT_MEMORY_POOL": "system",
+    # (numpy's and Arrow's memory settings are not pinned: a local worker inherits what
+    # PRESHAPE_HUGEPAGES chose for the command, preshape.pages)
     "OMP_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
     "MKL_NUM_THREADS": "1",
