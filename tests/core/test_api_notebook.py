@@ -45,6 +45,9 @@ def test_the_example_notebook_runs(
     made once for the API's tests and this one; the cell skips a study that is there)."""
     nb = nbformat.read(NOTEBOOK, as_version=4)
     monkeypatch.setenv("PRESHAPE_EXAMPLE_ROOT", str(smoke_study["root"]))
+    # the kernel's connection file and IPython's profile go to the test's folder, not ~
+    monkeypatch.setenv("JUPYTER_RUNTIME_DIR", str(tmp_path / "jupyter-runtime"))
+    monkeypatch.setenv("IPYTHONDIR", str(tmp_path / "ipython"))
     client = nbclient.NotebookClient(
         nb,
         timeout=120,  # per cell
