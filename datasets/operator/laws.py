@@ -70,7 +70,9 @@ _MIN_LEARN2 = (2.0 * math.pi / 180.0) ** 2
 _SMALL = 1e-6
 
 _JIT = {"fastmath": False, "error_model": "numpy", "nogil": True, "_nrt": False}
-_INLINE = {**_JIT, "inline": "always"}
+#: helpers called only from compiled code: no Python wrapper to build (most of the compile
+#: time of a small function taking the records)
+_INNER = {**_JIT, "no_cpython_wrapper": True, "no_cfunc_wrapper": True}
 
 # SplitMix64's constants, typed so numba keeps the arithmetic in wrapping uint64
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -80,58 +82,176 @@ _S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(
 _TWO_M53 = 2.0**-53
 
 
-class OperatorConstants(NamedTuple):
-    """The trials' parameters (one row per trial) and the task's settings.
+#: the columns of ``OperatorState.f`` (floats), ``.i`` (integers and flags), ``.m`` (3 × 3
+#: matrices) and ``.v`` (3-vectors), and of ``OperatorConstants.p`` (per-trial floats), ``.q``
+#: (per-trial integers and flags) and ``.g`` (the task's settings), by name. One array per kind
+#: keeps the records small: numba takes a record field by field, and a function taking records
+#: of ~90 arrays cost ~1 s to compile (every law ~40 s, against ~4 s so)
+STATE_FLOATS = (
+    "timer",
+    "extra_wait",
+    "phi",
+    "phi_rate",
+    "sub_t",
+    "sub_T",
+    "sub_A",
+    "sub_min",
+    "brake_rate",
+    "hold",
+    "err",
+    "err_prev",
+    "log_gain",
+    "key_due",
+    "e0",
+    "map_t",
+)
+STATE_INTS = (
+    "phase",
+    "k",
+    "shown",
+    "blocked",
+    "goal",
+    "ev_n",
+    "learn",
+    "onset",
+    "key_pending",
+    "changed",
+    "clutch",
+    "toggle",
+    "done",
+)
+STATE_MATRICES = ("seg_R", "seg_K1", "seg_K2", "R_seen", "plan_R_seen", "cmd_R")
+STATE_VECTORS = ("pending_dir", "err_vec", "plan_want", "mapping", "cmd_p")
+TRIAL_FLOATS = (
+    "key_rt",
+    "pause",
+    "sub_a",
+    "sub_b",
+    "peak",
+    "gain",
+    "adapt",
+    "noise_k",
+    "noise_floor",
+    "map_sd",
+    "map_tau",
+    "press",
+    "key_press",
+    "tremor_scale",
+    "start_rt",
+    "change_frac",
+)
+TRIAL_INTS = ("delay", "hist", "change_to", "available")
+SETTINGS = (
+    "dt",
+    "tolerance",
+    "dwell",
+    "max_duration",
+    "accept_fraction",
+    "stop_fraction",
+    "overshoot_margin",
+    "brake_s",
+    "return_speed_factor",
+    "return_max_s",
+    "max_amplitude",
+    "change_deadline_fraction",
+    "detour",
+)
+(
+    F_TIMER,
+    F_EXTRA_WAIT,
+    F_PHI,
+    F_PHI_RATE,
+    F_SUB_T,
+    F_SUB_DUR,
+    F_SUB_AMP,
+    F_SUB_MIN,
+    F_BRAKE_RATE,
+    F_HOLD,
+    F_ERR,
+    F_ERR_PREV,
+    F_LOG_GAIN,
+    F_KEY_DUE,
+    F_E0,
+    F_MAP_T,
+) = range(16)
+(
+    I_PHASE,
+    I_K,
+    I_SHOWN,
+    I_BLOCKED,
+    I_GOAL,
+    I_EV_N,
+    I_LEARN,
+    I_ONSET,
+    I_KEY_PENDING,
+    I_CHANGED,
+    I_CLUTCH,
+    I_TOGGLE,
+    I_DONE,
+) = range(13)
+M_SEG_R, M_SEG_K1, M_SEG_K2, M_R_SEEN, M_PLAN_R_SEEN, M_CMD_R = range(6)
+V_PENDING_DIR, V_ERR_VEC, V_PLAN_WANT, V_MAPPING, V_CMD_P = range(5)
+(
+    P_KEY_RT,
+    P_PAUSE,
+    P_SUB_A,
+    P_SUB_B,
+    P_PEAK,
+    P_GAIN,
+    P_ADAPT,
+    P_NOISE_K,
+    P_NOISE_FLOOR,
+    P_MAP_SD,
+    P_MAP_TAU,
+    P_PRESS,
+    P_KEY_PRESS,
+    P_TREMOR_SCALE,
+    P_START_RT,
+    P_CHANGE_FRAC,
+) = range(16)
+Q_DELAY, Q_HIST, Q_CHANGE_TO, Q_AVAILABLE = range(4)
+(
+    G_DT,
+    G_TOLERANCE,
+    G_DWELL,
+    G_MAX_DURATION,
+    G_ACCEPT_FRACTION,
+    G_STOP_FRACTION,
+    G_OVERSHOOT_MARGIN,
+    G_BRAKE_S,
+    G_RETURN_SPEED_FACTOR,
+    G_RETURN_MAX_S,
+    G_MAX_AMPLITUDE,
+    G_CHANGE_DEADLINE_FRACTION,
+    G_DETOUR,
+) = range(13)
 
-    Per-trial rows: ``delay`` (frames of feedback delay), ``hist`` (ring length, delay + 2),
-    ``key_rt``, ``pause``, ``sub_a``, ``sub_b``, ``peak``, ``gain``, ``adapt``, ``noise_k``,
-    ``noise_floor``, ``map_sd``, ``map_tau``, ``press``, ``key_press``, ``tremor_scale``,
-    ``start_rt``, ``change_frac``, ``tremor_f`` (B, 2) rad/s, ``tremor_ph`` (B, 2),
-    ``drift_a``/``drift_f``/``drift_ph`` (B, 3, 3), ``change_to`` (−1 none), ``available``
-    (the assistance key exists). Settings: see ``model.OperatorSettings``; ``every`` is the
-    perception period in frames, ``goals`` (N, 3, 3) the configurations' frames, ``m_inv``
-    the mental inverse of the axis map, ``limits`` (3,) the usable gimbal half-ranges.
+
+class OperatorConstants(NamedTuple):
+    """The trials' parameters (one row per trial) and the task's settings (never written).
+
+    Attributes:
+        p: (B, len(TRIAL_FLOATS)) per-trial floats (``P_*`` columns): reaction times, pauses,
+            the duration law, peak speed, gain, noise, mapping error, clutch and key times.
+        q: (B, len(TRIAL_INTS)) per-trial integers (``Q_*``): the feedback delay in frames,
+            the history ring's length (delay + 2), the goal asked for midway (−1 none),
+            whether the assistance key exists.
+        tremor: (B, 2, 2) the two tremor components' angular frequencies and phases.
+        drift: (B, 3, 3, 3) the postural drift's amplitudes (m), angular frequencies and
+            phases, per axis and component.
+        g: (len(SETTINGS),) the task's settings (``G_*``; ``model.OperatorSettings``).
+        every: the perception period in frames.
+        goals: (N, 3, 3) the configurations' desired frames.
+        m_inv: (3, 3) the operator's mental inverse of the master axis map.
+        limits: (3,) the usable gimbal half-ranges (rad).
     """
 
-    delay: IntArray
-    hist: IntArray
-    key_rt: Array
-    pause: Array
-    sub_a: Array
-    sub_b: Array
-    peak: Array
-    gain: Array
-    adapt: Array
-    noise_k: Array
-    noise_floor: Array
-    map_sd: Array
-    map_tau: Array
-    press: Array
-    key_press: Array
-    tremor_scale: Array
-    start_rt: Array
-    change_frac: Array
-    tremor_f: Array
-    tremor_ph: Array
-    drift_a: Array
-    drift_f: Array
-    drift_ph: Array
-    change_to: IntArray
-    available: BoolArray
-    dt: float
+    p: Array
+    q: IntArray
+    tremor: Array
+    drift: Array
+    g: Array
     every: int
-    tolerance: float
-    dwell: float
-    max_duration: float
-    accept_fraction: float
-    stop_fraction: float
-    overshoot_margin: float
-    brake_s: float
-    return_speed_factor: float
-    return_max_s: float
-    max_amplitude: float
-    change_deadline_fraction: float
-    detour: float
     goals: Array
     m_inv: Array
     limits: Array
@@ -140,57 +260,29 @@ class OperatorConstants(NamedTuple):
 class OperatorState(NamedTuple):
     """What B operators remember, one row per trial (updated in place), and their answer.
 
-    The answer of the last call: ``cmd_R`` (B, 3, 3), ``cmd_p`` (B, 3) m, ``clutch``,
-    ``toggle``, ``done``. Events: ``ev_n`` of them, ``ev_t`` (B, 2) s, ``ev_kind``
-    (``EVENT_ONSET``/``EVENT_CHANGE``) and ``ev_goal`` (configuration index). ``z`` (B, 7) is
-    the plan's work row of normals; ``rng`` (B,) the SplitMix64 counters.
+    Attributes:
+        f: (B, len(STATE_FLOATS)) floats (``F_*`` columns).
+        i: (B, len(STATE_INTS)) integers and flags (``I_*``): the phase, the frame count,
+            the intention seen, the goal, the answer's clutch, toggle and done flags.
+        m: (B, len(STATE_MATRICES), 3, 3) matrices (``M_*``): the segment's Rodrigues terms,
+            the gripper seen, the answer's stylus orientation ``M_CMD_R``.
+        v: (B, len(STATE_VECTORS), 3) vectors (``V_*``): the answer's position ``V_CMD_P``.
+        z: (B, 7) the plan's normals; ``work`` (B, 4, 3, 3) work matrices.
+        hist_R: (B, H, 3, 3) and ``hist_I`` (B, H): the ring of what was shown (the delay).
+        rng: (B,) the SplitMix64 counters.
+        ev_t: (B, 2) the events' times (s); ``ev_kind`` (``EVENT_*``) and ``ev_goal``
+            (configuration index) (B, 2); ``I_EV_N`` counts them.
     """
 
-    phase: IntArray
-    k: IntArray
-    timer: Array
-    extra_wait: Array
-    seg_R: Array  # noqa: N815
-    seg_K1: Array  # noqa: N815
-    seg_K2: Array  # noqa: N815
-    phi: Array
-    phi_rate: Array
-    sub_t: Array
-    sub_T: Array  # noqa: N815
-    sub_A: Array  # noqa: N815
-    sub_min: Array
-    brake_rate: Array
-    pending_dir: Array
-    hold: Array
-    err_vec: Array
-    err: Array
-    err_prev: Array
-    shown: IntArray
-    R_seen: Array
-    log_gain: Array
-    plan_R_seen: Array  # noqa: N815
-    plan_want: Array
-    learn: BoolArray
-    blocked: IntArray
-    onset: BoolArray
-    key_pending: BoolArray
-    key_due: Array
-    changed: BoolArray
-    e0: Array
-    map_t: Array
-    mapping: Array
-    goal: IntArray
+    f: Array
+    i: IntArray
+    m: Array
+    v: Array
+    z: Array
+    work: Array
     hist_R: Array  # noqa: N815
     hist_I: IntArray  # noqa: N815
     rng: NDArray[np.uint64]
-    z: Array
-    work: Array
-    cmd_R: Array  # noqa: N815
-    cmd_p: Array
-    clutch: BoolArray
-    toggle: BoolArray
-    done: BoolArray
-    ev_n: IntArray
     ev_t: Array
     ev_kind: IntArray
     ev_goal: IntArray
@@ -199,7 +291,7 @@ class OperatorState(NamedTuple):
 # ---- random numbers ------------------------------------------------------------------------
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_JIT)
 def _next_u64(s, b):  # pragma: no cover - compiled
     """SplitMix64: advance row b's counter and mix it."""
     x = s.rng[b] + _GOLDEN
@@ -217,7 +309,7 @@ def standard_normal(s, b):  # pragma: no cover - compiled
     return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _lognormal(s, b, median, sigma):  # pragma: no cover - compiled
     return median * math.exp(sigma * standard_normal(s, b))
 
@@ -225,7 +317,7 @@ def _lognormal(s, b, median, sigma):  # pragma: no cover - compiled
 # ---- rotations of one row ----------------------------------------------------------------------
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _log_map(M, out):  # pragma: no cover - compiled
     """Rotation vector θ·axis of M into out (θ in [0, π]); returns θ. Within ~1e-6 rad of π
     the axis comes from the symmetric part."""
@@ -250,7 +342,7 @@ def _log_map(M, out):  # pragma: no cover - compiled
     return theta
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _exp_map(r0, r1, r2, R):  # pragma: no cover - compiled
     """Rotation matrix of the rotation vector (r0, r1, r2) into R (Rodrigues)."""
     t2 = r0 * r0 + r1 * r1 + r2 * r2
@@ -272,7 +364,7 @@ def _exp_map(r0, r1, r2, R):  # pragma: no cover - compiled
     R[2, 1] = a * r0 + c * r1 * r2
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _mul_t(A, B, out):  # pragma: no cover - compiled
     """out = A Bᵀ (3 × 3), each sum in index order."""
     for i in range(3):
@@ -280,14 +372,16 @@ def _mul_t(A, B, out):  # pragma: no cover - compiled
             out[i, j] = A[i, 0] * B[j, 0] + A[i, 1] * B[j, 1] + A[i, 2] * B[j, 2]
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _stylus(s, b, R):  # pragma: no cover - compiled
     """The stylus orientation without tremor: R_seg + sin φ·K R_seg + (1 − cos φ)·K² R_seg."""
-    sn = math.sin(s.phi[b])
-    cs = 1.0 - math.cos(s.phi[b])
+    sn = math.sin(s.f[b, F_PHI])
+    cs = 1.0 - math.cos(s.f[b, F_PHI])
     for i in range(3):
         for j in range(3):
-            R[i, j] = s.seg_R[b, i, j] + sn * s.seg_K1[b, i, j] + cs * s.seg_K2[b, i, j]
+            R[i, j] = (
+                s.m[b, M_SEG_R, i, j] + sn * s.m[b, M_SEG_K1, i, j] + cs * s.m[b, M_SEG_K2, i, j]
+            )
 
 
 # ---- the model's laws --------------------------------------------------------------------------
@@ -301,134 +395,137 @@ def min_jerk(tau):  # pragma: no cover - compiled
     return t * t * t * (10.0 + t * (-15.0 + 6.0 * t))
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _event(s, b, t, kind, goal):  # pragma: no cover - compiled
-    n = s.ev_n[b]
+    n = s.i[b, I_EV_N]
     if n < s.ev_t.shape[1]:
         s.ev_t[b, n] = t
         s.ev_kind[b, n] = kind
         s.ev_goal[b, n] = goal
-        s.ev_n[b] = n + 1
+        s.i[b, I_EV_N] = n + 1
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _error(c, s, b):  # pragma: no cover - compiled
     """The perceived error log(G R_seenᵀ) to the current goal, and its norm."""
     M = s.work[b, 0]
-    _mul_t(c.goals[s.goal[b]], s.R_seen[b], M)
-    e = s.err_vec[b]
+    _mul_t(c.goals[s.i[b, I_GOAL]], s.m[b, M_R_SEEN], M)
+    e = s.v[b, V_ERR_VEC]
     _log_map(M, e)
-    s.err[b] = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    s.f[b, F_ERR] = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _brake(s, b):  # pragma: no cover - compiled
-    s.brake_rate[b] = s.phi_rate[b]
-    s.sub_t[b] = 0.0
-    s.phase[b] = BRAKE
+    s.f[b, F_BRAKE_RATE] = s.f[b, F_PHI_RATE]
+    s.f[b, F_SUB_T] = 0.0
+    s.i[b, I_PHASE] = BRAKE
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _wait(c, s, b):  # pragma: no cover - compiled
     """Pause to re-plan (intermittent control), plus any reaction still owed."""
-    s.phase[b] = WAIT
-    s.timer[b] = _lognormal(s, b, c.pause[b], 0.3) + s.extra_wait[b]
-    s.extra_wait[b] = 0.0
+    s.i[b, I_PHASE] = WAIT
+    s.f[b, F_TIMER] = _lognormal(s, b, c.p[b, P_PAUSE], 0.3) + s.f[b, F_EXTRA_WAIT]
+    s.f[b, F_EXTRA_WAIT] = 0.0
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _change_goal(c, s, b, t):  # pragma: no cover - compiled
     """The supervisor asks for the other part: brake, react, go on to the new goal."""
-    s.changed[b] = True
-    s.goal[b] = c.change_to[b]
-    _event(s, b, t, EVENT_CHANGE, s.goal[b])
-    react = _lognormal(s, b, c.start_rt[b], 0.2)
-    ph = s.phase[b]
+    s.i[b, I_CHANGED] = True
+    s.i[b, I_GOAL] = c.q[b, Q_CHANGE_TO]
+    _event(s, b, t, EVENT_CHANGE, s.i[b, I_GOAL])
+    react = _lognormal(s, b, c.p[b, P_START_RT], 0.2)
+    ph = s.i[b, I_PHASE]
     if ph == MOVE:
         _brake(s, b)
-    s.learn[b] = False
+    s.i[b, I_LEARN] = False
     if ph == WAIT or ph == HOLD:  # noqa: SIM109 (numba: no tuple membership)
-        s.phase[b] = WAIT
-        s.timer[b] = max(s.timer[b], 0.0) + react
+        s.i[b, I_PHASE] = WAIT
+        s.f[b, F_TIMER] = max(s.f[b, F_TIMER], 0.0) + react
     else:  # braking or clutching: react at the next pause
-        s.extra_wait[b] = react
-    s.hold[b] = 0.0
+        s.f[b, F_EXTRA_WAIT] = react
+    s.f[b, F_HOLD] = 0.0
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _key_pause(c, s, b):  # pragma: no cover - compiled
     """Pressing the key pauses the movement: a moving stylus brakes, the next plan waits."""
-    ph = s.phase[b]
+    ph = s.i[b, I_PHASE]
     if ph == MOVE:
         _brake(s, b)
     if ph == WAIT:
-        s.timer[b] = max(s.timer[b], 0.0) + c.key_press[b]
+        s.f[b, F_TIMER] = max(s.f[b, F_TIMER], 0.0) + c.p[b, P_KEY_PRESS]
     if ph != WAIT and ph != HOLD and ph != DONE:
-        s.extra_wait[b] += c.key_press[b]
+        s.f[b, F_EXTRA_WAIT] += c.p[b, P_KEY_PRESS]
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _assistance_key(c, s, b, t):  # pragma: no cover - compiled
     """Toggle assistance off when the shown intention is wrong, on when it is right; a
     reaction in progress is dropped if the display changes back first."""
-    shown = s.shown[b]
+    shown = s.i[b, I_SHOWN]
     decided = shown >= 0
-    wrong = decided and shown != s.goal[b]
-    right = decided and shown == s.goal[b]
-    want = (s.toggle[b] and wrong) or (not s.toggle[b] and right)
+    wrong = decided and shown != s.i[b, I_GOAL]
+    right = decided and shown == s.i[b, I_GOAL]
+    want = ((s.i[b, I_TOGGLE] != 0) and wrong) or (s.i[b, I_TOGGLE] == 0 and right)
     if not want:
-        s.key_pending[b] = False
-    elif not s.key_pending[b]:
-        s.key_pending[b] = True
-        s.key_due[b] = t + _lognormal(s, b, c.key_rt[b], 0.3)
-    if s.key_pending[b] and t >= s.key_due[b]:
-        s.toggle[b] = not s.toggle[b]
-        s.key_pending[b] = False
+        s.i[b, I_KEY_PENDING] = False
+    elif s.i[b, I_KEY_PENDING] == 0:
+        s.i[b, I_KEY_PENDING] = True
+        s.f[b, F_KEY_DUE] = t + _lognormal(s, b, c.p[b, P_KEY_RT], 0.3)
+    if (s.i[b, I_KEY_PENDING] != 0) and t >= s.f[b, F_KEY_DUE]:
+        s.i[b, I_TOGGLE] = s.i[b, I_TOGGLE] == 0
+        s.i[b, I_KEY_PENDING] = False
         _key_pause(c, s, b)
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _perceive(c, s, b, t):  # pragma: no cover - compiled
     """Look at the (delayed) gripper and display; react to what is seen."""
-    k = s.k[b]
-    seen = max(k - c.delay[b], 0) % c.hist[b]
+    k = s.i[b, I_K]
+    seen = max(k - c.q[b, Q_DELAY], 0) % c.q[b, Q_HIST]
     for i in range(3):
         for j in range(3):
-            s.R_seen[b, i, j] = s.hist_R[b, seen, i, j]
-    s.shown[b] = s.hist_I[b, seen]
+            s.m[b, M_R_SEEN, i, j] = s.hist_R[b, seen, i, j]
+    s.i[b, I_SHOWN] = s.hist_I[b, seen]
     _error(c, s, b)
-    err_rate = (s.err[b] - s.err_prev[b]) / (c.every * c.dt)
-    s.err_prev[b] = s.err[b]
-    if not s.changed[b] and (
-        s.err[b] <= (1.0 - c.change_frac[b]) * s.e0[b]
-        or t >= c.change_deadline_fraction * c.max_duration
+    err_rate = (s.f[b, F_ERR] - s.f[b, F_ERR_PREV]) / (c.every * c.g[G_DT])
+    s.f[b, F_ERR_PREV] = s.f[b, F_ERR]
+    if s.i[b, I_CHANGED] == 0 and (
+        s.f[b, F_ERR] <= (1.0 - c.p[b, P_CHANGE_FRAC]) * s.f[b, F_E0]
+        or t >= c.g[G_CHANGE_DEADLINE_FRACTION] * c.g[G_MAX_DURATION]
     ):
         _change_goal(c, s, b, t)
         _error(c, s, b)
-        s.err_prev[b] = s.err[b]
+        s.f[b, F_ERR_PREV] = s.f[b, F_ERR]
         err_rate = 0.0
-    if c.available[b]:
+    if c.q[b, Q_AVAILABLE] != 0:
         _assistance_key(c, s, b, t)
-    err = s.err[b]
-    if s.phase[b] == MOVE:
-        s.sub_min[b] = min(s.sub_min[b], err)
+    err = s.f[b, F_ERR]
+    if s.i[b, I_PHASE] == MOVE:
+        s.f[b, F_SUB_MIN] = min(s.f[b, F_SUB_MIN], err)
         # predictive stop: where will the error be when a brake begun now has ended, given
         # that what is seen is feedback_delay old (a forward model, Miall et al. 1993)
-        ahead = c.delay[b] * c.dt + 0.5 * c.brake_s
+        ahead = c.q[b, Q_DELAY] * c.g[G_DT] + 0.5 * c.g[G_BRAKE_S]
         predicted = err + min(err_rate, 0.0) * ahead
-        if predicted < c.stop_fraction * c.tolerance or err > s.sub_min[b] + c.overshoot_margin:
+        if (
+            predicted < c.g[G_STOP_FRACTION] * c.g[G_TOLERANCE]
+            or err > s.f[b, F_SUB_MIN] + c.g[G_OVERSHOOT_MARGIN]
+        ):
             _brake(s, b)
-    if s.phase[b] == HOLD:
-        if err < c.tolerance:
-            s.hold[b] = s.hold[b] + c.every * c.dt
-            if s.hold[b] >= c.dwell:
-                s.phase[b] = DONE
+    if s.i[b, I_PHASE] == HOLD:
+        if err < c.g[G_TOLERANCE]:
+            s.f[b, F_HOLD] = s.f[b, F_HOLD] + c.every * c.g[G_DT]
+            if s.f[b, F_HOLD] >= c.g[G_DWELL]:
+                s.i[b, I_PHASE] = DONE
         else:
-            s.phase[b] = WAIT
-            s.timer[b] = 0.0
+            s.i[b, I_PHASE] = WAIT
+            s.f[b, F_TIMER] = 0.0
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _new_segment(s, b, a0, a1, a2):  # pragma: no cover - compiled
     """Start a segment about (a0, a1, a2) from the current orientation; returns its norm."""
     R = s.work[b, 1]
@@ -442,30 +539,30 @@ def _new_segment(s, b, a0, a1, a2):  # pragma: no cover - compiled
     K[2, 0], K[2, 1], K[2, 2] = -u1, u0, 0.0
     for i in range(3):
         for j in range(3):
-            s.seg_R[b, i, j] = R[i, j]
+            s.m[b, M_SEG_R, i, j] = R[i, j]
     for i in range(3):
         for j in range(3):
-            s.seg_K1[b, i, j] = K[i, 0] * R[0, j] + K[i, 1] * R[1, j] + K[i, 2] * R[2, j]
-    K1 = s.seg_K1[b]
+            s.m[b, M_SEG_K1, i, j] = K[i, 0] * R[0, j] + K[i, 1] * R[1, j] + K[i, 2] * R[2, j]
+    K1 = s.m[b, M_SEG_K1]
     for i in range(3):
         for j in range(3):
-            s.seg_K2[b, i, j] = K[i, 0] * K1[0, j] + K[i, 1] * K1[1, j] + K[i, 2] * K1[2, j]
-    s.phi[b] = 0.0
-    s.phi_rate[b] = 0.0
-    s.sub_t[b] = 0.0
+            s.m[b, M_SEG_K2, i, j] = K[i, 0] * K1[0, j] + K[i, 1] * K1[1, j] + K[i, 2] * K1[2, j]
+    s.f[b, F_PHI] = 0.0
+    s.f[b, F_PHI_RATE] = 0.0
+    s.f[b, F_SUB_T] = 0.0
     return n
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _learn_gain(c, s, b):  # pragma: no cover - compiled
     """Compare what the last submovement did to the gripper with what was wanted."""
-    if not s.learn[b]:
+    if s.i[b, I_LEARN] == 0:
         return
-    s.learn[b] = False
-    w = s.plan_want[b]
+    s.i[b, I_LEARN] = False
+    w = s.v[b, V_PLAN_WANT]
     w2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
     M = s.work[b, 0]
-    _mul_t(s.R_seen[b], s.plan_R_seen[b], M)
+    _mul_t(s.m[b, M_R_SEEN], s.m[b, M_PLAN_R_SEEN], M)
     seen = s.work[b, 3, 0]
     _log_map(M, seen)
     if not w2 > _MIN_LEARN2:
@@ -474,51 +571,53 @@ def _learn_gain(c, s, b):  # pragma: no cover - compiled
     # hardly any progress: the arm is blocked (a joint limit, a singularity), which is no
     # gain to learn; twice in a row and the operator tries a way around
     if raw < _BLOCKED:
-        s.blocked[b] += 1
+        s.i[b, I_BLOCKED] += 1
         return
-    s.blocked[b] = 0
+    s.i[b, I_BLOCKED] = 0
     ratio = min(max(raw, 0.5), 4.0)
-    s.log_gain[b] = s.log_gain[b] + c.adapt[b] * (math.log(ratio) - s.log_gain[b])
+    s.f[b, F_LOG_GAIN] = s.f[b, F_LOG_GAIN] + c.p[b, P_ADAPT] * (
+        math.log(ratio) - s.f[b, F_LOG_GAIN]
+    )
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_JIT)
 def _plan(c, s, b, t):  # pragma: no cover - compiled
     """Plan the next submovement on the perceived error (or hold, or clutch)."""
-    if not s.onset[b]:
-        s.onset[b] = True
-        _event(s, b, t, EVENT_ONSET, s.goal[b])
+    if s.i[b, I_ONSET] == 0:
+        s.i[b, I_ONSET] = True
+        _event(s, b, t, EVENT_ONSET, s.i[b, I_GOAL])
     _learn_gain(c, s, b)
-    e = s.err[b]
-    tol = c.tolerance
-    if e < c.accept_fraction * tol or (e < tol and s.blocked[b] >= 1):
-        s.phase[b] = HOLD
-        s.hold[b] = 0.0
+    e = s.f[b, F_ERR]
+    tol = c.g[G_TOLERANCE]
+    if e < c.g[G_ACCEPT_FRACTION] * tol or (e < tol and s.i[b, I_BLOCKED] >= 1):
+        s.i[b, I_PHASE] = HOLD
+        s.f[b, F_HOLD] = 0.0
         return
     z = s.z[b]
     for i in range(7):
         z[i] = standard_normal(s, b)
     # direction error: exact Ornstein–Uhlenbeck update over the time since the last plan
-    rho = math.exp(-max(t - s.map_t[b], 0.0) / c.map_tau[b])
-    sd = c.map_sd[b] * math.sqrt(1.0 - rho * rho)
-    mp = s.mapping[b]
+    rho = math.exp(-max(t - s.f[b, F_MAP_T], 0.0) / c.p[b, P_MAP_TAU])
+    sd = c.p[b, P_MAP_SD] * math.sqrt(1.0 - rho * rho)
+    mp = s.v[b, V_MAPPING]
     for i in range(3):
         mp[i] = rho * mp[i] + sd * z[i]
-    s.map_t[b] = t
-    gain = min(max(c.gain[b] * (1.0 + 0.05 * z[3]), 0.6), 1.1)
-    A = min(gain * e, c.max_amplitude)
-    ev = s.err_vec[b]
+    s.f[b, F_MAP_T] = t
+    gain = min(max(c.p[b, P_GAIN] * (1.0 + 0.05 * z[3]), 0.6), 1.1)
+    A = min(gain * e, c.g[G_MAX_AMPLITUDE])
+    ev = s.v[b, V_ERR_VEC]
     w0, w1, w2 = ev[0] * (A / e), ev[1] * (A / e), ev[2] * (A / e)  # gripper rotation wanted
-    if s.blocked[b] >= 2:
+    if s.i[b, I_BLOCKED] >= 2:
         # a way around: turn across the error (random side), then head for the goal again
         u0, u1, u2 = ev[0] / e, ev[1] / e, ev[2] / e
         x0 = u1 * z[6] - u2 * z[5]
         x1 = u2 * z[4] - u0 * z[6]
         x2 = u0 * z[5] - u1 * z[4]
         n = max(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), 1e-12)
-        w0, w1, w2 = c.detour * x0 / n, c.detour * x1 / n, c.detour * x2 / n
-        s.blocked[b] = 0
+        w0, w1, w2 = c.g[G_DETOUR] * x0 / n, c.g[G_DETOUR] * x1 / n, c.g[G_DETOUR] * x2 / n
+        s.i[b, I_BLOCKED] = 0
     # through the learnt gain and the imperfect mental inverse of the axis map
-    g = math.exp(-s.log_gain[b])
+    g = math.exp(-s.f[b, F_LOG_GAIN])
     m0, m1, m2 = w0 * g, w1 * g, w2 * g
     E = s.work[b, 0]
     _exp_map(mp[0], mp[1], mp[2], E)
@@ -545,36 +644,43 @@ def _plan(c, s, b, t):  # pragma: no cover - compiled
     f = min(max(f, 0.0), 1.0)
     if f < 0.5:
         na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-        s.pending_dir[b, 0], s.pending_dir[b, 1], s.pending_dir[b, 2] = a0 / na, a1 / na, a2 / na
-        s.phase[b] = PRESS
-        s.clutch[b] = True
-        s.timer[b] = c.press[b] * math.exp(0.2 * z[4])
-        s.learn[b] = False
+        s.v[b, V_PENDING_DIR, 0], s.v[b, V_PENDING_DIR, 1], s.v[b, V_PENDING_DIR, 2] = (
+            a0 / na,
+            a1 / na,
+            a2 / na,
+        )
+        s.i[b, I_PHASE] = PRESS
+        s.i[b, I_CLUTCH] = True
+        s.f[b, F_TIMER] = c.p[b, P_PRESS] * math.exp(0.2 * z[4])
+        s.i[b, I_LEARN] = False
         return
     a0, a1, a2 = a0 * f, a1 * f, a2 * f
     A_cmd = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
     # Fitts in one space: the gripper rotation wanted against the gripper's tolerance; the
     # stylus amplitude only bounds the duration through the peak speed
     A_grip = f * math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-    T = max(c.sub_a[b] + c.sub_b[b] * math.sqrt(A_grip / (2.0 * tol)), 1.875 * A_cmd / c.peak[b])
+    T = max(
+        c.p[b, P_SUB_A] + c.p[b, P_SUB_B] * math.sqrt(A_grip / (2.0 * tol)),
+        1.875 * A_cmd / c.p[b, P_PEAK],
+    )
     # signal-dependent endpoint noise, proportional to the mean speed
-    sd = c.noise_k[b] * A_cmd / T + c.noise_floor[b]
-    s.sub_A[b] = _new_segment(s, b, a0 + sd * z[4], a1 + sd * z[5], a2 + sd * z[6])
-    s.phase[b] = MOVE
-    s.sub_T[b] = T
-    s.sub_min[b] = e
+    sd = c.p[b, P_NOISE_K] * A_cmd / T + c.p[b, P_NOISE_FLOOR]
+    s.f[b, F_SUB_AMP] = _new_segment(s, b, a0 + sd * z[4], a1 + sd * z[5], a2 + sd * z[6])
+    s.i[b, I_PHASE] = MOVE
+    s.f[b, F_SUB_DUR] = T
+    s.f[b, F_SUB_MIN] = e
     for i in range(3):
         for j in range(3):
-            s.plan_R_seen[b, i, j] = s.R_seen[b, i, j]
-    s.plan_want[b, 0], s.plan_want[b, 1], s.plan_want[b, 2] = w0 * f, w1 * f, w2 * f
-    s.learn[b] = True
+            s.m[b, M_PLAN_R_SEEN, i, j] = s.m[b, M_R_SEEN, i, j]
+    s.v[b, V_PLAN_WANT, 0], s.v[b, V_PLAN_WANT, 1], s.v[b, V_PLAN_WANT, 2] = w0 * f, w1 * f, w2 * f
+    s.i[b, I_LEARN] = True
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _start_return(c, s, b):  # pragma: no cover - compiled
     """Clutch pressed: turn the stylus back past the centre, away from the coming motion."""
     E = s.work[b, 0]
-    L, p = c.limits, s.pending_dir[b]
+    L, p = c.limits, s.v[b, V_PENDING_DIR]
     _exp_map(-0.25 * L[0] * p[0], -0.25 * L[1] * p[1], -0.25 * L[2] * p[2], E)
     R = s.work[b, 1]
     _stylus(s, b, R)
@@ -583,34 +689,36 @@ def _start_return(c, s, b):  # pragma: no cover - compiled
     a = s.work[b, 3, 0]
     _log_map(M, a)
     n = _new_segment(s, b, a[0], a[1], a[2])
-    T = 1.875 * n / (c.return_speed_factor * c.peak[b])
-    s.phase[b] = RETURN
-    s.sub_T[b] = min(max(T, 0.3), c.return_max_s)
-    s.sub_A[b] = n
+    T = 1.875 * n / (c.g[G_RETURN_SPEED_FACTOR] * c.p[b, P_PEAK])
+    s.i[b, I_PHASE] = RETURN
+    s.f[b, F_SUB_DUR] = min(max(T, 0.3), c.g[G_RETURN_MAX_S])
+    s.f[b, F_SUB_AMP] = n
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _command(c, s, b, t):  # pragma: no cover - compiled
     """The stylus pose with tremor about the segment's axis and postural drift; the flags."""
-    o0 = math.sin(c.tremor_f[b, 0] * t + c.tremor_ph[b, 0])
-    o1 = math.sin(c.tremor_f[b, 1] * t + c.tremor_ph[b, 1])
-    a = s.phi[b] + (o0 + o1) * c.tremor_scale[b]
+    o0 = math.sin(c.tremor[b, 0, 0] * t + c.tremor[b, 1, 0])
+    o1 = math.sin(c.tremor[b, 0, 1] * t + c.tremor[b, 1, 1])
+    a = s.f[b, F_PHI] + (o0 + o1) * c.p[b, P_TREMOR_SCALE]
     sn = math.sin(a)
     cs = 1.0 - math.cos(a)
     for i in range(3):
         for j in range(3):
-            s.cmd_R[b, i, j] = s.seg_R[b, i, j] + sn * s.seg_K1[b, i, j] + cs * s.seg_K2[b, i, j]
+            s.m[b, M_CMD_R, i, j] = (
+                s.m[b, M_SEG_R, i, j] + sn * s.m[b, M_SEG_K1, i, j] + cs * s.m[b, M_SEG_K2, i, j]
+            )
     for i in range(3):
-        w0 = c.drift_a[b, i, 0] * math.sin(c.drift_f[b, i, 0] * t + c.drift_ph[b, i, 0])
-        w1 = c.drift_a[b, i, 1] * math.sin(c.drift_f[b, i, 1] * t + c.drift_ph[b, i, 1])
-        w2 = c.drift_a[b, i, 2] * math.sin(c.drift_f[b, i, 2] * t + c.drift_ph[b, i, 2])
-        s.cmd_p[b, i] = w0 + w1 + w2
-    s.done[b] = s.phase[b] == DONE
+        w0 = c.drift[b, 0, i, 0] * math.sin(c.drift[b, 1, i, 0] * t + c.drift[b, 2, i, 0])
+        w1 = c.drift[b, 0, i, 1] * math.sin(c.drift[b, 1, i, 1] * t + c.drift[b, 2, i, 1])
+        w2 = c.drift[b, 0, i, 2] * math.sin(c.drift[b, 1, i, 2] * t + c.drift[b, 2, i, 2])
+        s.v[b, V_CMD_P, i] = w0 + w1 + w2
+    s.i[b, I_DONE] = s.i[b, I_PHASE] == DONE
 
 
-@njit_cached(**_INLINE)
+@njit_cached(**_INNER)
 def _see(c, s, b, R, intention):  # pragma: no cover - compiled
-    slot = s.k[b] % c.hist[b]
+    slot = s.i[b, I_K] % c.q[b, Q_HIST]
     for i in range(3):
         for j in range(3):
             s.hist_R[b, slot, i, j] = R[i, j]
@@ -621,18 +729,18 @@ def _see(c, s, b, R, intention):  # pragma: no cover - compiled
 def operator_reset(c, s, b, t, R, intention):  # pragma: no cover - compiled
     """Frame 0 of row b: the stylus at its neutral pose; the operator starts after its
     reaction time. Reads the time t (s), the gripper orientation R and the displayed
-    intention only; leaves the command in ``s.cmd_*[b]``."""
-    s.k[b] = 0
-    for h in range(c.hist[b]):
+    intention only; leaves the command in ``s.m[b, M_CMD_R]``, ``s.v[b, V_CMD_P]`` and flags."""
+    s.i[b, I_K] = 0
+    for h in range(c.q[b, Q_HIST]):
         for i in range(3):
             for j in range(3):
                 s.hist_R[b, h, i, j] = R[i, j]
         s.hist_I[b, h] = intention
-    s.phase[b] = WAIT
-    s.timer[b] = c.start_rt[b]
+    s.i[b, I_PHASE] = WAIT
+    s.f[b, F_TIMER] = c.p[b, P_START_RT]
     _perceive(c, s, b, t)
-    s.e0[b] = s.err[b]
-    s.err_prev[b] = s.err[b]
+    s.f[b, F_E0] = s.f[b, F_ERR]
+    s.f[b, F_ERR_PREV] = s.f[b, F_ERR]
     _command(c, s, b, t)
 
 
@@ -640,43 +748,43 @@ def operator_reset(c, s, b, t, R, intention):  # pragma: no cover - compiled
 def operator_step(c, s, b, t, R, intention):  # pragma: no cover - compiled
     """One frame of row b (the model of ``datasets.operator.model``), from what a user sees:
     the time t (s), the gripper orientation R (3, 3), the displayed intention. Leaves the
-    command in ``s.cmd_*[b]``."""
-    s.k[b] += 1
+    command in ``s.m[b, M_CMD_R]``, ``s.v[b, V_CMD_P]`` and flags."""
+    s.i[b, I_K] += 1
     _see(c, s, b, R, intention)
-    if s.phase[b] == DONE:
+    if s.i[b, I_PHASE] == DONE:
         _command(c, s, b, t)
         return
-    dt = c.dt
-    if s.k[b] % c.every == 0:
+    dt = c.g[G_DT]
+    if s.i[b, I_K] % c.every == 0:
         _perceive(c, s, b, t)
-    ph = s.phase[b]
+    ph = s.i[b, I_PHASE]
     # submovements and clutched returns: the minimum-jerk angle along the segment's axis
     if ph == MOVE or ph == RETURN:  # noqa: SIM109 (numba: no tuple membership)
-        s.sub_t[b] = s.sub_t[b] + dt
-        angle = min_jerk(s.sub_t[b] / s.sub_T[b]) * s.sub_A[b]
-        s.phi_rate[b] = (angle - s.phi[b]) / dt
-        s.phi[b] = angle
-        if s.sub_t[b] >= s.sub_T[b]:
+        s.f[b, F_SUB_T] = s.f[b, F_SUB_T] + dt
+        angle = min_jerk(s.f[b, F_SUB_T] / s.f[b, F_SUB_DUR]) * s.f[b, F_SUB_AMP]
+        s.f[b, F_PHI_RATE] = (angle - s.f[b, F_PHI]) / dt
+        s.f[b, F_PHI] = angle
+        if s.f[b, F_SUB_T] >= s.f[b, F_SUB_DUR]:
             if ph == MOVE:
                 _wait(c, s, b)
             else:
-                s.phase[b] = RELEASE
-                s.timer[b] = c.press[b]
+                s.i[b, I_PHASE] = RELEASE
+                s.f[b, F_TIMER] = c.p[b, P_PRESS]
     # a brake: the rate falls linearly to 0 over brake_s
-    if s.phase[b] == BRAKE:
-        s.sub_t[b] = s.sub_t[b] + dt
-        x = 1.0 - s.sub_t[b] / c.brake_s
-        s.phi[b] = s.phi[b] + s.brake_rate[b] * (x if x > 0.0 else 0.0) * dt
-        if s.sub_t[b] >= c.brake_s:
+    if s.i[b, I_PHASE] == BRAKE:
+        s.f[b, F_SUB_T] = s.f[b, F_SUB_T] + dt
+        x = 1.0 - s.f[b, F_SUB_T] / c.g[G_BRAKE_S]
+        s.f[b, F_PHI] = s.f[b, F_PHI] + s.f[b, F_BRAKE_RATE] * (x if x > 0.0 else 0.0) * dt
+        if s.f[b, F_SUB_T] >= c.g[G_BRAKE_S]:
             _wait(c, s, b)
-    ph = s.phase[b]
+    ph = s.i[b, I_PHASE]
     if ph == WAIT or ph == PRESS or ph == RELEASE:  # noqa: SIM109 (numba: no tuple membership)
-        s.timer[b] = s.timer[b] - dt
-        if s.timer[b] <= 0.0:
+        s.f[b, F_TIMER] = s.f[b, F_TIMER] - dt
+        if s.f[b, F_TIMER] <= 0.0:
             if ph == PRESS:
                 _start_return(c, s, b)
             elif ph == RELEASE:
-                s.clutch[b] = False
+                s.i[b, I_CLUTCH] = False
                 _wait(c, s, b)
                 _plan(c, s, b, t)  # released: the plan follows at once
             else:

@@ -21,7 +21,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from preshape.datasets.operator.laws import operator_reset, operator_step
+from preshape.datasets.operator.laws import (
+    I_CLUTCH,
+    I_DONE,
+    I_TOGGLE,
+    M_CMD_R,
+    V_CMD_P,
+    operator_reset,
+    operator_step,
+)
 from preshape.jit import njit_cached
 from preshape.replay.errors import ReplayError
 from preshape.replay.kernel import (
@@ -96,30 +104,34 @@ def closed_loop_chunk(
             else:
                 operator_step(oc, os, b, t_s, Rg[b], st.intention[b])
             # the stylus as a log holds it (rotation → quaternion → rotation) and the twist
-            R = os.cmd_R[b]
+            R = os.m[b, M_CMD_R]
             _quat(
                 R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2],
                 mq, 0,
             )  # fmt: skip
             _quat_matrix(mq, Rw)
-            clutch = os.clutch[b]
+            clutch = os.i[b, I_CLUTCH] != 0
             if t == 0:
-                _master_twist(Rw, Rw, os.cmd_p[b], os.cmd_p[b], not clutch, dt, M, omega_i, v_mm)
+                _master_twist(
+                    Rw, Rw, os.v[b, V_CMD_P], os.v[b, V_CMD_P], not clutch, dt, M, omega_i, v_mm
+                )
             else:
-                _master_twist(sty_R[b], Rw, sty_p[b], os.cmd_p[b], not clutch, dt, M, omega_i, v_mm)
+                _master_twist(
+                    sty_R[b], Rw, sty_p[b], os.v[b, V_CMD_P], not clutch, dt, M, omega_i, v_mm
+                )
             for i in range(3):
-                sty_p[b, i] = os.cmd_p[b, i]
+                sty_p[b, i] = os.v[b, V_CMD_P, i]
                 for j in range(3):
                     sty_R[b, i, j] = Rw[i, j]
             k = n % _STAGE
             _frame(
-                b, omega_i, v_mm, sty_p[b], mq, clutch, os.toggle[b], available[b],
+                b, omega_i, v_mm, sty_p[b], mq, clutch, os.i[b, I_TOGGLE] != 0, available[b],
                 stage.f[k], stage.i[k], stage.b[k], con, st, sc,
             )  # fmt: skip
             _chain(q[b], table, Rg[b], pg[b], J[b], sc)
             t += 1
             n += 1
-            done = os.done[b]
+            done = os.i[b, I_DONE] != 0
             ended = done or t >= limit[b]
             if ended or k == _STAGE - 1 or n == K:
                 _unstage(stage, rec_f[b], rec_i[b], rec_b[b], n - k - 1, n)

@@ -135,7 +135,19 @@ from numpy.typing import NDArray
 
 from preshape.datasets.operator import laws
 from preshape.datasets.operator.gimbal import half_ranges
-from preshape.datasets.operator.laws import EVENT_ONSET, WAIT, OperatorConstants, OperatorState
+from preshape.datasets.operator.laws import (
+    EVENT_ONSET,
+    SETTINGS,
+    STATE_FLOATS,
+    STATE_INTS,
+    STATE_MATRICES,
+    STATE_VECTORS,
+    TRIAL_FLOATS,
+    TRIAL_INTS,
+    WAIT,
+    OperatorConstants,
+    OperatorState,
+)
 from preshape.datasets.operator.params import SubjectParams, TrialParams
 from preshape.replay.types import MasterCommand, OperatorView
 
@@ -269,6 +281,7 @@ class SimulatedOperators:
         """Per trial, ``(t_s, "movement_onset", goal)`` at the first action after the start
         signal and ``(t_s, "intention_change", new_target)`` when the goal changed."""
         s = self.state
+        n_events = s.i[:, STATE_INTS.index("ev_n")]
         kinds = {EVENT_ONSET: "movement_onset"}
         return [
             [
@@ -277,19 +290,37 @@ class SimulatedOperators:
                     kinds.get(int(s.ev_kind[b, e]), "intention_change"),
                     self.names[int(s.ev_goal[b, e])],
                 )
-                for e in range(int(s.ev_n[b]))
+                for e in range(int(n_events[b]))
             ]
             for b in range(self.B)
         ]
 
+    def values(self, name: str) -> np.ndarray:
+        """The rows of one named field of the operators' state or parameters (a view; the
+        names of :mod:`datasets.operator.laws`' ``STATE_*``, ``TRIAL_*`` and ``SETTINGS``)."""
+        s, c = self.state, self.constants
+        for names, arr in (
+            (STATE_FLOATS, s.f),
+            (STATE_INTS, s.i),
+            (STATE_MATRICES, s.m),
+            (STATE_VECTORS, s.v),
+            (TRIAL_FLOATS, c.p),
+            (TRIAL_INTS, c.q),
+        ):
+            if name in names:
+                return arr[:, names.index(name)]
+        if name in SETTINGS:
+            return c.g[SETTINGS.index(name) : SETTINGS.index(name) + 1]
+        raise KeyError(f"SimulatedOperators.values: no field {name!r}")
+
     def _command(self) -> MasterCommand:
-        s = self.state
+        flag = self.values
         return MasterCommand(
-            stylus_R=s.cmd_R.copy(),
-            stylus_p_m=s.cmd_p.copy(),
-            clutch=s.clutch.copy(),
-            assist_toggle=s.toggle.copy(),
-            done=s.done.copy(),
+            stylus_R=self.values("cmd_R").copy(),
+            stylus_p_m=self.values("cmd_p").copy(),
+            clutch=flag("clutch") != 0,
+            assist_toggle=flag("toggle") != 0,
+            done=flag("done") != 0,
         )
 
     # ---- the fused closed loop ----------------------------------------------------------------
@@ -330,62 +361,63 @@ def _constants(
     trials: Sequence[OperatorTrial], goals: Array, st: OperatorSettings
 ) -> OperatorConstants:
     """The trials' parameters and the task's settings as the compiled laws take them."""
-
-    def col(get: Callable[[OperatorTrial], float]) -> Array:
-        return np.array([get(tr) for tr in trials], dtype=np.float64)
-
-    delay = np.array(
-        [round(tr.subject.feedback_delay_s * st.rate_hz) for tr in trials], dtype=np.int64
-    )
-
-    def stack(get: Callable[[OperatorTrial], Array], shape: tuple[int, ...]) -> Array:
-        out = np.empty((len(trials), *shape))
-        for b, tr in enumerate(trials):
-            out[b] = get(tr)
-        return out
-
-    two_pi = 2.0 * math.pi
-    return OperatorConstants(
-        delay=delay,
-        hist=delay + 2,
-        key_rt=col(lambda tr: tr.subject.key_rt_s),
-        pause=col(lambda tr: tr.subject.replan_pause_s),
-        sub_a=col(lambda tr: tr.subject.sub_a_s / tr.params.speed_factor),
-        sub_b=col(lambda tr: tr.subject.sub_b_s / tr.params.speed_factor),
-        peak=col(lambda tr: tr.subject.peak_speed * tr.params.speed_factor),
-        gain=col(lambda tr: tr.subject.primary_gain * tr.params.gain_factor),
-        adapt=col(lambda tr: tr.subject.gain_adaptation),
-        noise_k=col(lambda tr: tr.subject.endpoint_noise_s),
-        noise_floor=col(lambda tr: tr.subject.endpoint_floor),
-        map_sd=col(lambda tr: tr.subject.mapping_sd),
-        map_tau=col(lambda tr: tr.subject.mapping_tau_s),
-        press=col(lambda tr: tr.subject.clutch_press_s),
-        key_press=col(lambda tr: tr.subject.key_press_s),
+    B = len(trials)
+    delay = [round(tr.subject.feedback_delay_s * st.rate_hz) for tr in trials]
+    trial_floats: dict[str, Callable[[OperatorTrial], float]] = {
+        "key_rt": lambda tr: tr.subject.key_rt_s,
+        "pause": lambda tr: tr.subject.replan_pause_s,
+        "sub_a": lambda tr: tr.subject.sub_a_s / tr.params.speed_factor,
+        "sub_b": lambda tr: tr.subject.sub_b_s / tr.params.speed_factor,
+        "peak": lambda tr: tr.subject.peak_speed * tr.params.speed_factor,
+        "gain": lambda tr: tr.subject.primary_gain * tr.params.gain_factor,
+        "adapt": lambda tr: tr.subject.gain_adaptation,
+        "noise_k": lambda tr: tr.subject.endpoint_noise_s,
+        "noise_floor": lambda tr: tr.subject.endpoint_floor,
+        "map_sd": lambda tr: tr.subject.mapping_sd,
+        "map_tau": lambda tr: tr.subject.mapping_tau_s,
+        "press": lambda tr: tr.subject.clutch_press_s,
+        "key_press": lambda tr: tr.subject.key_press_s,
         # the two tremor components' sum scaled by amp / √2 (an RMS of amp about the axis)
-        tremor_scale=col(lambda tr: tr.subject.tremor_amp) / math.sqrt(2.0),
-        start_rt=col(lambda tr: tr.params.start_rt_s),
-        change_frac=col(lambda tr: tr.params.change_fraction),
-        tremor_f=stack(lambda tr: tr.params.tremor_freq_hz, (2,)) * two_pi,
-        tremor_ph=stack(lambda tr: tr.params.tremor_phase, (2,)),
-        drift_a=stack(lambda tr: tr.params.drift_amp_m, (3, 3)),
-        drift_f=stack(lambda tr: tr.params.drift_freq_hz, (3, 3)) * two_pi,
-        drift_ph=stack(lambda tr: tr.params.drift_phase, (3, 3)),
-        change_to=np.array([tr.change_to for tr in trials], dtype=np.int64),
-        available=np.array([tr.assist_available for tr in trials], dtype=np.bool_),
-        dt=1.0 / st.rate_hz,
+        "tremor_scale": lambda tr: tr.subject.tremor_amp / math.sqrt(2.0),
+        "start_rt": lambda tr: tr.params.start_rt_s,
+        "change_frac": lambda tr: tr.params.change_fraction,
+    }
+    p = np.array([[trial_floats[n](tr) for n in TRIAL_FLOATS] for tr in trials]).reshape(B, -1)
+    ints = {
+        "delay": delay,
+        "hist": [d + 2 for d in delay],
+        "change_to": [tr.change_to for tr in trials],
+        "available": [int(tr.assist_available) for tr in trials],
+    }
+    q = np.array([ints[n] for n in TRIAL_INTS], dtype=np.int64).T.reshape(B, -1)
+    two_pi = 2.0 * math.pi
+    tremor = np.zeros((B, 2, 2))
+    drift = np.zeros((B, 3, 3, 3))
+    for b, tr in enumerate(trials):
+        tremor[b] = tr.params.tremor_freq_hz * two_pi, tr.params.tremor_phase
+        drift[b] = tr.params.drift_amp_m, tr.params.drift_freq_hz * two_pi, tr.params.drift_phase
+    settings = {
+        "dt": 1.0 / st.rate_hz,
+        "tolerance": st.tolerance_rad,
+        "dwell": st.dwell_s,
+        "max_duration": st.max_duration_s,
+        "accept_fraction": st.accept_fraction,
+        "stop_fraction": st.stop_fraction,
+        "overshoot_margin": st.overshoot_margin_rad,
+        "brake_s": st.brake_s,
+        "return_speed_factor": st.return_speed_factor,
+        "return_max_s": st.return_max_s,
+        "max_amplitude": st.max_amplitude_rad,
+        "change_deadline_fraction": st.change_deadline_fraction,
+        "detour": st.detour_rad,
+    }
+    return OperatorConstants(
+        p=np.ascontiguousarray(p, dtype=np.float64),
+        q=np.ascontiguousarray(q),
+        tremor=tremor,
+        drift=drift,
+        g=np.array([float(settings[n]) for n in SETTINGS]),
         every=max(1, round(st.rate_hz / st.perception_hz)),
-        tolerance=float(st.tolerance_rad),
-        dwell=float(st.dwell_s),
-        max_duration=float(st.max_duration_s),
-        accept_fraction=float(st.accept_fraction),
-        stop_fraction=float(st.stop_fraction),
-        overshoot_margin=float(st.overshoot_margin_rad),
-        brake_s=float(st.brake_s),
-        return_speed_factor=float(st.return_speed_factor),
-        return_max_s=float(st.return_max_s),
-        max_amplitude=float(st.max_amplitude_rad),
-        change_deadline_fraction=float(st.change_deadline_fraction),
-        detour=float(st.detour_rad),
         goals=np.ascontiguousarray(goals, dtype=np.float64),
         # the mental inverse of the axis map
         m_inv=np.ascontiguousarray(np.linalg.inv(np.asarray(st.master_to_wmra, dtype=float))),
@@ -398,58 +430,34 @@ def _state(
 ) -> OperatorState:
     """The operators' initial memory: at rest at the neutral pose, waiting for the start."""
     B = len(trials)
-    eye = np.ascontiguousarray(np.broadcast_to(np.eye(3), (B, 3, 3)))
-    H = int(c.hist.max(initial=2))
-    available = c.available
+    H = int(c.q[:, TRIAL_INTS.index("hist")].max(initial=2))
+    f = np.zeros((B, len(STATE_FLOATS)))
+    f[:, STATE_FLOATS.index("sub_T")] = 1.0
+    i = np.zeros((B, len(STATE_INTS)), dtype=np.int64)
+    i[:, STATE_INTS.index("phase")] = WAIT
+    i[:, STATE_INTS.index("shown")] = -1
+    i[:, STATE_INTS.index("goal")] = [tr.target for tr in trials]
+    i[:, STATE_INTS.index("changed")] = [tr.change_to < 0 for tr in trials]
+    i[:, STATE_INTS.index("toggle")] = [
+        tr.assist_available and st.key_initially_on for tr in trials
+    ]
+    m = np.zeros((B, len(STATE_MATRICES), 3, 3))
+    for name in ("seg_R", "R_seen", "plan_R_seen", "cmd_R"):
+        m[:, STATE_MATRICES.index(name)] = np.eye(3)
+    v = np.zeros((B, len(STATE_VECTORS), 3))
+    for b, tr in enumerate(trials):
+        v[b, STATE_VECTORS.index("mapping")] = tr.params.mapping0
     return OperatorState(
-        phase=np.full(B, WAIT, dtype=np.int64),
-        k=np.zeros(B, dtype=np.int64),
-        timer=np.zeros(B),
-        extra_wait=np.zeros(B),
-        seg_R=eye.copy(),
-        seg_K1=np.zeros((B, 3, 3)),
-        seg_K2=np.zeros((B, 3, 3)),
-        phi=np.zeros(B),
-        phi_rate=np.zeros(B),
-        sub_t=np.zeros(B),
-        sub_T=np.ones(B),
-        sub_A=np.zeros(B),
-        sub_min=np.zeros(B),
-        brake_rate=np.zeros(B),
-        pending_dir=np.zeros((B, 3)),
-        hold=np.zeros(B),
-        err_vec=np.zeros((B, 3)),
-        err=np.zeros(B),
-        err_prev=np.zeros(B),
-        shown=np.full(B, -1, dtype=np.int64),
-        R_seen=eye.copy(),
-        log_gain=np.zeros(B),
-        plan_R_seen=eye.copy(),
-        plan_want=np.zeros((B, 3)),
-        learn=np.zeros(B, dtype=np.bool_),
-        blocked=np.zeros(B, dtype=np.int64),
-        onset=np.zeros(B, dtype=np.bool_),
-        key_pending=np.zeros(B, dtype=np.bool_),
-        key_due=np.zeros(B),
-        changed=c.change_to < 0,
-        e0=np.zeros(B),
-        map_t=np.zeros(B),
-        mapping=np.stack([tr.params.mapping0 for tr in trials]).astype(np.float64)
-        if B
-        else np.zeros((0, 3)),
-        goal=np.array([tr.target for tr in trials], dtype=np.int64),
+        f=f,
+        i=i,
+        m=m,
+        v=v,
+        z=np.zeros((B, 7)),
+        work=np.zeros((B, 4, 3, 3)),
         hist_R=np.zeros((B, H, 3, 3)),
         hist_I=np.full((B, H), -1, dtype=np.int64),
         # each trial's SplitMix64 seed: the first raw word of its own events stream
         rng=np.array([tr.events_rng.bit_generator.random_raw() for tr in trials], dtype=np.uint64),
-        z=np.zeros((B, 7)),
-        work=np.zeros((B, 4, 3, 3)),
-        cmd_R=eye.copy(),
-        cmd_p=np.zeros((B, 3)),
-        clutch=np.zeros(B, dtype=np.bool_),
-        toggle=available & bool(st.key_initially_on),
-        done=np.zeros(B, dtype=np.bool_),
-        ev_n=np.zeros(B, dtype=np.int64),
         ev_t=np.zeros((B, 2)),
         ev_kind=np.zeros((B, 2), dtype=np.int64),
         ev_goal=np.zeros((B, 2), dtype=np.int64),

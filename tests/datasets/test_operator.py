@@ -86,9 +86,8 @@ def _loop(
     prev = None
     k = 0
     while active.any() and k < max_s * RATE:
-        intention = (
-            np.full(B, -1, dtype=np.int64) if display is None else display(op.state.goal.copy(), R)
-        )
+        goal = op.values("goal").copy()
+        intention = np.full(B, -1, dtype=np.int64) if display is None else display(goal, R)
         view = OperatorView(
             t_s=np.full(B, k / RATE),
             gripper_R=R.copy(),
@@ -263,15 +262,15 @@ def test_the_duration_law_reads_the_gripper_amplitude_not_the_stylus_one() -> No
             active=np.ones(n, dtype=bool),
         )
         op.reset(view)
-        s, c = op.state, op.constants
-        s.log_gain[:] = log_gain
+        op.values("log_gain")[:] = log_gain
         for b in range(n):
-            laws._plan(c, s, b, 0.0)
-        assert (s.phase == laws.MOVE).all()
-        amplitude = np.linalg.norm(s.plan_want, axis=1)  # the gripper rotation wanted
-        fitts = c.sub_a + c.sub_b * np.sqrt(amplitude / (2.0 * TOL))
-        assert np.all(s.sub_T >= fitts - 1e-12)
-        plans.append((s.plan_want.copy(), fitts, s.sub_T.copy()))
+            laws._plan(op.constants, op.state, b, 0.0)
+        assert (op.values("phase") == laws.MOVE).all()
+        want, dur = op.values("plan_want"), op.values("sub_T")
+        amplitude = np.linalg.norm(want, axis=1)  # the gripper rotation wanted
+        fitts = op.values("sub_a") + op.values("sub_b") * np.sqrt(amplitude / (2.0 * TOL))
+        assert np.all(dur >= fitts - 1e-12)
+        plans.append((want.copy(), fitts, dur.copy()))
     (want0, fitts0, T0), (want1, fitts1, T1) = plans
     assert np.allclose(want0, want1)
     assert np.allclose(fitts0, fitts1)  # the gain does not make the task easier

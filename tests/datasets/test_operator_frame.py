@@ -87,6 +87,7 @@ def test_the_operator_sees_the_gripper_exactly_its_delay_in_frames_late() -> Non
     op = _operators(3, perception_hz=RATE)  # perceives every frame
     c, s = op.constants, op.state
     assert c.every == 1
+    delay, R_seen = op.values("delay"), op.values("R_seen")
     # a distinct gripper orientation per frame: a turn of 1 mrad per frame about z
     poses = Rotation.from_rotvec(np.outer(np.arange(200), [0.0, 0.0, 1e-3])).as_matrix()
     intention = np.full(3, -1, dtype=np.int64)
@@ -95,9 +96,9 @@ def test_the_operator_sees_the_gripper_exactly_its_delay_in_frames_late() -> Non
         t = np.full(3, k / RATE)
         laws.step_rows(c, s, t, np.stack([poses[k]] * 3), intention, np.ones(3, dtype=bool))
         for b in range(3):
-            d = int(c.delay[b])
+            d = int(delay[b])
             assert d == round(draw_subject(subject_rng(4, b)).feedback_delay_s * RATE)
-            np.testing.assert_array_equal(s.R_seen[b], poses[max(k - d, 0)])
+            np.testing.assert_array_equal(R_seen[b], poses[max(k - d, 0)])
 
 
 def test_the_key_is_pressed_a_reaction_time_after_the_goal_is_seen() -> None:
@@ -106,7 +107,8 @@ def test_the_key_is_pressed_a_reaction_time_after_the_goal_is_seen() -> None:
     n = 4
     op = _operators(n, assisted=True)
     c, s = op.constants, op.state
-    goal = s.goal.copy()
+    goal = op.values("goal").copy()
+    pending, key_due, toggle = op.values("key_pending"), op.values("key_due"), op.values("toggle")
     tilt = Rotation.from_rotvec([math.radians(40.0), 0.0, 0.0]).as_matrix()
     R0 = np.stack([tilt @ GOALS[g] for g in goal])
     laws.reset_rows(c, s, np.zeros(n), R0, np.full(n, -1, dtype=np.int64))
@@ -117,13 +119,13 @@ def test_the_key_is_pressed_a_reaction_time_after_the_goal_is_seen() -> None:
         shown = goal if k >= 50 else np.full(n, -1, dtype=np.int64)
         laws.step_rows(c, s, np.full(n, k / RATE), R0, shown, np.ones(n, dtype=bool))
         for b in range(n):
-            if np.isnan(seen_at[b]) and s.key_pending[b]:
-                seen_at[b], due[b] = k, s.key_due[b]
-            if np.isnan(flipped[b]) and s.toggle[b]:
+            if np.isnan(seen_at[b]) and pending[b]:
+                seen_at[b], due[b] = k, key_due[b]
+            if np.isnan(flipped[b]) and toggle[b]:
                 flipped[b] = k
     every = c.every
     for b in range(n):
-        first_look = next(k for k in range(50 + int(c.delay[b]), 2000) if k % every == 0)
+        first_look = next(k for k in range(50 + int(op.values("delay")[b]), 2000) if k % every == 0)
         assert seen_at[b] == first_look
         assert 0.1 < due[b] - first_look / RATE < 3.0  # a lognormal choice reaction time
         press = next(k for k in range(first_look, 2000) if k % every == 0 and k / RATE >= due[b])

@@ -464,8 +464,8 @@ def test_comparison_trials_come_in_pairs_sharing_start_pose_and_streams(smoke_ru
         assert oa[3] is True
         # the same operator: same trial variation, same event stream
         ops = prep.operators(prep.closed_loop_trials([u, a], study))
-        c, s = ops.constants, ops.state
-        for v in (c.start_rt, c.change_frac, c.peak, s.mapping, c.tremor_ph, c.drift_ph, s.rng):
+        same = [ops.values(n) for n in ("start_rt", "change_frac", "peak", "mapping")]
+        for v in (*same, ops.constants.tremor, ops.constants.drift, ops.state.rng):
             np.testing.assert_array_equal(v[0], v[1])
         # the unassisted run and its twin start alike (same frame 0 of the arm)
         for k in range(7):
