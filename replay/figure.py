@@ -14,7 +14,9 @@ sqrt(det(J W⁻¹ Jᵀ)) whose joint-limit weights W switch as joints approach t
 jumps from frame to frame; it is drawn (with the damping threshold w0) only on request.
 
 A second run (``compare``, e.g. the closed-loop re-simulation of the same trial with changed
-parameters) is overlaid dashed on the error, state and angular-speed panels.
+parameters) is overlaid dashed on every panel. Legends sit to the right of the panels, never on
+the curves or the completion lines at the end of the trial; the title (one line or more) has
+room of its own above the first panel.
 
 A trial whose master stream was resampled or estimated also gets a figure of the master's
 angular speed (:func:`master_estimate_figure`): the recorded samples, slerp and the Kalman
@@ -97,6 +99,17 @@ def _errors_deg(
     )
 
 
+#: the figure's width (in) and the share of it the panels take (legends to their right)
+_WIDTH_IN, _PANELS_RIGHT = 12.5, 0.75
+#: the height (in) of the seven panels and of one line of the title
+_PANELS_IN, _TITLE_LINE_IN = 15.0, 0.24
+
+
+def _legend(ax: Axes) -> None:
+    """The panel's legend outside it, to the right (never over a curve or an event line)."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize="small")
+
+
 def _end_time(result: TrialResult, info: dict[str, Any]) -> float | None:
     """When the trial completed: a closed-loop run's own end, else the logged completion."""
     if result.completed is not None:
@@ -151,10 +164,15 @@ def trial_figure(
     other = compare.frames if compare is not None and compare.status == "ok" else None
     label_b = compare_label or (compare.replay_mode if compare is not None else "")
 
+    title = title if title is not None else _default_title(result, info)
     # fixed margins: constrained layout re-measures every text of the seven panels several
-    # times, most of the figure's cost
-    fig, axes = plt.subplots(7, 1, figsize=(10, 15), sharex=True)
-    fig.subplots_adjust(left=0.09, right=0.985, top=0.975, bottom=0.035, hspace=0.12)
+    # times, most of the figure's cost; the title's lines get their own height above the panels
+    title_in = _TITLE_LINE_IN * (title.count("\n") + 1) + 0.15
+    height = _PANELS_IN + title_in
+    fig, axes = plt.subplots(7, 1, figsize=(_WIDTH_IN, height), sharex=True)
+    fig.subplots_adjust(left=0.08, right=_PANELS_RIGHT, top=1.0 - title_in / height,
+                        bottom=0.5 / height, hspace=0.12)  # fmt: skip
+    fig.suptitle(title, x=0.5 * (0.08 + _PANELS_RIGHT), y=1.0 - 0.06 / height, va="top")
     ax = axes[0]
     err = _errors_deg(f, configurations)
     for j, name in enumerate(names):
@@ -167,28 +185,17 @@ def trial_figure(
     if tolerance_deg is not None:
         ax.axhline(tolerance_deg, color="k", ls=":", lw=0.8, label=f"tolerance {tolerance_deg:g}°")
     ax.set_ylabel("orientation error (deg)")
-    ax.legend(loc="upper right", fontsize="small")
-    if title is None:
-        if info.get("phase") is None:
-            kind = "master-only recording" if not info.get("has_arm", True) else "trial"
-            title = f"{result.trial_id} — {result.replay_mode} replay of a {kind}"
-        else:
-            task = str(info.get("task") or info.get("target"))
-            start, sep, final = task.partition("_to_")
-            task = f"{start} → {final}" if sep else task
-            title = (
-                f"{result.trial_id} — {result.replay_mode} replay, {info.get('mode')} "
-                f"{info.get('phase')} trial, task {task}"
-            )
-        if info.get("assist_toggle") is not None:  # --assist-toggle: the input was changed
-            title += f" (assistance toggle set: {info['assist_toggle']})"
-    ax.set_title(title)
+    _legend(ax)
 
     ax = axes[1]
     for j, name in enumerate(names):
         ax.plot(t, f[f"obs_{j}"], color=colors[j % len(colors)], label=f"z·C ({name})")
+    if other is not None:
+        for j, name in enumerate(names):
+            ax.plot(other["t_s"], other[f"obs_{j}"], color=colors[j % len(colors)], ls="--",
+                    lw=0.9, label=f"z·C ({name}, {label_b})")  # fmt: skip
     ax.set_ylabel("observation (eq. 1)")
-    ax.legend(loc="upper right", fontsize="small")
+    _legend(ax)
 
     ax = axes[2]
     ax.step(t, f["online_state"], where="post", color="0.6", lw=0.8, label="online state")
@@ -200,7 +207,7 @@ def trial_figure(
         ax.step(t, truth, where="post", color="k", ls="--", lw=1.0, label="true target")
     ax.set_yticks(range(-1, len(names)), ["undecided", *names])
     ax.set_ylabel("state")
-    ax.legend(loc="upper right", fontsize="small")
+    _legend(ax)
 
     ax = axes[3]
     ax.step(t, f["assist_enabled"].astype(int), where="post", color="C2", label="toggle on")
@@ -214,9 +221,12 @@ def trial_figure(
         label="scaling applied",
     )
     ax.step(t, 0.5 * f["clutch"].astype(int), where="post", color="C3", lw=0.8, label="clutch")
+    if other is not None:
+        ax.step(other["t_s"], 0.95 * other["assist_active"].astype(float), where="post",
+                color="C4", lw=1.0, ls="--", label=f"scaling applied ({label_b})")  # fmt: skip
     ax.set_yticks([0, 1], ["off", "on"])
     ax.set_ylabel("assistance")
-    ax.legend(loc="upper right", fontsize="small")
+    _legend(ax)
 
     ax = axes[4]
     # |ω_new| first, |ω_i| on top and thinner: where the scaling leaves the command as it is
@@ -229,7 +239,7 @@ def trial_figure(
         ax.plot(other["t_s"], np.linalg.norm(_vec(other, "omega_new"), axis=1), color="C4",
                 lw=0.8, ls="--", label=f"|ω_new| ({label_b})", zorder=1)  # fmt: skip
     ax.set_ylabel("angular speed (rad/s)")
-    ax.legend(loc="upper right", fontsize="small")
+    _legend(ax)
 
     ax = axes[5]
     w = unweighted_manipulability(f, wmra_table) / MANIPULABILITY_UNIT
@@ -245,12 +255,20 @@ def trial_figure(
         if w0 is not None:
             ax.axhline(w0 / MANIPULABILITY_UNIT, color="k", ls=":", lw=0.8,
                        label="w0 (damping below)")  # fmt: skip
+    if other is not None:
+        w_b = unweighted_manipulability(other, wmra_table) / MANIPULABILITY_UNIT
+        ax.plot(other["t_s"], w_b, color="C4", lw=0.9, ls="--",
+                label=f"sqrt(det(J Jᵀ)) ({label_b})")  # fmt: skip
     ax.set_ylabel("manipulability\n(10⁸ mm³; J in mm, rad)")
     ax.set_ylim(bottom=0.0)
-    ax.legend(loc="upper right", fontsize="small")
+    _legend(ax)
 
     ax = axes[6]
-    ax.plot(t, np.degrees(f["min_limit_margin_rad"]), color="C5")
+    ax.plot(t, np.degrees(f["min_limit_margin_rad"]), color="C5", label="smallest margin")
+    if other is not None:
+        ax.plot(other["t_s"], np.degrees(other["min_limit_margin_rad"]), color="C5", lw=0.9,
+                ls="--", label=f"smallest margin ({label_b})")  # fmt: skip
+        _legend(ax)
     ax.axhline(0.0, color="k", lw=0.6)
     ax.set_ylabel("min joint-limit margin (deg)")
     ax.set_xlabel("time since trial start (s)")
@@ -286,7 +304,25 @@ def _event_lines(
                 x, color=color, ls=ls, lw=0.9, label=label if ax is first and k == 0 else None
             )
     if lines:
-        first.legend(loc="upper right", fontsize="small")
+        _legend(first)
+
+
+def _default_title(result: TrialResult, info: dict[str, Any]) -> str:
+    """Trial id, replay mode and trial kind (and a set assistance toggle)."""
+    if info.get("phase") is None:
+        kind = "master-only recording" if not info.get("has_arm", True) else "trial"
+        title = f"{result.trial_id} — {result.replay_mode} replay of a {kind}"
+    else:
+        task = str(info.get("task") or info.get("target"))
+        start, sep, final = task.partition("_to_")
+        task = f"{start} → {final}" if sep else task
+        title = (
+            f"{result.trial_id} — {result.replay_mode} replay, {info.get('mode')} "
+            f"{info.get('phase')} trial, task {task}"
+        )
+    if info.get("assist_toggle") is not None:  # --assist-toggle: the input was changed
+        title += f"\nassistance toggle set: {info['assist_toggle']}"
+    return title
 
 
 def omega_i_speed(t_s: NDArray[np.float64], quat: NDArray[np.float64]) -> NDArray[np.float64]:
