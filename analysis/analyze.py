@@ -3,9 +3,10 @@
 Reads the ingest tables and one replay run (nothing else) and writes, under the output
 directory, ``stats.json`` (every number the report shows, deterministic, keys named after the
 tasks and tests) and ``tables/{completion_times,detection,change_detection,savings,pairs,
-recognition,influence}.csv``. Where the comparison trials come in pairs (synthetic studies),
-the paired saving is reported beside the paper's unpaired estimand, with the start-error
-balance of the two modes. Each saving comes with its leave-one-pair-out influence
+recognition,influence}.csv`` and ``stats.csv``, the tidy table of every estimate
+(:data:`STATS_CSV_COLUMNS`, :func:`tidy_stats`). Where the comparison trials come in pairs
+(synthetic studies), the paired saving is reported beside the paper's unpaired estimand, with
+the start-error balance of the two modes. Each saving comes with its leave-one-pair-out influence
 (:mod:`analysis.influence`) and each comparison run with its time damped near a singularity
 (``damped_s``). The estimands are defined in :mod:`analysis.detection` and
 :mod:`analysis.completion`, the tests in :mod:`analysis.mixed_model` and :mod:`analysis.paired`.
@@ -54,9 +55,12 @@ from preshape.tables import MODES, PHASES, START_KINDS
 __all__ = [
     "RECOGNITION_STEP_S",
     "RECOGNITION_TIMES_S",
+    "STATS_CSV_COLUMNS",
     "STATS_VERSION",
     "analyze",
+    "highlighted_trials",
     "json_ready",
+    "tidy_stats",
     "train_report_path",
     "write_csv",
 ]
@@ -240,7 +244,7 @@ def _incomplete(completion: pd.DataFrame) -> list[dict[str, object]]:
         {
             "trial_id": str(r.trial_id),
             "phase": "compare",
-            "excluded_from": "sensitivity analysis only",
+            "excluded_from": "the robustness check only (incomplete trials excluded)",
             "reason": f"did not complete (time-out or abort); kept at its {r.duration_s:.3f} s "
             "duration in the primary analysis",
         }
@@ -498,6 +502,161 @@ def _completion_stats(
     return per_subject, block
 
 
+#: The columns of ``stats.csv``: one row per estimate (:func:`tidy_stats`).
+STATS_CSV_COLUMNS = ["section", "task", "estimator", "estimate", "ci_low", "ci_high", "p", "n"]
+
+
+def _tidy_row(
+    section: str, task: str, estimator: str, r: Mapping[str, Any] | None, keys: Sequence[str]
+) -> dict[str, object] | None:
+    """One row of ``stats.csv`` from a block of stats.json (keys: estimate, ci low, ci high,
+    p, n; "" for a column the estimator has none of); None when the block is absent."""
+    if not r:
+        return None
+    values = [r.get(k) if k else None for k in keys]
+    return dict(zip(STATS_CSV_COLUMNS, [section, task, estimator, *values], strict=True))
+
+
+def tidy_stats(stats: Mapping[str, Any]) -> pd.DataFrame:
+    """Every estimate of ``stats.json`` that has an estimate, interval or p, one row each.
+
+    Savings are fractions (0.25 = 25 % less time), the mixed model's ``log_ratio`` is β on log
+    time; ``p`` is the estimator's own (None where it has no test: the paper's mean of ratios);
+    the ``*_holm`` rows repeat the task estimate with the Holm-adjusted p (only where more than
+    one task is adjusted); ``n`` is the number of subjects (trials for detection). Sections:
+    ``completion`` (the primary analysis), ``completion_excluding_incomplete`` (the robustness
+    check), ``detection``. Rows are in a fixed order, so the bytes are a function of stats.json.
+    """
+    rows: list[dict[str, object] | None] = []
+    tasks = list(stats["study"]["tasks"])
+    comp = stats["completion"]
+    blocks = [("completion", comp["primary"])]
+    if comp["primary"]["n_incomplete"]:
+        blocks.append(("completion_excluding_incomplete", comp["excluding_incomplete"]))
+    for section, block in blocks:
+        mm = block["mixed_model"]
+        n_mm = mm.get("n_subjects")
+        mm_tasks = mm.get("tasks") or {}
+        savings = block["savings"]
+        for task in [*tasks, "overall"]:
+            overall = task == "overall"
+            m = mm.get("overall") if overall else mm_tasks.get(task)
+            m = {**m, "n": n_mm} if m else None
+            saving_keys = ("saving", "saving_ci_low", "saving_ci_high", "p", "n")
+            rows.append(_tidy_row(section, task, "mixed_model", m, saving_keys))
+            rows.append(
+                _tidy_row(section, task, "mixed_model_log_ratio", m,
+                          ("beta", "ci_low", "ci_high", "p", "n"))
+            )  # fmt: skip
+            if m and m.get("p_holm") is not None:
+                rows.append(
+                    _tidy_row(section, task, "mixed_model_holm", m,
+                              ("saving", "saving_ci_low", "saving_ci_high", "p_holm", "n"))
+                )  # fmt: skip
+            t = block.get("paired_t_overall") if overall else block["paired_t"].get(task)
+            rows.append(_tidy_row(section, task, "paired_t", t, saving_keys))
+            if t and not overall and len(tasks) > 1 and t.get("p_holm") is not None:
+                rows.append(
+                    _tidy_row(section, task, "paired_t_holm", t,
+                              ("saving", "saving_ci_low", "saving_ci_high", "p_holm", "n"))
+                )  # fmt: skip
+            sv = savings["overall"] if overall else savings["per_task"].get(task)
+            n_key = "n_subjects_all_tasks" if overall else "n_subjects"
+            ratio_keys = ("mean", "ci_low", "ci_high", "", n_key)
+            rows.append(_tidy_row(section, task, "mean_of_ratios", sv, ratio_keys))
+            if section == "completion":
+                paired = comp.get("paired") or {}
+                pv = paired.get("overall") if overall else (paired.get("per_task") or {}).get(task)
+                if pv and pv.get("mean") is not None:
+                    rows.append(_tidy_row(section, task, "paired_mean_of_ratios", pv, ratio_keys))
+        inter = mm.get("interaction")
+        if inter:
+            rows.append(
+                _tidy_row(section, "all", "mixed_model_interaction_F", {**inter, "n": n_mm},
+                          ("F", "", "", "p", "n"))
+            )  # fmt: skip
+    for conf, c in (stats["detection"].get("per_configuration") or {}).items():
+        first = c.get("first") or {}
+        rows.append(
+            _tidy_row("detection", conf, "median_frames_to_first_detection", first,
+                      ("median_frames", "q1_frames", "q3_frames", "", "n_trials"))
+        )  # fmt: skip
+    for pair, r in (stats["detection"].get("comparison") or {}).items():
+        diff = None
+        if r.get("mean_a_frames") is not None and r.get("mean_b_frames") is not None:
+            diff = float(r["mean_a_frames"]) - float(r["mean_b_frames"])
+        rows.append(
+            _tidy_row("detection", pair, "paired_t_frames_difference",
+                      {**r, "difference": diff}, ("difference", "", "", "p", "n"))
+        )  # fmt: skip
+    return pd.DataFrame([r for r in rows if r is not None], columns=STATS_CSV_COLUMNS)
+
+
+def _pair_trials(completion: pd.DataFrame, unit: str) -> list[str]:
+    """The comparison trials of one influence unit: a pair's two runs, or the trial itself."""
+    ids = completion.loc[completion["pair_id"].astype(str) == unit, "trial_id"]
+    if ids.empty:
+        ids = completion.loc[completion["trial_id"].astype(str) == unit, "trial_id"]
+    return sorted(ids.astype(str))
+
+
+def highlighted_trials(
+    completion: pd.DataFrame, influence: Mapping[str, Any], tasks: Sequence[str]
+) -> list[dict[str, object]]:
+    """The trials a reader opens first, each with why (issue 28): the trials of the most
+    influential unit of each estimand (the largest |shift| over the tasks; ties: task order),
+    the longest comparison trial and the one with the most damped time (when any is damped).
+
+    Returns:
+        One entry per trial, sorted by id: ``trial_id``, ``why`` (the reasons, in words),
+        ``pair_id`` and ``partner`` (the pair's other run, None without pairs).
+    """
+    why: dict[str, list[str]] = {}
+    names = {"unpaired": "the paper's estimand", "paired": "the paired estimand"}
+    for estimand in ("unpaired", "paired"):
+        best: tuple[float, str, Mapping[str, Any]] | None = None
+        for task in tasks:
+            s = (influence.get(estimand) or {}).get(task) or {}
+            top = s.get("most_influential")
+            if top and (best is None or abs(float(top["shift"])) > best[0]):
+                best = (abs(float(top["shift"])), task, top)
+        if best is not None:
+            _, task, top = best
+            decides = "; leaving it out flips the sign" if top["flips_sign"] else ""
+            for tid in _pair_trials(completion, str(top["left_out"])):
+                why.setdefault(tid, []).append(
+                    f"most influential {'pair' if tid != top['left_out'] else 'trial'} of "
+                    f"{names[estimand]} ({task}: the saving moves by "
+                    f"{100 * float(top['shift']):+.1f} points without it{decides})"
+                )
+    if len(completion):
+        c = completion.sort_values(["duration_s", "trial_id"], ascending=[False, True])
+        r = c.iloc[0]
+        why.setdefault(str(r["trial_id"]), []).append(
+            f"the longest comparison trial ({float(r['duration_s']):.1f} s)"
+        )
+        d = completion[completion["damped_s"].fillna(0.0) > 0]
+        if len(d):
+            r = d.sort_values(["damped_s", "trial_id"], ascending=[False, True]).iloc[0]
+            why.setdefault(str(r["trial_id"]), []).append(
+                f"the most time damped near a singularity ({float(r['damped_s']):.1f} s of "
+                f"{float(r['duration_s']):.1f} s)"
+            )
+    pair_of = {
+        str(t): (str(p) if isinstance(p, str) and p else None)
+        for t, p in zip(completion["trial_id"], completion["pair_id"], strict=True)
+    }
+    out: list[dict[str, object]] = []
+    for tid in sorted(why):
+        pair = pair_of.get(tid)
+        partner = [t for t in _pair_trials(completion, pair) if t != tid] if pair else []
+        out.append(
+            {"trial_id": tid, "why": why[tid], "pair_id": pair,
+             "partner": partner[0] if partner else None}
+        )  # fmt: skip
+    return out
+
+
 def analyze(
     tables_dir: str | Path,
     replay_dir: str | Path,
@@ -664,7 +823,7 @@ def analyze(
             "rule": (
                 "completion time = logged duration of a comparison trial; a trial that did not "
                 "complete is kept at its time-out duration (right-censored) in the primary "
-                "analysis and left out in the sensitivity analysis"
+                "analysis and left out in the robustness check (incomplete trials excluded)"
             ),
             "n_subjects": n_subjects_compare,
             "primary": primary,
@@ -698,6 +857,9 @@ def analyze(
             "wilcoxon_p_floor": wilcoxon_floor(n_subjects_compare) if n_subjects_compare else None,
         },
         "example_trial": _example_trial(trials, usable),
+        "highlighted_trials": highlighted_trials(
+            completion, infl.influence_summary(influence, tasks), tasks
+        ),
         "replay_coverage": coverage,
         "out_of_design_trials": out_of_design,
         "excluded_trials": sorted(
@@ -724,6 +886,7 @@ def analyze(
     )
     write_csv(savings[["analysis", *per_subject.columns]], tables_out / "savings.csv")
     write_csv(recognition, tables_out / "recognition.csv")
+    write_csv(tidy_stats(stats), contained(out_dir, "stats.csv"))
     atomic_write_json(contained(out_dir, "stats.json"), stats)
     steps.update()
     steps.close()

@@ -27,6 +27,8 @@ from scipy import stats as sps
 from statsmodels.regression.mixed_linear_model import MixedLM, MixedLMResults
 from statsmodels.tools.sm_exceptions import ConvergenceWarning
 
+from preshape.analysis.paired import holm
+
 __all__ = ["BOUNDARY_TOL", "fit_mixed_model"]
 
 log = logging.getLogger(__name__)
@@ -128,7 +130,8 @@ def fit_mixed_model(completion: pd.DataFrame, tasks: Sequence[str]) -> dict[str,
     Returns:
         A JSON-ready dict: ``random_effects`` ("intercept+mode slope" or "intercept"),
         ``fallback_reason`` (None when the full model was accepted), ``n_subjects``,
-        ``n_trials``, ``df``, per-task Wald results under ``tasks``, the unweighted mean of the
+        ``n_trials``, ``df``, per-task Wald results under ``tasks`` (with
+        ``p_holm``, Holm across the tasks, where there is more than one), the unweighted mean of the
         task effects under ``overall``, the test that the mode effect is the same in every task
         under ``interaction`` (F with k − 1 and n_subjects − 1 df), and the variance components.
         When the model cannot be fitted at all, ``error`` says why and the estimates are absent.
@@ -184,6 +187,10 @@ def fit_mixed_model(completion: pd.DataFrame, tasks: Sequence[str]) -> dict[str,
         L = np.zeros(k)
         L[n_t + j] = 1.0
         per_task[task] = _wald(beta, cov, L, df)
+    if n_t > 1:  # Holm across the tasks' Wald tests; one task is one test, not adjusted
+        adjusted = holm([per_task[t]["p"] for t in tasks])
+        for task, p_holm in zip(tasks, adjusted, strict=True):
+            per_task[task]["p_holm"] = p_holm
     L_all = np.zeros(k)
     L_all[n_t:] = 1.0 / n_t
     out["tasks"] = per_task

@@ -57,6 +57,7 @@ __all__ = [
     "task_label",
     "trial_rows",
     "write_report",
+    "write_trial_pages",
 ]
 
 NA = "n/a"
@@ -100,34 +101,127 @@ def _significant(p: float | None) -> bool | None:
 # ---- the summary (first screen) ---------------------------------------------------------------
 
 
-def _summary(stats: dict[str, Any]) -> list[Block]:
+def _saving_ci(r: Mapping[str, Any]) -> str:
+    """A model saving with its 95 % CI: "33.4 % [-7.3, 58.6]"."""
+    return f"{fmt_pct(r.get('saving'))} {_ci_pct(r.get('saving_ci_low'), r.get('saving_ci_high'))}"
+
+
+def _time_change(r: Mapping[str, Any]) -> str:
+    """The mixed model's change of completion time, exp(β) − 1, with its 95 % CI, in %."""
+    if r.get("saving") is None:
+        return NA
+    lo, hi = r.get("saving_ci_high"), r.get("saving_ci_low")  # time change = −saving
+    ci = NA if lo is None or hi is None else f"[{-100 * lo:+.1f}, {-100 * hi:+.1f}]"
+    return f"{-100 * float(r['saving']):+.1f} % {ci}"
+
+
+def _trial_href(out_dir: Path | None, trial_id: str) -> str | None:
+    """The link to a trial's page (else its figure) under ``figures/trials/``, when written."""
+    if out_dir is None:
+        return None
+    stem = trial_figure_name(trial_id)[: -len(".png")]
+    for suffix in (".html", ".png"):
+        if contained(out_dir, "figures", "trials", stem + suffix).is_file():
+            return f"figures/trials/{stem}{suffix}"
+    return None
+
+
+def _trial_cell(out_dir: Path | None, trial_id: str) -> Cell:
+    href = _trial_href(out_dir, trial_id)
+    return Link(trial_id, href) if href else trial_id
+
+
+def _open_first(stats: Mapping[str, Any], out_dir: Path | None) -> list[Cell]:
+    """The trials a reader opens first (analyze's ``highlighted_trials``), linked, with why."""
+    items = stats.get("highlighted_trials") or []
+    if not items:
+        return []
+    cells: list[Cell] = ["Open first: "]
+    for k, h in enumerate(items):
+        if k:
+            cells.append("; ")
+        cells += [_trial_cell(out_dir, str(h["trial_id"])), f" ({'; '.join(h['why'])}"]
+        if h.get("partner"):
+            cells += [", pair partner ", _trial_cell(out_dir, str(h["partner"]))]
+        cells.append(")")
+    cells += [". Every leave-one-out estimate: ", Link("Influence of single pairs", "#influence")]
+    cells.append(".")
+    return cells
+
+
+def _bottom_line(stats: Mapping[str, Any], mm: Mapping[str, Any]) -> str:
+    """The headline in words, from the mixed model's numbers only (the primary estimand)."""
+    o = mm.get("overall") or {}
+    if mm.get("error") or not o:
+        return (
+            "Bottom line: the primary model (mixed model on log time) could not be fitted"
+            + (f" ({mm['error']})" if mm.get("error") else "")
+            + "; only the paper's estimand is shown below."
+        )
+    tasks = mm.get("tasks") or {}
+    holm = len(tasks) > 1
+    per_task = ", ".join(
+        f"{task_label(t)} {_time_change(r)} ({fmt_p(r.get('p'))}"
+        + (f", Holm-adjusted {fmt_p(r.get('p_holm'))}" if holm else "")
+        + ")"
+        for t in stats["study"]["tasks"]
+        if (r := tasks.get(t))
+    )
+    verdict = (
+        "a difference this interval does not distinguish from none"
+        if o.get("saving_ci_low") is not None and o["saving_ci_low"] <= 0 <= o["saving_ci_high"]
+        else (f"a saving of {fmt_pct(o['saving'])}" if float(o["saving"]) > 0 else "more time")
+    )
+    return (
+        f"Bottom line: assistance changed completion time by {_time_change(o)} overall "
+        f"(95 % CI; mixed model on log time, {fmt_t(o.get('t'), o.get('df'))}, "
+        f"{fmt_p(o.get('p'))}): {verdict}. Per task: {per_task}."
+    )
+
+
+def _summary(stats: dict[str, Any], out_dir: Path | None = None) -> list[Block]:
     s = stats["study"]
     comp = stats["completion"]
     prim = comp["primary"]
     sv = prim["savings"]
-    overall_t = prim.get("paired_t_overall") or {}
+    mm = prim["mixed_model"]
+    mm_tasks = (mm.get("tasks") or {}) if not mm.get("error") else {}
+    holm = len(mm_tasks) > 1
     rows: list[list[Cell]] = []
     for task in s["tasks"]:
         t = sv["per_task"][task]
-        r = prim["paired_t"].get(task) or {}
+        m = mm_tasks.get(task) or {}
         paper = PAPER_REPORTED_SAVING_PCT.get(task)
-        rows.append(
-            [
-                task_label(task),
-                f"{paper:.0f} %" if paper is not None else "-",
-                f"{fmt_pct(t['mean'])} {_ci_pct(t['ci_low'], t['ci_high'])}",
-                f"{fmt_p(r.get('p'))} (Holm: {fmt_p(r.get('p_holm'))})",
-            ]
-        )
-    o = sv["overall"]
-    rows.append(
-        [
-            "overall",
-            f"{PAPER_REPORTED_OVERALL_SAVING_PCT:.0f} %",
-            f"{fmt_pct(o['mean'])} {_ci_pct(o['ci_low'], o['ci_high'])}",
-            f"{fmt_p(overall_t.get('p'))} (subject-level)",
+        row: list[Cell] = [
+            task_label(task),
+            f"{paper:.0f} %" if paper is not None else "-",
+            _saving_ci(m),
+            f"{fmt_t(m.get('t'), m.get('df'))}, {fmt_p(m.get('p'))}",
         ]
-    )
+        if holm:
+            row.append(fmt_p(m.get("p_holm")))
+        row.append(f"{fmt_pct(t['mean'])} {_ci_pct(t['ci_low'], t['ci_high'])}")
+        rows.append(row)
+    o = sv["overall"]
+    mo = (mm.get("overall") or {}) if not mm.get("error") else {}
+    row = [
+        "overall (mean of the task effects)",
+        f"{PAPER_REPORTED_OVERALL_SAVING_PCT:.0f} %",
+        _saving_ci(mo),
+        f"{fmt_t(mo.get('t'), mo.get('df'))}, {fmt_p(mo.get('p'))}",
+    ]
+    if holm:
+        row.append("one test, not adjusted")
+    row.append(f"{fmt_pct(o['mean'])} {_ci_pct(o['ci_low'], o['ci_high'])}")
+    rows.append(row)
+    header = [
+        "task",
+        "paper reported",
+        "this run: saving 1 − exp(β) [95 % CI]",
+        "its test (Wald t)",
+        *([f"its p, Holm over {len(mm_tasks)} tasks"] if holm else []),
+        "paper's estimand: mean of subject savings [95 % t CI], no test",
+    ]
     n_compare = int(prim["n_trials"])
     n_done = n_compare - int(prim["n_incomplete"])
     rate = float(s["rate_hz"])
@@ -141,10 +235,11 @@ def _summary(stats: dict[str, Any]) -> list[Block]:
     lines: list[Block] = [
         Heading(2, "Summary", "summary"),
         Paragraph(
-            f"Study {s['name']}: {who}. With assistance, completion took "
-            f"{_more_or_less(o['mean'])} overall (mean saving "
-            f"{fmt_pct(o['mean'])}, 95 % CI {_ci_pct(o['ci_low'], o['ci_high'])} %; the paper "
-            f"reported a saving of {PAPER_REPORTED_OVERALL_SAVING_PCT:.0f} %). "
+            f"Study {s['name']}: {who}. {_bottom_line(stats, mm)} The paper's estimand, the mean "
+            f"over subjects of the percentage saving, gives {_more_or_less(o['mean'])} overall "
+            f"(mean saving {fmt_pct(o['mean'])}, 95 % t CI over subjects "
+            f"{_ci_pct(o['ci_low'], o['ci_high'])} %; the paper reported a saving of "
+            f"{PAPER_REPORTED_OVERALL_SAVING_PCT:.0f} %). "
             f"{n_done} of {n_compare} comparison trials completed within the time-out"
             + (
                 f"; the {n_compare - n_done} others are kept at their time-out duration"
@@ -154,16 +249,22 @@ def _summary(stats: dict[str, Any]) -> list[Block]:
             + "."
         ),
         Table(
-            ["task", "paper reported", "this run: saving [95 % CI]", "paired t on subjects"],
+            header,
             rows,
             css_class="summary",
-            note="Saving = mean over subjects of (mean unassisted − mean assisted) / mean "
-            "unassisted; overall = unweighted mean of the task savings. The p values are the "
-            "paired t tests on subject mean log times (per task, with the Holm-adjusted p; "
-            "overall: each subject's mean log ratio over the tasks). The paper column is "
-            "copied from the paper for comparison only.",
+            note="Each row's saving, interval and test come from one estimator, the primary "
+            "one (DESIGN §7): the linear mixed model on log completion time, saving = "
+            "1 − exp(β), its 95 % CI and its Wald t with n_subjects − 1 df"
+            + (", the p also Holm-adjusted over the tasks" if holm else "")
+            + ". The last column is the paper's estimand (mean over subjects of (mean "
+            "unassisted − mean assisted) / mean unassisted; overall = unweighted mean of the "
+            "tasks) with its own t interval over subjects; it has no test of its own. The "
+            "paper column is copied from the paper for comparison only.",
         ),
     ]
+    first = _open_first(stats, out_dir)
+    if first:
+        lines.append(Paragraph(first))
     d = stats["detection"]
     lines.append(
         Paragraph(
@@ -484,8 +585,9 @@ def _statistics(
         for task in stats["study"]["tasks"]:
             r = (mm.get("tasks") or {}).get(task)
             if r:
+                holm_p = f" (Holm-adjusted {fmt_p(r['p_holm'])})" if "p_holm" in r else ""
                 rows.append(
-                    [task_label(task), f"{fmt_t(r['t'], r['df'])}, {fmt_p(r['p'])}",
+                    [task_label(task), f"{fmt_t(r['t'], r['df'])}, {fmt_p(r['p'])}{holm_p}",
                      fmt_num(r["beta"], 3), fmt_pct(r["saving"]),
                      _ci_pct(r["saving_ci_low"], r["saving_ci_high"])]
                 )  # fmt: skip
@@ -506,9 +608,10 @@ def _statistics(
                 )
             )
     rows = []
+    n_tasks = len(block["paired_t"])
     for task in stats["study"]["tasks"]:
         r = block["paired_t"][task]
-        rows.append(_paired_row(task_label(task), r, holm=True))
+        rows.append(_paired_row(task_label(task), r, holm=n_tasks > 1))
     overall = block.get("paired_t_overall")
     if overall:
         rows.append(
@@ -518,7 +621,12 @@ def _statistics(
     floor = any_task.get("wilcoxon_p_floor")
     mdz = any_task.get("min_detectable_dz")
     n = any_task.get("n")
-    n_tasks = len(block["paired_t"])
+    holm_note = (
+        f"Holm's correction across the {n_tasks} tasks (the overall row is one test of its own, "
+        "not adjusted). "
+        if n_tasks > 1
+        else "One task: one test, nothing to adjust. "
+    )
     blocks.append(
         Table(
             [
@@ -527,19 +635,18 @@ def _statistics(
                 "paired t on subject mean log times",
                 "saving",
                 "95 % CI",
-                "exact Wilcoxon",
-                "n for 80 % power",
+                "exact Wilcoxon (robustness check)",
             ],
             rows,
             note=(
-                f"Holm's correction across the {n_tasks} tasks (the overall row is one test of "
-                "its own, not adjusted). With n = "
-                f"{n} pairs the exact two-sided Wilcoxon p can never be below "
+                f"{holm_note}The exact Wilcoxon signed-rank test is a robustness check of the t "
+                f"test: with n = {n} pairs its two-sided p can never be below "
                 f"{fmt_num(floor, 4)}, so it cannot reach .05 whatever the data when that floor "
-                "is above .05. Sensitivity power: with n = "
-                f"{n}, a two-sided paired t test at alpha = .05 detects |d_z| >= "
-                f"{fmt_num(mdz)} with 80 % power. The last column is the number of subjects a "
-                "follow-up study would need to detect the observed d_z with 80 % power."
+                "is above .05. Power, from the design and not from the observed effect: with "
+                f"n = {n}, a two-sided paired t test at alpha = .05 detects |d_z| >= "
+                f"{fmt_num(mdz)} with 80 % power (a sensitivity power analysis). No post-hoc "
+                "power or sample size from the observed d_z is shown: it is a function of the p "
+                "value and says nothing new."
             ),
         )
     )
@@ -563,7 +670,6 @@ def _paired_row(label: str, r: Mapping[str, Any], holm: bool) -> list[Cell]:
         fmt_pct(r.get("saving")),
         _ci_pct(r.get("saving_ci_low"), r.get("saving_ci_high")),
         w,
-        str(r["n_needed_80"]) if r.get("n_needed_80") is not None else NA,
     ]
 
 
@@ -619,14 +725,15 @@ def _detection(stats: dict[str, Any]) -> list[Block]:
             rows,
         ),
     ]
+    several = len(d["comparison"]) > 1
     for pair, r in d["comparison"].items():
         a, _, b = pair.partition("_vs_")
         blocks.append(
             Paragraph(
                 f"{a} vs {b} across subjects (subject mean frames to first detection, "
                 f"{fmt_num(r.get('mean_a_frames'), 1)} vs {fmt_num(r.get('mean_b_frames'), 1)}): "
-                f"{_apa_paired(r)}; exact Wilcoxon {fmt_p(r.get('wilcoxon_p'))} (floor "
-                f"{fmt_num(r.get('wilcoxon_p_floor'), 4)})."
+                f"{_apa_paired(r, holm=several)}; exact Wilcoxon "
+                f"{fmt_p(r.get('wilcoxon_p'))} (floor {fmt_num(r.get('wilcoxon_p_floor'), 4)})."
             )
         )
     ch = d["change_trials"]
@@ -921,12 +1028,12 @@ def trial_rows(
             base[str(r["trial_id"])]["det"] = r
     excluded = {str(e["trial_id"]): str(e["reason"]) for e in stats.get("excluded_trials", [])}
     example = (stats.get("example_trial") or {}).get("trial_id")
+    highlighted = {str(h["trial_id"]): h["why"] for h in stats.get("highlighted_trials") or []}
     rows: list[list[Cell]] = []
     keys: list[list[str]] = []
     for tid in sorted(base):
         r = base[tid]
-        fig = contained(out_dir, "figures", "trials", trial_figure_name(tid))
-        trial: Cell = Link(tid, f"figures/trials/{fig.name}") if fig.is_file() else tid
+        trial = _trial_cell(out_dir, tid)
         pair = str(r.get("pair_id")) if _present(r.get("pair_id")) else "-"
         start = str(r.get("start_kind") or "-")
         err = r.get("start_error_deg", "")  # "" (no value) where the column is absent
@@ -962,6 +1069,8 @@ def trial_rows(
             flags.append(f"excluded: {excluded[tid]}")
         if tid == example:
             flags.append("example trial")
+        if tid in highlighted:
+            flags.append("open first: " + "; ".join(highlighted[tid]))
         rows.append(
             [
                 trial,
@@ -993,6 +1102,72 @@ def trial_rows(
     return rows, keys
 
 
+TRIAL_COLUMNS = [
+    "trial", "phase", "subject", "task", "mode", "pair", "start", "completion",
+    "frames to detection", "flags",
+]  # fmt: skip
+
+
+def _cell_text(cell: Cell) -> str:
+    return cell.text if isinstance(cell, Link) else str(cell)
+
+
+def write_trial_pages(
+    stats: Mapping[str, Any], out_dir: Path, rows: Sequence[Sequence[Cell]]
+) -> list[Path]:
+    """One small page per trial with a figure, ``figures/trials/<trial>.html``: the figure
+    (PNG, its PDF), the CSV of its frames, its row of the per-trial table, why it was drawn
+    (when it is one of the trials a reader opens first) and a link to its pair partner.
+
+    ``rows``: :func:`trial_rows`. Written atomically inside the report folder; returns the
+    pages written.
+    """
+    highlighted = {str(h["trial_id"]): h for h in stats.get("highlighted_trials") or []}
+    folder = contained(out_dir, "figures", "trials")
+    by_id = {_cell_text(r[0]): r for r in rows}
+    by_pair: dict[str, list[str]] = {}
+    for tid, r in by_id.items():
+        if str(r[5]) != "-":
+            by_pair.setdefault(f"{r[1]}:{r[5]}", []).append(tid)
+    written = []
+    for tid in sorted(by_id):
+        stem = trial_figure_name(tid)[: -len(".png")]
+        png = folder / f"{stem}.png"
+        if not png.is_file():
+            continue
+        r = by_id[tid]
+        links: list[Link] = [Link("PNG", png.name)]
+        for suffix, label in ((".pdf", "PDF"), (".csv", "frames (CSV)")):
+            if (folder / f"{stem}{suffix}").is_file():
+                links.append(Link(label, f"{stem}{suffix}"))
+        blocks: list[Block] = [Heading(1, f"Trial {tid}")]
+        if stats["study"].get("synthetic"):
+            blocks.append(Banner("Simulated subjects: a trial of the synthetic operator model."))
+        nav: list[Cell] = [Link("Back to the report", "../../report.html#trials")]
+        partners = [p for p in by_pair.get(f"{r[1]}:{r[5]}", []) if p != tid]
+        for p in partners:
+            pstem = trial_figure_name(p)[: -len(".png")]
+            nav.append(" · pair partner: ")
+            drawn = (folder / f"{pstem}.png").is_file()
+            nav.append(
+                Link(p, f"{pstem}.html") if drawn else f"{p} (no figure: make report TRIALS={p})"
+            )
+        blocks.append(Paragraph(nav))
+        h = highlighted.get(tid)
+        if h:
+            blocks.append(Paragraph("Flagged: " + "; ".join(h["why"]) + "."))
+        blocks.append(Table(TRIAL_COLUMNS[1:], [[_cell_text(c) for c in r[1:]]]))
+        blocks.append(
+            Figure(png.name, f"Trial {tid}", "The replayed trial (replay.figure): orientation "
+                   "errors, the intention over time, the scaling, manipulability and damping.",
+                   links, "figure")
+        )  # fmt: skip
+        page = folder / f"{stem}.html"
+        atomic_write_text(page, to_html(blocks, f"preshape trial {tid}", folder))
+        written.append(page)
+    return written
+
+
 def _per_trial(stats: dict[str, Any], out_dir: Path, tables_dir: Path | None) -> list[Block]:
     rows, keys = trial_rows(stats, out_dir, tables_dir)
     n_figs = sum(isinstance(r[0], Link) for r in rows)
@@ -1004,8 +1179,11 @@ def _per_trial(stats: dict[str, Any], out_dir: Path, tables_dir: Path | None) ->
             '"S02 assisted" leaves out unassisted trials). Frames '
             "to detection count online Viterbi runs to the first correct windowed intention "
             "(for a change trial, from the change). "
-            f"{n_figs} of {len(rows)} trials have a figure (their id is a link); "
-            "make figures TRIALS=all draws every trial's."
+            f"{n_figs} of {len(rows)} trials have a figure (their id links to the trial's page: "
+            'figure, PDF, frames, pair partner); flagged "open first": the trials that '
+            "decide the most (most influential pair, longest trial, most damped time). "
+            "make report TRIALS=ID adds a trial's figure to these; TRIALS=all draws every "
+            "trial's."
         ),
         Table(
             [
@@ -1051,12 +1229,12 @@ def build_blocks(
             )
         )
     blocks += _left_out(stats)
-    blocks += _summary(stats)
+    blocks += _summary(stats, out_dir)
     sections = [
         ("savings", "Time savings beside the paper's"),
         ("influence", "Influence of single pairs on the savings"),
         ("primary", "Statistics (primary analysis)"),
-        ("excluding", "Sensitivity analysis: incomplete trials excluded"),
+        ("excluding", "Robustness check: incomplete trials excluded"),
         ("detection", "Frames to detection"),
         ("recognition", "Recognition over time"),
         ("figures", "Figures"),
@@ -1082,7 +1260,7 @@ def build_blocks(
     blocks += _statistics(
         stats,
         "excluding_incomplete",
-        "Sensitivity analysis: incomplete trials excluded",
+        "Robustness check: incomplete trials excluded",
         f"The same analyses without the {stats['completion']['primary']['n_incomplete']} "
         "comparison trials that did not complete.",
         "excluding",
@@ -1116,7 +1294,9 @@ def write_report(out_dir: str | Path, tables_dir: str | Path | None = None) -> t
         raise AnalysisError(f"{stats_path}: not found (run `preshape analyze` first)")
     stats = json.loads(stats_path.read_text(encoding="utf-8"))
     tables = Path(tables_dir) if tables_dir is not None else out_dir / str(stats["study"]["tables"])
-    blocks = build_blocks(stats, read_manifest(out_dir), out_dir, tables)
+    figures = read_manifest(out_dir)
+    write_trial_pages(stats, out_dir, trial_rows(stats, out_dir, tables)[0])  # linked below
+    blocks = build_blocks(stats, figures, out_dir, tables)
     md, page = contained(out_dir, "report.md"), contained(out_dir, "report.html")
     atomic_write_text(md, to_markdown(blocks))
     atomic_write_text(page, to_html(blocks, f"preshape report: {stats['study']['name']}", out_dir))

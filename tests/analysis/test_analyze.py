@@ -240,3 +240,43 @@ def test_paired_estimates_sit_beside_the_unpaired_ones(tmp_path: Path) -> None:
     assert knob["first_from_onset"]["median_frames"] == pytest.approx(
         knob["first"]["median_frames"] - 5
     )
+
+
+def test_stats_csv_is_one_row_per_estimate_from_stats_json(
+    analysed: tuple[Path, dict, list[str]],
+) -> None:
+    """Issue 28: the tidy table beside stats.json, its numbers those of stats.json, each row
+    with its own estimator's p (none for the paper's mean of ratios), listed in the manifest."""
+    from preshape.io import read_manifest
+
+    out, stats, _ = analysed
+    df = pd.read_csv(out / "stats.csv")
+    assert list(df.columns) == [
+        "section", "task", "estimator", "estimate", "ci_low", "ci_high", "p", "n",
+    ]  # fmt: skip
+    assert not df.duplicated(["section", "task", "estimator"]).any()
+    rows = df.set_index(["section", "task", "estimator"])
+    prim = stats["completion"]["primary"]
+    for task in [*stats["study"]["tasks"], "overall"]:
+        mm = prim["mixed_model"]["overall" if task == "overall" else "tasks"]
+        m = mm if task == "overall" else mm[task]
+        r = rows.loc[("completion", task, "mixed_model")]
+        assert r["estimate"] == pytest.approx(m["saving"], rel=1e-9)
+        assert (r["ci_low"], r["ci_high"]) == pytest.approx(
+            (m["saving_ci_low"], m["saving_ci_high"]), rel=1e-9
+        )
+        assert r["p"] == pytest.approx(m["p"], rel=1e-9)
+        assert r["n"] == 4
+        ratio = rows.loc[("completion", task, "mean_of_ratios")]
+        sv = prim["savings"]["overall" if task == "overall" else "per_task"]
+        assert ratio["estimate"] == pytest.approx((sv if task == "overall" else sv[task])["mean"])
+        assert np.isnan(ratio["p"])  # the paper's estimand has no test of its own
+    # Holm rows only for the tasks (4 tests adjusted), never for the single overall test
+    holm = df[df["estimator"].str.endswith("_holm")]
+    assert set(holm["task"]) == set(stats["study"]["tasks"])
+    assert (holm["p"].to_numpy() >= df.loc[holm.index - 1, "p"].to_numpy() - 1e-12).all()
+    # the robustness check has its own rows (one trial timed out)
+    assert (df["section"] == "completion_excluding_incomplete").any()
+    manifest = read_manifest(out)
+    assert manifest is not None
+    assert "stats.csv" in manifest.files

@@ -224,3 +224,30 @@ def test_report_says_no_pair_flips_a_sign_when_none_does(study: tuple[Path, dict
     assert "No single pair left out changes the sign of any task's saving" in md
     assert "largest move: leaving out p2 moves knob from -12.5 % to -20.0 %" in md
     assert "decides the sign" not in md
+
+
+def test_the_pair_that_decides_a_sign_is_flagged_with_its_partner(study: tuple[Path, dict]) -> None:
+    """Issue 28 item 3: the most influential pair (both runs, each naming the other), the
+    longest trial and the most damped one are the trials a reader is sent to first."""
+    out, stats = study
+    ct = pd.read_csv(out / "tables" / "completion_times.csv").set_index(["pair_id", "mode"])
+    p2 = {m: str(ct.loc[("p2", m), "trial_id"]) for m in ("unassisted", "assisted")}
+    flagged = {h["trial_id"]: h for h in stats["highlighted_trials"]}
+    for mode, other in (("unassisted", "assisted"), ("assisted", "unassisted")):
+        h = flagged[p2[mode]]
+        assert h["pair_id"] == "p2"
+        assert h["partner"] == p2[other]
+        assert any("most influential pair of the paper's estimand" in w and "flips the sign" in w
+                   for w in h["why"])  # fmt: skip
+    assert any("most time damped" in w for w in flagged[p2["assisted"]]["why"])
+    longest = str(ct["duration_s"].idxmax()[0])
+    longest_id = str(ct.reset_index().sort_values("duration_s").iloc[-1]["trial_id"])
+    assert longest  # a pair id
+    assert any("the longest comparison trial" in w for w in flagged[longest_id]["why"])
+    md = to_markdown(build_blocks(stats, []))
+    summary = md.split("## Summary")[1].split("\n## ")[0]
+    assert (
+        f"Open first: {p2['assisted']} (" in summary
+        or f"Open first: {p2['unassisted']} (" in summary
+    )
+    assert f"pair partner {p2['assisted']}" in summary

@@ -214,8 +214,18 @@ def test_summary_leads_and_provenance_ends(report: Path) -> None:
     stats = json.loads((report / "stats.json").read_text())
     o = stats["completion"]["primary"]["savings"]["overall"]
     word = "less" if o["mean"] >= 0 else "more"
+    # the paper's estimand, secondary: its mean and its own interval, beside the headline
     assert f"{abs(100 * o['mean']):.1f} % {word} time overall" in summary
     assert f"mean saving {100 * o['mean']:.1f} %" in summary
+    # the bottom line is the primary estimand's: the mixed model's time change, CI and p
+    m = stats["completion"]["primary"]["mixed_model"]["overall"]
+    change = (
+        f"changed completion time by {-100 * m['saving']:+.1f} % "
+        f"[{-100 * m['saving_ci_high']:+.1f}, {-100 * m['saving_ci_low']:+.1f}] overall"
+    )
+    plain = summary.replace("\\[", "[").replace("\\]", "]")  # Markdown escapes brackets
+    assert "Bottom line: assistance " + change in plain
+    assert f"t({m['df']}) = {m['t']:.2f}, {fmt_p(m['p'])})" in plain
     assert "the paper reported a saving of 36 %" in summary
     n = stats["completion"]["primary"]["n_trials"]
     assert (
@@ -271,8 +281,15 @@ def test_per_trial_table_lists_every_trial_and_links_drawn_figures(report: Path)
     assert len(rows) == len(comp) + len(det)
     drawn = sorted(p.name for p in (report / "figures" / "trials").glob("*.png"))
     assert drawn
-    for name in drawn:
-        assert f"(figures/trials/{name})" in section
+    for name in drawn:  # the id links to the trial's page, which shows and links its files
+        stem = name.removesuffix(".png")
+        assert f"(figures/trials/{stem}.html)" in section
+        page = (report / "figures" / "trials" / f"{stem}.html").read_text()
+        assert "data:image/png;base64," in page
+        for linked in (f"{stem}.png", f"{stem}.pdf", f"{stem}.csv", "../../report.html#trials"):
+            assert f'href="{linked}"' in page, (stem, linked)
+            if not linked.startswith(".."):
+                assert (report / "figures" / "trials" / linked).stat().st_size > 0
 
 
 def test_figures_of_a_synthetic_study_are_marked(report: Path, human_report: Path) -> None:

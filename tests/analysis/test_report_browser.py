@@ -24,6 +24,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from preshape.analysis.manifest import trial_figure_name
+from preshape.analysis.report import fmt_p
 from tests.analysis.conftest import copy_report
 
 PROBE = r"""
@@ -55,6 +57,23 @@ PROBE = r"""
     var visible = function () {
       return Array.prototype.filter.call(table.tBodies[0].rows, function (r) { return !r.hidden; });
     };
+    var cellTexts = function (r) {
+      return Array.prototype.map.call(r.cells, function (c) { return c.textContent; });
+    };
+    var summary = document.querySelector('table.summary');
+    out.summary = summary ? Array.prototype.map.call(summary.tBodies[0].rows, cellTexts) : null;
+    var first = Array.prototype.filter.call(document.querySelectorAll('p'), function (p) {
+      return p.textContent.indexOf('Open first: ') === 0;
+    })[0];
+    out.open_first = first ? Array.prototype.map.call(first.querySelectorAll('a'), function (a) {
+      return [a.textContent, a.getAttribute('href')];
+    }) : [];
+    out.flagged = Array.prototype.filter.call(table.tBodies[0].rows, function (r) {
+      return r.cells[9].textContent.indexOf('open first: ') >= 0;
+    }).map(function (r) {
+      var a = r.cells[0].querySelector('a');
+      return [r.cells[0].textContent, a ? a.getAttribute('href') : null];
+    });
     out.filter.before = visible().length;
     input.value = '__WORDS__';
     input.dispatchEvent(new Event('input'));
@@ -181,3 +200,42 @@ def test_report_renders_links_resolve_and_trials_filter(
     assert len(asc) == len(comp) + len(det)
     desc = [float(k) for k in srt["descending"] if k]
     assert desc == sorted(desc, reverse=True)
+
+
+def test_the_summary_rows_are_one_estimator_and_the_influential_trial_is_linked(
+    served: tuple[Path, str], tmp_path: Path
+) -> None:
+    """Issue 28: the summary table as the browser shows it: each row's saving, interval and p
+    are the mixed model's (the paper's mean of ratios in its own column, without a p); the
+    most influential trial is flagged in the trial table and linked from the summary to its
+    page, which the browser fetched (every link resolves)."""
+    report, base = served
+    stats = json.loads((report / "stats.json").read_text())
+    out = _probe(report, base, "", tmp_path)
+    mm = stats["completion"]["primary"]["mixed_model"]
+    rows = out["summary"]
+    assert isinstance(rows, list)
+    tasks = [*stats["study"]["tasks"], "overall"]
+    assert len(rows) == len(tasks)
+    for task, row in zip(tasks, rows, strict=True):
+        m = mm["overall"] if task == "overall" else mm["tasks"][task]
+        lo, hi = 100 * m["saving_ci_low"], 100 * m["saving_ci_high"]
+        assert row[2] == f"{100 * m['saving']:.1f} % [{lo:.1f}, {hi:.1f}]", task
+        assert row[3].endswith(fmt_p(m["p"])), task
+        assert "p" not in row[-1].replace("%", ""), task  # no p borrowed for the paper's estimand
+    influential = [
+        h["trial_id"] for h in stats["highlighted_trials"] if any("most influential" in w
+                                                                  for w in h["why"])
+    ]  # fmt: skip
+    assert influential
+    linked = dict(map(tuple, out["open_first"]))
+    flagged = dict(map(tuple, out["flagged"]))
+    for tid in influential:
+        href = f"figures/trials/{trial_figure_name(tid).removesuffix('.png')}.html"
+        assert linked[tid] == href
+        assert flagged[tid] == href
+        page = (report / href).read_text(encoding="utf-8")
+        assert "data:image/png;base64," in page
+        assert "Flagged: most influential" in page
+    ok = {x["href"]: x["ok"] for x in out["links"]}
+    assert all(ok[h] for h in linked.values())
