@@ -8,7 +8,7 @@ from pathlib import Path
 
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.manifest import FigureInfo
-from preshape.cli import worker_count
+from preshape.cli import check_inputs, input_path, worker_count
 from preshape.io import OutputPathError, check_output_dir, output_dir, require_complete
 from preshape.text import for_terminal
 
@@ -17,9 +17,14 @@ __all__ = ["add_arguments", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``preshape report``."""
-    parser.add_argument("--tables", required=True, type=Path, help="ingested tables directory")
-    parser.add_argument("--replay", required=True, type=Path, help="replay run directory")
-    parser.add_argument("--out", required=True, type=Path, help="report directory (stats.json)")
+    parser.add_argument("--tables", required=True, type=input_path, help="ingested tables folder")
+    parser.add_argument("--replay", required=True, type=input_path, help="replay run folder")
+    parser.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="report folder analyze wrote (stats.json); figures/ and report.md/.html go there",
+    )
     which = parser.add_mutually_exclusive_group()
     which.add_argument("--figures-only", action="store_true", help="draw the figures only")
     which.add_argument(
@@ -31,7 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--trials",
         default="default",
         metavar="WHICH",
-        help="single-trial figures to draw: default (a chosen few), all, none, or ID,ID,...",
+        help="single-trial figures to draw: default (the flagged trials and a chosen few), "
+        "all, none, or ID,ID,... (drawn beside the default ones)",
     )
     parser.add_argument(
         "--workers",
@@ -44,10 +50,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Draw the figures and/or write the report; print a one-line summary."""
+    try:  # before reading: a refused --out is a usage error (exit 2), named first
+        check_output_dir(args.out, "analysis-report", in_place=True)
+    except OutputPathError as exc:
+        print(f"preshape report: {for_terminal(str(exc))}", file=sys.stderr)
+        return 2
+    check_inputs(args)
     try:
         if not (args.tables / "trials.parquet").is_file():
             raise AnalysisError(f"{args.tables / 'trials.parquet'}: not found")
-        check_output_dir(args.out, "analysis-report", in_place=True)  # before reading
         require_complete(args.tables, "ingest-tables")
         require_complete(args.replay, "replay-run")
         # the folder analyze wrote (stats.json), complete; one run at a time

@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 from preshape.analysis.csv_tables import csv_text, read_csv
 from preshape.analysis.errors import AnalysisError
 from preshape.analysis.loading import read_frames
-from preshape.analysis.manifest import FigureInfo, read_manifest, trial_figure_name
+from preshape.analysis.manifest import MANIFEST, FigureInfo, read_manifest, trial_figure_name
 from preshape.analysis.paper_reported import (
     PAPER_REPORTED_OVERALL_SAVING_PCT,
     PAPER_REPORTED_SAVING_PCT,
@@ -41,7 +41,13 @@ from preshape.analysis.style import (
     task_label,
 )
 from preshape.analysis.within import cousineau_morey_se
-from preshape.io import atomic_path, atomic_write_json, contained, safe_component
+from preshape.io import (
+    atomic_path,
+    atomic_write_json,
+    atomic_write_text,
+    contained,
+    safe_component,
+)
 from preshape.tables import obs_columns
 
 if TYPE_CHECKING:
@@ -58,6 +64,8 @@ __all__ = [
 ]
 
 MODES = ("unassisted", "assisted")
+#: the files of one trial under ``figures/trials/``: figure, its PDF, its frames and its page
+TRIAL_FILE_SUFFIXES = (".png", ".pdf", ".csv", ".html")
 
 
 def _offsets(n: int, width: float) -> np.ndarray:
@@ -74,8 +82,12 @@ def _fig_detection(
 ) -> FigureInfo:
     names = stats["study"]["configurations"]
     subjects = stats["study"]["subjects"]
-    fig, axes = plt.subplots(1, 2, figsize=(7.2, 2.8), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(7.2, 3.0), sharey=True)
     width = 0.8 / max(1, len(names))
+    window = stats["detection"].get("window_frames")
+    first = detection[["frames_to_detection", "censored"]].to_numpy()
+    stable = detection[["frames_to_stable_detection", "stable_censored"]].to_numpy()
+    same = bool(len(detection)) and bool((first == stable).all())
     for ax, col, cens, label in (
         (axes[0], "frames_to_detection", "censored", "first detection"),
         (axes[1], "frames_to_stable_detection", "stable_censored", "stable detection"),
@@ -101,11 +113,20 @@ def _fig_detection(
         ax.set_xticks(np.arange(len(subjects)), subjects)
         ax.set_title(f"Frames to {label}")
         ax.set_xlabel("subject")
+        if window:  # the window must fill before any intention is decided: the floor
+            ax.axhline(window, color="#555555", lw=0.7, ls=":",
+                       label=f"window W = {window} frames (earliest possible)")  # fmt: skip
+    if same:  # the data, not the drawing: say so on the panel that repeats the other
+        axes[1].text(0.5, 0.5, "equal to the first detection in every trial:\nno intention "
+                     "was lost once it was right", transform=axes[1].transAxes, ha="center",
+                     va="center", fontsize=6.5, color="#333333",
+                     bbox={"facecolor": "white", "edgecolor": "#999999", "lw": 0.5})  # fmt: skip
     axes[0].set_ylabel("frames (online Viterbi runs)")
     handles, labels = axes[0].get_legend_handles_labels()
     uniq = dict(zip(labels, handles, strict=True))
-    axes[1].legend(uniq.values(), uniq.keys(), frameon=False)
-    fig.tight_layout()
+    fig.legend(uniq.values(), uniq.keys(), frameon=False, loc="upper center", ncol=4,
+               bbox_to_anchor=(0.5, 1.0))  # fmt: skip
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 0.9))
     stem = out / "fig6_frames_to_detection"
     files = save_figure(fig, stem, mark)
     caption = (
@@ -113,7 +134,14 @@ def _fig_detection(
         "configuration, test trials (the paper's Fig. 6). Left: first correct frame; right: "
         "first frame from which it stays correct. Bars: mean over the detected trials; error "
         "bars: ±1 standard error over those trials; dots: single trials; open triangles: trials "
-        "never detected, drawn at their length (right-censored, not in the mean)."
+        "never detected, drawn at their length (right-censored, not in the mean); dotted: the "
+        "window W, the fewest frames any detection can take."
+        + (
+            " In this run the intention never left the target once it was right, so the two "
+            "panels hold the same numbers (the right one says so)."
+            if same
+            else ""
+        )
     )
     return FigureInfo(
         stem.name,
@@ -135,9 +163,10 @@ def _fig_task(
     subjects = stats["study"]["subjects"]
     g = completion[completion["task"] == task]
     subjects = [s for s in subjects if (g["subject"] == s).any()]
-    fig, ax = plt.subplots(figsize=(4.8, 2.8))
+    fig, ax = plt.subplots(figsize=(6.0, 2.8))
     width = 0.38
     means = np.full((len(subjects), 2), np.nan)
+    points: list[tuple[np.ndarray, np.ndarray]] = []  # every trial's (x, time), for the limits
     for j, mode in enumerate(MODES):
         xs = np.arange(len(subjects)) + (j - 0.5) * width
         for i, (x, subject) in enumerate(zip(xs, subjects, strict=True)):
@@ -151,27 +180,36 @@ def _fig_task(
             ax.errorbar(x, v.mean(), yerr=_se(v), color="black", fmt="none", lw=0.8)
             done = c["completed"].astype(bool).to_numpy()
             offs = _offsets(v.size, width * 0.6)
+            points.append((x + offs, v))
             ax.plot((x + offs)[done], v[done], ".", ms=2.5, color="black")
             if (~done).any():
                 ax.plot((x + offs)[~done], v[~done], "x", ms=3.5, color="#D55E00",
                         label="did not complete (at time-out)")  # fmt: skip
     complete = means[np.isfinite(means).all(axis=1)]
+    labelled = [s for s, row in zip(subjects, means, strict=True) if np.isfinite(row).all()]
     x_all = len(subjects) + 0.5
+    summary_top = 0.0  # the top of the mean-of-subjects bars with their error bars
     if len(complete) >= 2:
         se_within = cousineau_morey_se(complete)
+        summary_top = float(np.nanmax(complete.mean(axis=0) + np.nan_to_num(se_within)))
         for j, mode in enumerate(MODES):
             x = x_all + (j - 0.5) * width
             ax.bar(x, complete[:, j].mean(), width * 0.9, color=MODE_COLORS[mode], alpha=0.9)
             ax.errorbar(x, complete[:, j].mean(), yerr=se_within[j], color="black", fmt="none")
-        for row in complete:
-            ax.plot(x_all + np.array([-0.5, 0.5]) * width, row, "-", color="#666666", lw=0.5)
+        # each subject: its two means as points joined by a thin line, labelled at the right
+        xs = x_all + np.array([-0.5, 0.5]) * width
+        for subject, row in zip(labelled, complete, strict=True):
+            ax.plot(xs, row, "-o", color="#444444", lw=0.6, ms=2.2, zorder=3)
+            ax.annotate(subject, (xs[1], row[1]), xytext=(4, 0), textcoords="offset points",
+                        fontsize=5, va="center", color="#444444")  # fmt: skip
+    _robust_limits(ax, points, summary_top)
     ax.set_xticks([*range(len(subjects)), x_all], [*subjects, "mean of\nsubjects"])
     ax.set_ylabel("completion time (s)")
     ax.set_title(f"Task {task_label(task)}")
     handles, labels = ax.get_legend_handles_labels()
     uniq = dict(zip(labels, handles, strict=True))
-    ax.legend(uniq.values(), uniq.keys(), frameon=False, loc="lower center",
-              bbox_to_anchor=(0.5, 1.08), ncol=3)  # fmt: skip
+    ax.legend(uniq.values(), uniq.keys(), frameon=False, loc="upper left",
+              bbox_to_anchor=(1.01, 1.0))  # fmt: skip
     fig.tight_layout()
     # task names come from logs: one path component, cut (with a hash) so the stem, its
     # ".png" and ".pdf" stay within safe_name's 128 characters
@@ -185,11 +223,44 @@ def _fig_task(
         "subject's trials, error bars ±1 standard error over those trials, dots single trials "
         "(crosses: did not complete, drawn at the time-out). Right: mean of the subject means "
         "with Cousineau–Morey within-subject standard errors (the error relevant to the "
-        "within-subject mode contrast); grey lines join each subject's two means."
+        "within-subject mode contrast); each subject's two means are points joined by a line, "
+        "labelled with the subject. The axis ends above the bulk of the trials: a trial beyond "
+        "Q3 + 3 IQR of the task's times is drawn as a triangle at the top edge, labelled with "
+        "its time (robust limits, not a log axis, so the bars keep their zero)."
     )
     return FigureInfo(stem.name, f"Completion time: {task_label(task)} (Fig. {number})", caption,
                       tuple(f.name for f in files),
                       ("tables/completion_times.csv", "tables/savings.csv"))  # fmt: skip
+
+
+def _robust_limits(
+    ax: Any, points: list[tuple[np.ndarray, np.ndarray]], summary_top: float
+) -> None:
+    """A y axis set by the bulk of the trials, not by one outlier: trials above Q3 + 3 IQR of
+    the task's times (and above the mean-of-subjects bars, ``summary_top``) are drawn as
+    triangles at the top edge, where they stand, with their time written beside; a subject's
+    bar they lift is cut at the edge."""
+    if not points:
+        return
+    xs = np.concatenate([p[0] for p in points])
+    v = np.concatenate([p[1] for p in points])
+    if v.size < 4:
+        return
+    q1, q3 = np.quantile(v, (0.25, 0.75))
+    fence = q3 + 3.0 * (q3 - q1)
+    far = v > fence
+    if not far.any():
+        return
+    top = 1.12 * float(max(v[~far].max(), summary_top))
+    beyond = v > top  # an outlier the bars' means already reach sets no limit of its own
+    if not beyond.any():
+        return
+    ax.set_ylim(0.0, top)
+    for k, (x, value) in enumerate(zip(xs[beyond], v[beyond], strict=True)):
+        ax.plot(x, top, "^", ms=5, color="#D55E00", clip_on=False, zorder=4,
+                label="beyond the axis (time written)" if k == 0 else None)  # fmt: skip
+        ax.annotate(f"{value:.1f} s", (x, top), xytext=(0, -9), textcoords="offset points",
+                    ha="center", fontsize=5.5, color="#D55E00")  # fmt: skip
 
 
 def _forest_rows(stats: dict[str, Any]) -> pd.DataFrame:
@@ -309,8 +380,8 @@ def _fig_recognition(recognition: pd.DataFrame, out: Path, mark: str | None) -> 
         ax.set_title(title)
         ax.set_xlabel("time (s)")
         ax.set_ylim(-0.02, 1.02)
-        if not r.empty:
-            ax.legend(frameon=False, loc="lower right")
+        if not r.empty:  # where it covers the least of the curves, framed
+            ax.legend(frameon=True, loc="best", framealpha=0.9, edgecolor="#cccccc")
     axes[0].set_ylabel("fraction of running trials\nwith the right intention")
     fig.tight_layout()
     stem = out / "recognition_over_time"
@@ -332,6 +403,18 @@ def _fig_recognition(recognition: pd.DataFrame, out: Path, mark: str | None) -> 
     )
 
 
+def _true_target(t: np.ndarray, names: list[str], ex: dict[str, Any]) -> np.ndarray | None:
+    """The true target's index at each time of the example trial: its target, then the target
+    it changed to from the change time on (None when the target is not a configuration)."""
+    if ex.get("target") not in names:
+        return None
+    truth = np.full(t.shape, float(names.index(ex["target"])))
+    change, ct = ex.get("change_to"), ex.get("change_time_s")
+    if change in names and ct is not None:
+        truth[t >= float(ct)] = float(names.index(change))
+    return truth
+
+
 def _fig_example(
     stats: dict[str, Any], replay_frames: Path, out: Path, mark: str | None
 ) -> FigureInfo | None:
@@ -346,11 +429,11 @@ def _fig_example(
     with atomic_path(out / "example_trial.csv") as tmp:
         tmp.write_text(csv_text(f[["trial_id", *cols]]), encoding="utf-8")
     t = f["t_s"].to_numpy(float)
-    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(6.0, 3.6), sharex=True)
+    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(7.2, 3.6), sharex=True)
     for j, name in enumerate(names):
         ax0.plot(t, f[f"obs_{j}"], color=COLORS[j], label=f"z · C ({name})")
     ax0.set_ylabel("observation (eq. 1)")
-    ax0.legend(frameon=False, loc="lower right", ncol=len(names))
+    ax0.legend(frameon=False, loc="upper left", fontsize=6, bbox_to_anchor=(1.01, 1.0))
     ax1.step(t, f["online_state"], where="post", color="#999999", lw=0.8, label="online state")
     ax1.step(t, f["intention"], where="post", color="black", lw=1.2, label="windowed intention")
     active = f["assist_active"].fillna(False).astype(bool).to_numpy()
@@ -358,12 +441,15 @@ def _fig_example(
         ax1.fill_between(t, -1.4, len(names) - 0.6, where=active, step="post", color=COLORS[0],
                          alpha=0.12, lw=0, label="assistance active")  # fmt: skip
     ct = ex.get("change_time_s")
+    truth = _true_target(t, names, ex)
+    if truth is not None:
+        ax1.step(t, truth, where="post", color=COLORS[2], lw=1.0, ls="--", label="true target")
     for ax in (ax0, ax1):
         if ct is not None:
             ax.axvline(ct, color=COLORS[3], lw=0.8, ls="--")
     ax1.set_yticks([-1, *range(len(names))], ["undecided", *names])
     ax1.set_xlabel("time since the trial start (s)")
-    ax1.legend(frameon=False, loc="upper left", fontsize=6, ncol=3)
+    ax1.legend(frameon=False, loc="upper left", fontsize=6, bbox_to_anchor=(1.01, 1.0))
     ax0.set_title(f"Example trial {ex['trial_id']} ({task_label(ex['task'])}, {ex['mode']})")
     fig.tight_layout()
     stem = out / "example_trial"
@@ -371,7 +457,8 @@ def _fig_example(
     caption = (
         f"One replayed trial ({ex['why']}): the observations z·C_j of eq. 1 (top), the online "
         "Viterbi state and the windowed intention (bottom), shaded where the scaling was "
-        "applied; the dashed line marks the requested change of target, if any."
+        "applied; green dashed: the true target (after the change, the new one); the vertical "
+        "dashed line marks the requested change of target, if any."
     )
     return FigureInfo(
         stem.name,
@@ -382,13 +469,35 @@ def _fig_example(
     )
 
 
+def _default_trials(stats: dict[str, Any], comp: pd.DataFrame, det: pd.DataFrame) -> set[str]:
+    """The default selection: the trials a reader opens first (analyze's
+    ``highlighted_trials``: the most influential pair, the longest trial, the most damped one,
+    with their pair partners), the example trial, per task and mode the trial of median
+    completion time, and up to two trials each that never detected the target or did not
+    complete."""
+    chosen: set[str] = set()
+    for h in stats.get("highlighted_trials") or []:
+        chosen.add(str(h["trial_id"]))
+        if h.get("partner"):
+            chosen.add(str(h["partner"]))
+    ex = (stats.get("example_trial") or {}).get("trial_id")
+    if ex:
+        chosen.add(str(ex))
+    for _, g in comp.groupby(["task", "mode"], sort=True):
+        g = g.sort_values(["duration_s", "trial_id"])
+        chosen.add(str(g["trial_id"].iloc[(len(g) - 1) // 2]))
+    chosen.update(sorted(det.loc[det["censored"].astype(bool), "trial_id"])[:2])
+    chosen.update(sorted(comp.loc[~comp["completed"].astype(bool), "trial_id"])[:2])
+    return chosen
+
+
 def select_trials(stats: dict[str, Any], out_dir: Path, which: str) -> list[str]:
     """The trials whose single-trial figures are drawn.
 
-    ``which``: ``"default"`` — the example trial, per task and mode the trial of median
-    completion time, and up to two trials each that never detected the target or did not
-    complete; ``"all"`` — every test and comparison trial; ``"none"``; or a comma-separated
-    list of trial ids. The result is sorted and deterministic.
+    ``which``: ``"default"`` (:func:`_default_trials`); ``"all"`` — every test and comparison
+    trial; ``"none"``; or a comma-separated list of trial ids, drawn beside the default ones
+    (``make report TRIALS=ID`` adds a figure, it does not take the default ones away). The
+    result is sorted and deterministic.
     """
     tables = out_dir / "tables"
     comp = read_csv(tables / "completion_times.csv")
@@ -398,6 +507,7 @@ def select_trials(stats: dict[str, Any], out_dir: Path, which: str) -> list[str]
         return []
     if which == "all":
         return known
+    chosen = _default_trials(stats, comp, det)
     if which != "default":
         wanted = [w.strip() for w in which.split(",") if w.strip()]
         unknown = [w for w in wanted if w not in set(known)]
@@ -406,17 +516,8 @@ def select_trials(stats: dict[str, Any], out_dir: Path, which: str) -> list[str]
                 f"--trials: {', '.join(unknown)} not among the {len(known)} test and comparison "
                 "trials of this report"
             )
-        return sorted(set(wanted))
-    chosen: set[str] = set()
-    ex = (stats.get("example_trial") or {}).get("trial_id")
-    if ex:
-        chosen.add(str(ex))
-    for _, g in comp.groupby(["task", "mode"], sort=True):
-        g = g.sort_values(["duration_s", "trial_id"])
-        chosen.add(str(g["trial_id"].iloc[(len(g) - 1) // 2]))
-    chosen.update(sorted(det.loc[det["censored"].astype(bool), "trial_id"])[:2])
-    chosen.update(sorted(comp.loc[~comp["completed"].astype(bool), "trial_id"])[:2])
-    return sorted(chosen)
+        chosen.update(wanted)
+    return sorted(chosen & set(known))
 
 
 def _study_tolerance(stats: dict[str, Any]) -> float | None:
@@ -460,11 +561,14 @@ def _draw_trial_figure(job: _TrialFigure) -> bool:
     frames = {c: f[c].to_numpy() for c in f.columns if c != "trial_id"}
     duration = float(len(f)) / job.rate_hz
     res = TrialResult(job.trial_id, "ok", None, job.replay_mode, None, duration, len(f), frames)
-    with atomic_path(job.path, suffix=".png") as tmp:
+    pdf = job.path.with_suffix(".pdf")
+    with atomic_path(job.path, suffix=".png") as tmp, atomic_path(pdf, suffix=".pdf") as tmp_pdf:
         trial_figure(
             res, job.configurations, job.info, tmp, w0=W0, mark=job.mark,
-            tolerance_deg=job.tolerance_deg,
+            tolerance_deg=job.tolerance_deg, pdf_path=tmp_pdf,
         )  # fmt: skip
+    # the frames behind the figure, for the trial's page
+    atomic_write_text(job.path.with_suffix(".csv"), csv_text(f))
     return True
 
 
@@ -482,9 +586,9 @@ def _trial_figure_jobs(
     ids = select_trials(stats, out_dir, which)
     folder = contained(out_dir, "figures", "trials")
     folder.mkdir(parents=True, exist_ok=True)
-    keep = {trial_figure_name(t) for t in ids}
-    for old in sorted(folder.glob("*.png")):
-        if old.name not in keep:
+    keep = {trial_figure_name(t)[: -len(".png")] for t in ids}
+    for old in sorted(folder.iterdir()):  # a trial's figure, PDF, frames and page
+        if old.suffix in TRIAL_FILE_SUFFIXES and old.is_file() and old.stem not in keep:
             old.unlink()
     if not ids:
         return ids, []
@@ -565,7 +669,7 @@ def draw_all_figures(
         raise AnalysisError(f"{out_dir / 'stats.json'}: not found (run `preshape analyze` first)")
     _, jobs = _trial_figure_jobs(out_dir, replay_dir, tables_dir, which)
     if workers == 1 or len(jobs) < 2:
-        infos = draw_figures(out_dir, replay_dir)
+        infos = draw_figures(out_dir, replay_dir, reuse=True)
         return infos, [job.trial_id for job in jobs if _draw_trial_figure(job)]
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -575,7 +679,7 @@ def draw_all_figures(
     with ProcessPoolExecutor(max_workers=workers - 1, mp_context=context) as pool:
         futures = [pool.submit(_draw_trial_figure, job) for job in jobs]
         try:
-            infos = draw_figures(out_dir, replay_dir)
+            infos = draw_figures(out_dir, replay_dir, reuse=True)
             done: dict[int, bool] = {}
             for k in reversed(range(len(jobs))):
                 if futures[k].cancel():  # not started by a worker: drawn here
@@ -590,13 +694,56 @@ def draw_all_figures(
     return infos, [job.trial_id for k, job in enumerate(jobs) if done[k]]
 
 
-def draw_figures(out_dir: str | Path, replay_dir: str | Path) -> list[FigureInfo]:
+#: the code the study figures are drawn by: part of what decides whether they are current
+_FIGURE_CODE = ("figures.py", "style.py", "within.py", "manifest.py", "paper_reported.py")
+#: the analysis outputs the study figures read (besides the replay's frames of the example)
+_FIGURE_INPUTS = (
+    "stats.json", "tables/detection.csv", "tables/completion_times.csv", "tables/recognition.csv",
+)  # fmt: skip
+
+
+def _figures_key(out_dir: Path) -> str:
+    """A digest of everything the study figures are a function of: the analysis outputs they
+    read (stats.json names the replay's frames by their sha256), the drawing code and
+    matplotlib's version. Equal keys: the figures on disk are the ones a redraw would make."""
+    import hashlib
+
+    import matplotlib
+
+    h = hashlib.sha256(matplotlib.__version__.encode())
+    for name in _FIGURE_INPUTS:
+        path = out_dir / name
+        h.update(name.encode() + b"\0" + (path.read_bytes() if path.is_file() else b"-"))
+    for name in _FIGURE_CODE:
+        h.update(name.encode() + b"\0" + (Path(__file__).parent / name).read_bytes())
+    return h.hexdigest()
+
+
+def _current_figures(out_dir: Path, key: str) -> list[FigureInfo] | None:
+    """The study figures of ``figures/figures.json`` when they were drawn from ``key``'s inputs
+    and every file is there (None: they must be drawn)."""
+    path = out_dir / MANIFEST
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(doc, dict) or doc.get("inputs") != key:
+            return None
+        return list(read_manifest(out_dir))
+    except (OSError, ValueError, KeyError, TypeError, AnalysisError):
+        return None
+
+
+def draw_figures(
+    out_dir: str | Path, replay_dir: str | Path, *, reuse: bool = False
+) -> list[FigureInfo]:
     """Draw every report figure into ``out_dir/figures`` and write ``figures/figures.json``
     (single-trial figures: :func:`draw_trial_figures`).
 
     Args:
         out_dir: the report directory written by ``preshape analyze``.
         replay_dir: the replay run (for the example trial's frames).
+        reuse: keep the figures on disk when ``figures.json`` says they were drawn from the
+            same inputs and code (:func:`_figures_key`): ``make report TRIALS=ID`` draws the
+            trial's figure without redrawing the study's.
 
     Raises:
         AnalysisError: the analysis outputs are missing.
@@ -605,6 +752,9 @@ def draw_figures(out_dir: str | Path, replay_dir: str | Path) -> list[FigureInfo
     stats_path = out_dir / "stats.json"
     if not stats_path.is_file():
         raise AnalysisError(f"{stats_path}: not found (run `preshape analyze` first)")
+    key = _figures_key(out_dir)
+    if reuse and (current := _current_figures(out_dir, key)) is not None:
+        return current
     stats = json.loads(stats_path.read_text(encoding="utf-8"))
     tables = out_dir / "tables"
 
@@ -628,5 +778,6 @@ def draw_figures(out_dir: str | Path, replay_dir: str | Path) -> list[FigureInfo
         example = _fig_example(stats, Path(replay_dir) / "frames.parquet", fig_dir, mark)
         if example is not None:
             infos.append(example)
-    atomic_write_json(fig_dir / "figures.json", {"figures": [asdict(i) for i in infos]})
+    doc = {"figures": [asdict(i) for i in infos], "inputs": key}
+    atomic_write_json(fig_dir / "figures.json", doc)
     return infos

@@ -134,8 +134,10 @@ def trial_figure(
     compare_label: str = "",
     title: str | None = None,
     mark: str | None = None,
+    pdf_path: str | os.PathLike[str] | None = None,
 ) -> None:
-    """Draw the trial's figure to ``path`` (PNG, matplotlib's Agg backend).
+    """Draw the trial's figure to ``path`` (PNG, matplotlib's Agg backend), and to ``pdf_path``
+    as a PDF when given (without varying metadata).
 
     Args:
         result: the replayed trial (status ok).
@@ -278,6 +280,9 @@ def trial_figure(
         fig.text(0.995, 0.002, mark, ha="right", va="bottom", fontsize=7, color="#D55E00",
                  fontstyle="italic")  # fmt: skip
     fig.savefig(path, format="png", dpi=110, metadata={"Software": None})
+    if pdf_path is not None:
+        pdf_meta = {"Creator": None, "Producer": None, "CreationDate": None}
+        fig.savefig(pdf_path, format="pdf", metadata=pdf_meta)
     plt.close(fig)
 
 
