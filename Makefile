@@ -202,7 +202,8 @@ $(REPORT)/figures/.complete: $(REPORT)/stats.json $(REPLAY)/.complete $(FIGURES_
 
 figures: $(REPORT)/figures/.complete ## draw the report figures (TRIALS=all: every trial's too)
 
-$(REPORT)/report.html: $(REPORT)/figures/.complete $(REPORT)/stats.json $(call code,analysis) | $(STAMP)
+# a global sensitivity analysis written since (make sensitivity) is shown in the report
+$(REPORT)/report.html: $(REPORT)/figures/.complete $(REPORT)/stats.json $(wildcard $(REPORTS)/sensitivity/*/summary.json) $(call code,analysis) | $(STAMP)
 	$(PRESHAPE) report --no-figures --tables $(TABLES) --replay $(REPLAY) --out $(REPORT)
 
 report: $(REPORT)/report.html ## write report.md and report.html
@@ -225,7 +226,7 @@ SENSITIVITY ?= sweeps/specs/sensitivity.toml
 METHOD ?=
 SCHEDULER ?=
 sensitivity: $(STAMP) ## global sensitivity analysis (SENSITIVITY=FILE, METHOD=sobol, SCHEDULER=...)
-	$(PRESHAPE) sensitivity $(SENSITIVITY) --no-progress $(if $(METHOD),--method $(METHOD),) $(if $(SCHEDULER),--scheduler $(SCHEDULER),--workers $(WORKERS))
+	$(PRESHAPE) sensitivity $(SENSITIVITY) $(if $(METHOD),--method $(METHOD),) $(if $(SCHEDULER),--scheduler $(SCHEDULER),--workers $(WORKERS))
 
 # Only what preshape wrote goes, by the record of it and never by a file name: `preshape clean`
 # (preshape.io.clean) removes the files the manifests (.preshape-output) of the output folders

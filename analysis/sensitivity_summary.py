@@ -111,6 +111,31 @@ def _num(x: object) -> str:
     return "-" if not isinstance(x, int | float) else f"{x:.1f}"
 
 
+def _in_words(view: SensitivityView, own: float | None) -> str:
+    """The overall saving's interval, this run's place in it and the paper's, in words."""
+    o = view.outputs.get("saving_overall") or {}
+    iv = view.interval("saving_overall")
+    if iv is None:
+        return ""
+    text = (
+        f"Over the priors the overall saving (the paper's estimand) lies in "
+        f"[{100 * iv[0]:.1f}, {100 * iv[1]:.1f}] % in 90 % of the {view.n_samples} samples"
+    )
+    if own is not None and math.isfinite(own):
+        inside = iv[0] <= own <= iv[1]
+        text += f"; this run's {_pct(own)} is {'inside' if inside else 'outside'} it"
+    p, paper = o.get("paper_percentile"), o.get("paper")
+    if isinstance(p, int | float) and isinstance(paper, int | float):
+        if p >= 100:
+            where = f"above every one of the {view.n_samples} samples"
+        elif p <= 0:
+            where = f"below every one of the {view.n_samples} samples"
+        else:
+            where = f"at the {p:.0f}th percentile of the samples"
+        text += f"; the paper's {_pct(paper)} is {where}"
+    return text + ". "
+
+
 def design_blocks(stats: Mapping[str, Any]) -> list[Block]:
     """The start poses as run (per phase, mode and kind): error to the target and to the
     nearest other configuration; with target-independent, paired starts the two modes match."""
@@ -156,8 +181,8 @@ def sensitivity_blocks(stats: Mapping[str, Any], out_dir: str | Path) -> list[Bl
         return []
     view = find_sensitivity(out_dir, str(study["name"]))
     head: list[Block] = [
-        Heading(2, "The synthetic design, and how much of each saving is the operator model",
-                "prior-predictive"),
+        Heading(2, "The synthetic design, and how much of each saving is the operator model "
+                "(global sensitivity analysis)", "prior-predictive"),
         *design_blocks(stats),
     ]  # fmt: skip
     if view is None:
@@ -165,10 +190,13 @@ def sensitivity_blocks(stats: Mapping[str, Any], out_dir: str | Path) -> list[Bl
             *head,
             Paragraph(
                 [
-                    "No sensitivity analysis of this study was found next to this report: run ",
+                    "No global sensitivity analysis of this study was found next to this "
+                    "report: run ",
                     Code("make sensitivity"),
-                    " (reports/sensitivity/<name>/) to see the interval each saving takes over "
-                    "the priors of the operator model.",
+                    " (reports/sensitivity/<name>/), then ",
+                    Code("make report"),
+                    " (which is redone when a sensitivity summary appears or changes), to see "
+                    "the interval each saving takes over the priors of the operator model.",
                 ]
             ),
         ]
@@ -194,6 +222,7 @@ def sensitivity_blocks(stats: Mapping[str, Any], out_dir: str | Path) -> list[Bl
             ]
         )
     top = ", ".join(view.most_influential.get("saving_paired_overall", [])) or "-"
+    words = _in_words(view, unpaired["overall"].get("mean"))
     return [
         *head,
         Paragraph(
@@ -202,7 +231,7 @@ def sensitivity_blocks(stats: Mapping[str, Any], out_dir: str | Path) -> list[Bl
                 f"priors of the operator model ({view.method}, {view.n_samples} samples, each a "
                 "replicate of the comparison phase with as many subjects and pairs; 5th to 95th "
                 "percentile), and where the paper's reported value falls among the samples. "
-                f"Most influential on the paired overall saving: {top}. ",
+                f"Most influential on the paired overall saving: {top}. {words}",
                 Link("The sensitivity report", view.link),
                 ".",
             ]

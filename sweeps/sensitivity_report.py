@@ -259,8 +259,11 @@ def _fig_indices(plan: SensitivityPlan, indices: pd.DataFrame, stem: Path) -> No
                 ax.set_visible(False)
                 continue
             if plan.spec.method == "morris":
-                ax.barh(g["parameter"], g["mu_star"], xerr=g["mu_star_conf"], color=COLORS[0])
-                ax.set_xlabel("Morris μ*")
+                # one unit with the table: percentage points of saving (frames for detection)
+                scale, unit = _index_unit(output)
+                ax.barh(g["parameter"], scale * g["mu_star"], xerr=scale * g["mu_star_conf"],
+                        color=COLORS[0])  # fmt: skip
+                ax.set_xlabel(f"Morris μ* ({unit})")
             else:
                 ax.barh(g["parameter"], g["ST"], xerr=g["ST_conf"], color=COLORS[0], label="ST")
                 ax.barh(g["parameter"], g["S1"], color=COLORS[1], label="S1", height=0.4)
@@ -293,6 +296,69 @@ def _pct(v: float | None) -> str:
     return "—" if v is None or not math.isfinite(v) else f"{100 * v:.1f} %"
 
 
+def _index_unit(output: str) -> tuple[float, str]:
+    """The factor and unit Morris μ* and σ of ``output`` are shown in, in the table and the
+    plot alike: a saving (a fraction in the samples) in percentage points of saving, detection
+    in control frames; both per unit step of the parameter's prior quantile."""
+    if output.startswith("saving"):
+        return 100.0, "percentage points of saving"
+    return 1.0, "frames"
+
+
+def _where_paper(o: Mapping[str, Any], n: int) -> str | None:
+    """Where the paper's value falls among the samples, in words (None: not reported)."""
+    p = o.get("paper_percentile")
+    if p is None or o.get("paper") is None:
+        return None
+    value = f"the paper's {_pct(o['paper'])}"
+    if p >= 100.0:
+        return f"{value} is above every one of the {n} samples"
+    if p <= 0.0:
+        return f"{value} is below every one of the {n} samples"
+    return f"{value} sits at the {p:.0f}th percentile of the {n} samples"
+
+
+def _in_words(
+    plan: SensitivityPlan, summary: Mapping[str, Any], indices: pd.DataFrame
+) -> list[Block]:
+    """What the analysis says, in sentences generated from its numbers."""
+    outs = summary["outputs"]
+    sentences = []
+    for output, name in (("saving_overall", "overall saving (the paper's estimand)"),
+                         ("saving_paired_overall", "paired overall saving")):  # fmt: skip
+        o = outs.get(output)
+        if not o:
+            continue
+        q = o["quantiles"]
+        text = (
+            f"Over the priors, the {name} lies between {_pct(q['5'])} and {_pct(q['95'])} in 90 % "
+            f"of the samples (median {_pct(q['50'])})"
+        )
+        where = _where_paper(o, int(o["n_samples"]))
+        top = list(_ranked(indices, output).head(3)["parameter"])
+        if where:
+            text += f"; {where}"
+        if top:
+            text += f"; it moves most with {', '.join(top)}"
+        sentences.append(text + ".")
+    tasks = [
+        f"{task_label(t)} ({w})"
+        for t in plan.tasks
+        if (w := _where_paper(outs.get(f"saving_{t}") or {}, int(summary["n_samples"])))
+    ]
+    if tasks:
+        sentences.append("Per task: " + "; ".join(tasks) + ".")
+    conc = [
+        f"{c['statement']}: in {100 * c['probability']:.0f} % of the samples"
+        for c in summary["conclusions"].values()
+    ]
+    if conc:
+        sentences.append(
+            "The paper's qualitative conclusions under the prior: " + "; ".join(conc) + "."
+        )
+    return [Heading(2, "What this says"), Paragraph(" ".join(sentences))] if sentences else []
+
+
 def _blocks(
     plan: SensitivityPlan, summary: Mapping[str, Any], indices: pd.DataFrame, top: Sequence[str]
 ) -> list[Block]:
@@ -322,8 +388,9 @@ def _blocks(
             f"change). Mean share of pairs with a time-out: "
             f"{100 * summary['timeout_fraction_mean']:.1f} %."
         ),
-        Heading(2, "Prior-predictive distributions"),
     ]
+    blocks += _in_words(plan, summary, indices)
+    blocks.append(Heading(2, "Prior-predictive distributions"))
     rows = []
     for output, o in outs.items():
         q = o["quantiles"]
@@ -370,27 +437,40 @@ def _blocks(
         cells = []
         for r in g.itertuples(index=False):
             if spec.method == "morris":
+                scale, _ = _index_unit(output)
                 cells.append(
-                    [r.parameter, f"{100 * r.mu_star:.1f} ± {100 * r.mu_star_conf:.1f}",
-                     f"{100 * r.sigma:.1f}"]
+                    [r.parameter, f"{scale * r.mu_star:.1f} ± {scale * r.mu_star_conf:.1f}",
+                     f"{scale * r.sigma:.1f}"]
                 )  # fmt: skip
             else:
                 cells.append(
                     [r.parameter, f"{r.S1:.2f} ± {r.S1_conf:.2f}", f"{r.ST:.2f} ± {r.ST_conf:.2f}"]
                 )
+        unit = _index_unit(output)[1]
         header = (
-            ["parameter", "μ* (saving points)", "σ"]
+            ["parameter", f"μ* ({unit})", f"σ ({unit})"]
             if spec.method == "morris"
             else ["parameter", "S1", "ST"]
         )
-        blocks.append(Paragraph(f"{output}: the five largest {key}"))
+        per = (
+            f" (μ* and σ in {unit} per unit step of the parameter's prior quantile, as in the "
+            "figure below)"
+            if spec.method == "morris"
+            else " (shares of the output's variance)"
+        )
+        blocks.append(Paragraph(f"{output}: the five largest {key}{per}"))
         blocks.append(Table(header, cells))
     blocks.append(
         Figure(
             "figures/indices.png",
             "Sensitivity indices",
             "The eight most influential parameters per output, with SALib's bootstrap "
-            f"{round(100 * spec.confidence)} % intervals.",
+            f"{round(100 * spec.confidence)} % intervals"
+            + (
+                "; μ* in percentage points of saving (frames for detection), the table's unit."
+                if spec.method == "morris"
+                else "."
+            ),
         )
     )
     if top:

@@ -294,3 +294,58 @@ def test_a_samples_pairs_start_where_synth_starts_the_same_streams(
     for trial in seen:
         pair = int(trial.trial_id.split("-")[1])
         np.testing.assert_array_equal(trial.q0, by_stream[pair], err_msg=trial.trial_id)
+
+
+def test_the_sensitivity_report_says_in_words_where_the_papers_value_lies(tmp_path: Path) -> None:
+    """Issue 28 item 8: the report says that the paper's value is above every sample, in one
+    unit for μ* (percentage points of saving, table and figure alike), and the study report's
+    section says it too."""
+    from types import SimpleNamespace
+
+    import pandas as pd
+
+    from preshape.analysis.document import to_markdown
+    from preshape.analysis.sensitivity_summary import sensitivity_blocks
+    from preshape.sweeps.sensitivity_report import _in_words, _index_unit
+
+    outputs = {
+        "saving_knob": {"n_samples": 40, "quantiles": {"5": 0.0, "50": 0.1, "95": 0.3},
+                        "paper": 0.45, "paper_percentile": 100.0},
+        "saving_overall": {"n_samples": 40, "quantiles": {"5": -0.05, "50": 0.05, "95": 0.2},
+                           "paper": 0.36, "paper_percentile": 100.0},
+        "saving_paired_overall": {"n_samples": 40, "quantiles": {"5": 0.0, "50": 0.06,
+                                  "95": 0.21}, "paper": None, "paper_percentile": None},
+    }  # fmt: skip
+    summary = {
+        "n_samples": 40,
+        "outputs": outputs,
+        "conclusions": {"a": {"statement": "assisted is faster (knob)", "probability": 0.8}},
+    }
+    indices = pd.DataFrame(
+        {"output": ["saving_overall"] * 2, "parameter": ["subject.gain", "arm.clamp"],
+         "mu_star": [0.02, 0.05], "ST": [None, None]}
+    )  # fmt: skip
+    md = to_markdown(_in_words(SimpleNamespace(tasks=["knob"]), summary, indices))
+    assert "the paper's 36.0 % is above every one of the 40 samples" in md
+    assert "between -5.0 % and 20.0 % in 90 % of the samples" in md
+    assert "it moves most with arm.clamp, subject.gain" in md
+    assert "knob (the paper's 45.0 % is above every one of the 40 samples)" in md
+    assert "assisted is faster (knob): in 80 % of the samples" in md
+    assert _index_unit("saving_overall") == (100.0, "percentage points of saving")
+    assert _index_unit("detection_median_knob") == (1.0, "frames")
+
+    reports = tmp_path / "reports"
+    (reports / "sensitivity" / "default").mkdir(parents=True)
+    doc = {"sensitivity": {"study": "paper", "method": "morris"}, **summary}
+    (reports / "sensitivity" / "default" / "summary.json").write_text(json.dumps(doc))
+    stats = {
+        "study": {"name": "paper", "synthetic": True, "tasks": ["knob"]},
+        "completion": {
+            "primary": {"savings": {"per_task": {"knob": {"mean": 0.1}}, "overall": {"mean": 0.1}}},
+            "paired": {},
+        },
+    }
+    text = to_markdown(sensitivity_blocks(stats, reports / "paper"))
+    assert "lies in \\[-5.0, 20.0\\] % in 90 % of the 40 samples" in text
+    assert "this run's 10.0 % is inside it" in text
+    assert "the paper's 36.0 % is above every one of the 40 samples" in text
