@@ -17,7 +17,8 @@ Ownership by manifest
     change the user's folder behind their back, deleting them would lose them; refusing says
     what to do); a command writing in place (:func:`output_dir`) keeps them, and refuses to
     write over one. ``/``, the home folder, the current folder and its ancestors, the checkout
-    and their parents are always refused (:func:`_protected`).
+    and their parents are always refused (:func:`_protected`). Every output path is taken
+    lexically first (:func:`_lexical`: ``run/sub/..`` is ``run``, no ``sub/`` is made).
 
 Never follow a link, never write over a non-regular file
     An output folder that is a symbolic link is refused; the lock file is opened with
@@ -32,7 +33,9 @@ One lock per folder
     Whatever the command and whether the folder is written in place or swapped, the lock of
     folder ``F`` is ``.F.lock`` beside it (:func:`lock_path`, ``fcntl.flock``): ``replay --all``
     and ``analyze`` into one folder take turns. A second run waits up to
-    ``PRESHAPE_LOCK_TIMEOUT`` seconds, then refuses with a message.
+    ``PRESHAPE_LOCK_TIMEOUT`` seconds, then refuses with a message. The lock file is made with
+    ``O_EXCL`` and holds a preshape mark; a regular file there holding anything else is the
+    user's: refused, never used, truncated or removed (only a marked lock is removed).
 
 A run is visibly complete or visibly not
     :func:`atomic_dir` builds the new folder beside the old one, writes its manifest last
@@ -40,15 +43,21 @@ A run is visibly complete or visibly not
     renames leaves ``.F.old``, put back by the next run). :func:`output_dir` (tables, reports,
     sweeps: written in place, resumable) rewrites the manifest as ``complete: false`` (with the
     foreign files it found) before the first write and as ``complete: true`` with the files now
-    there after the last; a killed run leaves it incomplete. Readers call
+    there after the last; a killed run leaves it incomplete. While incomplete, the folder's
+    :data:`JOURNAL` records each file the run puts there (inode and size, appended before the
+    rename into place, by worker processes too: :func:`record_output`,
+    :func:`record_temporary`): preshape's files are then those the manifest lists and those the
+    journal records -- a file the user drops into a folder a killed run left is foreign, never
+    adopted, overwritten or cleaned. Readers call
     :func:`require_complete`, which refuses a folder with no manifest, an incomplete one, one of
     another kind, or files that do not match it -- so analyze never reads new CSVs beside an old
     ``stats.json`` and a reader never takes one run's ``trials.parquet`` with another's frames.
 
 Removing outputs
     :func:`clean` (``preshape clean``, ``make clean-data``) removes only the files manifests
-    list (every file not foreign when the manifest is incomplete), then the manifests and the
-    folders left empty; a user's file stays with the folders holding it.
+    list (and, when the manifest is incomplete, those its journal records), then the manifests
+    and the folders left empty; a user's file stays with the folders holding it, said once.
+    :func:`remove_owned` removes the same way inside an output being written (ingest's parts).
 
 Names that become path components (trial ids, sweep names, task names) go through
 :func:`safe_name` / :func:`safe_component`.
@@ -79,6 +88,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "HASH_LIMIT",
+    "JOURNAL",
     "KINDS",
     "MARKER",
     "CleanSummary",
@@ -100,7 +110,10 @@ __all__ = [
     "output_dir",
     "output_lock",
     "read_manifest",
+    "record_output",
+    "record_temporary",
     "relative_to",
+    "remove_owned",
     "require_complete",
     "safe_component",
     "safe_name",
@@ -111,6 +124,12 @@ __all__ = [
 
 #: the manifest inside every folder preshape creates; only such folders may be replaced
 MARKER = ".preshape-output"
+#: beside the manifest while a run writes the folder: one JSON line per file (or private
+#: temporary folder) the run put there, appended *before* it is renamed into place
+JOURNAL = f"{MARKER}.journal"
+#: what a lock file preshape made holds (:func:`output_lock`): a file holding anything else is
+#: not preshape's and is neither used as a lock nor removed
+_LOCK_CONTENT = b"preshape output lock\n"
 #: the manifest's ``format`` and ``version``
 _FORMAT = "preshape-output"
 _VERSION = 1
@@ -191,6 +210,14 @@ def safe_component(text: str, fallback: str = "_", max_len: int = 128) -> str:
     return out or fallback
 
 
+def _lexical(path: str | os.PathLike[str]) -> Path:
+    """``path`` with its ``..`` components resolved lexically (``os.path.normpath``), before
+    anything is created: ``run/sub/..`` names ``run`` itself, not a new ``sub/`` made inside
+    ``run`` on the way. Every command's output path goes through here."""
+    text = os.fspath(path)
+    return Path(os.path.normpath(text)) if ".." in Path(text).parts else Path(text)
+
+
 def _checkout_root() -> Path | None:
     """The source checkout this package runs from (editable install), if any."""
     here = Path(__file__).resolve().parent.parent
@@ -237,6 +264,9 @@ class Manifest:
     complete: bool
     files: dict[str, dict[str, Any]] = field(default_factory=dict)
     foreign: frozenset[str] = frozenset()
+    #: an incomplete manifest of a private temporary folder (:func:`atomic_dir`'s): every file
+    #: in it is the run's
+    private: bool = False
 
     def to_bytes(self) -> bytes:
         """Deterministic JSON: sorted keys, no time stamps; ``foreign`` only while incomplete."""
@@ -249,6 +279,8 @@ class Manifest:
         }
         if not self.complete:
             record["foreign"] = sorted(self.foreign)
+            if self.private:
+                record["private"] = True
         return (json.dumps(record, indent=1, sort_keys=True) + "\n").encode("utf-8")
 
 
@@ -324,7 +356,10 @@ def _parse_manifest(base: Path, record: Any) -> Manifest:
     foreign = record.get("foreign", [])
     if not isinstance(foreign, list) or not all(_relative_ok(f) for f in foreign):
         raise _bad_manifest(base, "foreign must be a list of relative paths")
-    return Manifest(str(kind), complete, dict(files), frozenset(foreign))
+    private = record.get("private", False)
+    if not isinstance(private, bool):
+        raise _bad_manifest(base, "private must be true or false")
+    return Manifest(str(kind), complete, dict(files), frozenset(foreign), private and not complete)
 
 
 def _relative_ok(rel: Any) -> bool:
@@ -368,6 +403,8 @@ class _Listing:
     files: dict[str, int] = field(default_factory=dict)
     #: their modification times (ns)
     mtimes: dict[str, int] = field(default_factory=dict)
+    #: their inode numbers (what :data:`JOURNAL` records)
+    inos: dict[str, int] = field(default_factory=dict)
     #: anything else: links, FIFOs, devices (relative paths)
     other: list[str] = field(default_factory=list)
     #: subfolders holding a manifest of their own (separate outputs; not descended)
@@ -376,9 +413,15 @@ class _Listing:
     dirs: list[str] = field(default_factory=list)
 
 
-def _walk(folder: Path) -> _Listing:
-    """List ``folder`` without following links, its own :data:`MARKER` and the lock file of
-    older versions left out; iterative (a deep tree cannot exhaust the stack)."""
+def _walk_tree(folder: Path) -> _Listing:
+    """List a plain folder (every entry) without following links."""
+    return _walk(folder, own=False)
+
+
+def _walk(folder: Path, own: bool = True) -> _Listing:
+    """List ``folder`` without following links, its own :data:`MARKER`, :data:`JOURNAL` and
+    the lock file of older versions left out; iterative (a deep tree cannot exhaust the
+    stack)."""
     out = _Listing()
     stack = [""]
     while stack:
@@ -390,12 +433,17 @@ def _walk(folder: Path) -> _Listing:
             raise OutputPathError(f"{here}: cannot list the folder ({exc.strerror})") from None
         for entry in entries:
             rel = f"{rel_dir}/{entry.name}" if rel_dir else entry.name
-            if not rel_dir and (
-                entry.name in (MARKER, _OLD_LOCK) or _MANIFEST_TMP.fullmatch(entry.name)
+            if (
+                own
+                and not rel_dir
+                and (
+                    entry.name in (MARKER, JOURNAL, _OLD_LOCK)
+                    or _MANIFEST_TMP.fullmatch(entry.name)
+                )
             ):
                 continue
             if entry.is_dir(follow_symlinks=False):
-                if _is_regular(Path(entry.path) / MARKER):
+                if own and _is_regular(Path(entry.path) / MARKER):
                     out.nested.append(rel)
                 else:
                     out.dirs.append(rel)
@@ -404,6 +452,7 @@ def _walk(folder: Path) -> _Listing:
                 st = entry.stat(follow_symlinks=False)
                 out.files[rel] = st.st_size
                 out.mtimes[rel] = st.st_mtime_ns
+                out.inos[rel] = st.st_ino
             else:
                 out.other.append(rel)
     return out
@@ -422,16 +471,219 @@ def _entry(path: Path, size: int) -> dict[str, Any]:
     return rec
 
 
-def _foreign(manifest: Manifest, listing: _Listing) -> list[str]:
-    """What in the folder is not preshape's: files the (complete) manifest does not list or
-    lists with another size, the foreign files an incomplete one recorded, links and other
-    non-regular entries, and (for a folder about to be replaced) nested outputs."""
-    if manifest.complete:
-        mine = {r for r, s in listing.files.items() if manifest.files.get(r, {}).get("size") == s}
-        out = [r for r in listing.files if r not in mine]
+@dataclass
+class _Journal:
+    """What :data:`JOURNAL` says a run (in progress, failed or killed) put in its folder."""
+
+    #: relative path -> the (inode, size) it was given; size ``None``: a temporary file
+    #: still being written (any size)
+    files: dict[str, set[tuple[int, int | None]]] = field(default_factory=dict)
+    #: private temporary folders the run made (relative path -> inodes): all inside is its
+    dirs: dict[str, set[int]] = field(default_factory=dict)
+
+    def owns(self, folder: Path, rel: str, ino: int, size: int) -> bool:
+        """Whether the regular file ``rel`` (``ino``, ``size``) is one the run put there."""
+        seen = self.files.get(rel, ())
+        if (ino, size) in seen or (ino, None) in seen:
+            return True
+        parts = rel.split("/")
+        for i in range(1, len(parts)):
+            inos = self.dirs.get("/".join(parts[:i]))
+            if inos:
+                with contextlib.suppress(OSError):
+                    if os.lstat(folder.joinpath(*parts[:i])).st_ino in inos:
+                        return True
+        return False
+
+    def lines(self) -> list[bytes]:
+        """The journal's lines (sorted: deterministic)."""
+        out = [
+            _journal_line(rel, ino, size) for rel, seen in self.files.items() for ino, size in seen
+        ]
+        out.extend(
+            _journal_line(rel, ino, None, folder=True)
+            for rel, inos in self.dirs.items()
+            for ino in inos
+        )
+        return sorted(out)
+
+
+def _journal_line(rel: str, ino: int, size: int | None, *, folder: bool = False) -> bytes:
+    record: dict[str, Any] = {"path": rel, "ino": ino, "size": size}
+    if folder:
+        record["dir"] = True
+    return (json.dumps(record, sort_keys=True) + "\n").encode("utf-8")
+
+
+def _read_journal(folder: Path) -> _Journal:
+    """``folder``'s :data:`JOURNAL` (empty when absent, not a regular file, or damaged: a
+    line a killed run cut short is skipped, so nothing more than it says is ever owned)."""
+    out = _Journal()
+    path = folder / JOURNAL
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK)
+    except OSError:
+        return out
+    with os.fdopen(fd, "rb") as fh:
+        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+            return out
+        raw = fh.read(_MAX_MANIFEST_BYTES + 1)
+    for line in raw.splitlines():
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if not isinstance(rec, dict) or not _relative_ok(rec.get("path")):
+            continue
+        ino, size = rec.get("ino"), rec.get("size")
+        if not isinstance(ino, int) or not (size is None or isinstance(size, int)):
+            continue
+        if rec.get("dir") is True:
+            out.dirs.setdefault(rec["path"], set()).add(ino)
+        else:
+            out.files.setdefault(rec["path"], set()).add((ino, size))
+    return out
+
+
+def _journal_folder(path: Path) -> tuple[Path, str] | None:
+    """The output folder whose run journals a file at ``path``, and ``path`` relative to it:
+    the nearest marked folder above ``path`` when it holds a :data:`JOURNAL` (a run is
+    writing it); ``None`` otherwise."""
+    here = path.absolute()
+    for candidate in here.parents:
+        if _is_regular(candidate / MARKER):
+            if not _is_regular(candidate / JOURNAL):
+                return None
+            return candidate, here.relative_to(candidate).as_posix()
+    return None
+
+
+def _append_journal(folder: Path, lines: list[bytes]) -> None:
+    """Append ``lines`` to ``folder``'s journal (``O_APPEND``: runs' workers in other
+    processes append to one file; each line is one ``write``) and flush them to disk."""
+    if not lines:
+        return
+    fd = os.open(folder / JOURNAL, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW | os.O_CLOEXEC)
+    try:
+        for line in lines:
+            os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def record_output(final: str | os.PathLike[str], placed: str | os.PathLike[str]) -> None:
+    """Record, before it is renamed to ``final``, that the file or folder now at ``placed``
+    is the running command's: each regular file (a folder's, at any depth, under ``final``'s
+    name) with its inode and size goes to the journal of the output ``final`` is in, so a run
+    killed right after the rename still knows the file is its own, and one dropped there
+    later by the user is not. Nothing is recorded outside an output being written."""
+    target = Path(final)
+    where = _journal_folder(target)
+    if where is None:
+        return
+    folder, rel = where
+    src = Path(placed)
+    st = os.lstat(src)
+    if stat.S_ISREG(st.st_mode):
+        _append_journal(folder, [_journal_line(rel, st.st_ino, st.st_size)])
+        return
+    listing = _walk_tree(src)
+    _append_journal(
+        folder,
+        [_journal_line(f"{rel}/{r}", listing.inos[r], size) for r, size in listing.files.items()],
+    )
+
+
+def record_temporary(path: str | os.PathLike[str]) -> None:
+    """Record the temporary file or private folder just made at ``path`` (``mkstemp``,
+    ``mkdtemp``) as the running command's, whatever it comes to hold: a killed run's
+    leftover is then removed by the next run and by ``clean``, never taken for a user's."""
+    target = Path(path)
+    where = _journal_folder(target)
+    if where is None:
+        return
+    folder, rel = where
+    st = os.lstat(target)
+    line = _journal_line(rel, st.st_ino, None, folder=stat.S_ISDIR(st.st_mode))
+    _append_journal(folder, [line])
+
+
+def remove_owned(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
+    """Remove, of each file or folder in ``paths`` (inside an output the caller is writing,
+    under its lock), what is preshape's -- listed by the output's manifest or recorded by the
+    run's journal (:func:`_owned`) -- then the folders left empty; keep the rest (a user's
+    file or folder, a link: never followed) and return what was kept. A path in no output is
+    left whole (nothing there is known to be preshape's)."""
+    kept: list[Path] = []
+    by_owner: dict[Path, tuple[Manifest, list[Path]]] = {}
+    for raw in paths:
+        path = Path(raw).absolute()
+        if not os.path.lexists(path):
+            continue
+        owner = _owner(path.parent)
+        if owner is None or path.is_symlink():
+            kept.append(path)
+            continue
+        by_owner.setdefault(owner[0], (owner[1], []))[1].append(path)
+    for folder, (manifest, items) in by_owner.items():
+        for path in items:
+            kept.extend(_remove_owned_one(folder, manifest, path))
+    return kept
+
+
+def _remove_owned_one(folder: Path, manifest: Manifest, path: Path) -> list[Path]:
+    """:func:`remove_owned` of one path in the output ``folder``."""
+    rel = path.relative_to(folder).as_posix()
+    listing = _Listing()
+    if path.is_dir():
+        tree = _walk_tree(path)
+        listing.files = {f"{rel}/{r}": s for r, s in tree.files.items()}
+        listing.inos = {f"{rel}/{r}": i for r, i in tree.inos.items()}
+        listing.other = [f"{rel}/{r}" for r in tree.other]
+        dirs = [f"{rel}/{r}" for r in tree.dirs] + [rel]
     else:
-        out = [r for r in listing.files if r in manifest.foreign]
-    return sorted([*out, *listing.other])
+        st = os.lstat(path)
+        if stat.S_ISREG(st.st_mode):
+            listing.files, listing.inos = {rel: st.st_size}, {rel: st.st_ino}
+        else:
+            listing.other = [rel]
+        dirs = []
+    mine = _owned(folder, manifest, listing)
+    kept = [folder / r for r in (*listing.other, *(r for r in listing.files if r not in mine))]
+    for r in sorted(mine):
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(folder / r)
+    for d in sorted(dirs, key=lambda r: -r.count("/")):
+        with contextlib.suppress(OSError):
+            os.rmdir(folder / d)
+    return kept
+
+
+def _owned(folder: Path, manifest: Manifest, listing: _Listing) -> set[str]:
+    """The regular files of ``listing`` that are preshape's: those the manifest lists with
+    their size and, while it is incomplete, those the run's :data:`JOURNAL` records (by inode
+    and size) -- never a file merely not listed as foreign (a user's file dropped into a
+    folder a killed run left is not adopted)."""
+    if manifest.private and not manifest.complete:
+        return set(listing.files)
+    mine = {r for r, s in listing.files.items() if manifest.files.get(r, {}).get("size") == s}
+    if manifest.complete:
+        return mine
+    journal = _read_journal(folder)
+    mine.update(
+        r
+        for r, s in listing.files.items()
+        if r not in mine and journal.owns(folder, r, listing.inos[r], s)
+    )
+    return mine - manifest.foreign
+
+
+def _foreign(manifest: Manifest, listing: _Listing, folder: Path) -> list[str]:
+    """What in the folder is not preshape's: regular files not :func:`_owned`, links and
+    other non-regular entries (for a folder about to be replaced, nested outputs too)."""
+    mine = _owned(folder, manifest, listing)
+    return sorted([*(r for r in listing.files if r not in mine), *listing.other])
 
 
 def _list_some(paths: Iterable[str], n: int = 5) -> str:
@@ -469,6 +721,10 @@ def _inspect(final: Path, kind: str, replace: bool) -> Manifest | None:
             f"{final}: the lock file {lock} is a symbolic link or another kind of file; "
             "refusing to follow or replace it. Remove it yourself"
         )
+    if os.path.lexists(lock):  # a user's file there is refused now, before the work
+        fd, _made = _open_lock(lock, str(final))
+        if fd >= 0:
+            os.close(fd)
     if not final.is_dir():
         return None
     manifest = read_manifest(final)
@@ -488,7 +744,7 @@ def _inspect(final: Path, kind: str, replace: bool) -> Manifest | None:
         )
     if replace:
         listing = _walk(final)
-        foreign = [*_foreign(manifest, listing), *listing.nested]
+        foreign = [*_foreign(manifest, listing, final), *listing.nested]
         if foreign:
             raise OutputPathError(
                 f"{final} holds files preshape did not write (not in its {MARKER} manifest, or "
@@ -513,7 +769,7 @@ def check_output_dir(path: str | os.PathLike[str], kind: str, *, in_place: bool 
     Raises:
         OutputPathError: naming the folder and what to do instead.
     """
-    final = Path(path)
+    final = _lexical(path)
     _inspect(final, kind, replace=not in_place)
     return final.resolve()
 
@@ -649,30 +905,75 @@ def _lock_timeout() -> float:
     return value
 
 
-def _open_lock(path: Path, what: str) -> int:
-    """Open (or create) the lock file, never through a link: ``O_NOFOLLOW`` refuses a link
-    there, dangling or not, so the lock never creates or truncates a file elsewhere."""
+def _open_lock(path: Path, what: str) -> tuple[int, bool]:
+    """Open the lock file, never through a link, and say whether this run made it.
+
+    It is made with ``O_CREAT | O_EXCL | O_NOFOLLOW`` and given :data:`_LOCK_CONTENT`, which
+    marks it as a preshape lock. An existing one is opened (``O_NOFOLLOW``: a link there,
+    dangling or not, is refused) only when it is a regular file that is empty or holds that
+    content (a lock of another or a killed run, or one being made); any other file there is
+    the user's, refused and never used, truncated or removed.
+
+    Raises:
+        OutputPathError: a link or another kind of file, or a regular file that is not a
+            preshape lock, is at ``path``; or it cannot be made.
+    """
+    flags = os.O_RDWR | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK
     try:
-        st = os.lstat(path)
-    except FileNotFoundError:
-        st = None
+        fd = os.open(path, flags | os.O_CREAT | os.O_EXCL, 0o666)
+    except FileExistsError:
+        pass
     except OSError as exc:
-        raise OutputPathError(f"{what}: cannot make the lock file {path} ({exc})") from None
-    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise _lock_error(path, what, exc) from None
+    else:
+        try:
+            os.write(fd, _LOCK_CONTENT)
+        except OSError as exc:
+            os.close(fd)
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+            raise OutputPathError(f"{what}: cannot make the lock file {path} ({exc})") from None
+        return fd, True
+    try:
+        fd = os.open(path, flags)
+    except FileNotFoundError:
+        return -1, False  # its holder removed it meanwhile: try again
+    except OSError as exc:
+        raise _lock_error(path, what, exc) from None
+    try:
+        st = os.fstat(fd)
+        head = os.pread(fd, len(_LOCK_CONTENT) + 1, 0) if stat.S_ISREG(st.st_mode) else b""
+    except OSError as exc:
+        os.close(fd)
+        raise OutputPathError(f"{what}: cannot read the lock file {path} ({exc})") from None
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise _lock_error(path, what, None)
+    if not _LOCK_CONTENT.startswith(head):
+        os.close(fd)
         raise OutputPathError(
+            f"{what}: {path} exists and is not a preshape lock file (it holds other data: a "
+            "file of yours?); refusing to use or remove it. Move it away, or name another "
+            "output"
+        )
+    return fd, False
+
+
+def _lock_error(path: Path, what: str, exc: OSError | None) -> OutputPathError:
+    if exc is None or exc.errno == errno.ELOOP:
+        return OutputPathError(
             f"{what}: the lock file {path} is a symbolic link or another kind of file, not "
             "a regular file; refusing to follow or replace it. Remove it yourself"
         )
-    flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK
+    return OutputPathError(f"{what}: cannot make the lock file {path} ({exc})")
+
+
+def _is_our_lock(fd: int) -> bool:
+    """Whether the locked file holds :data:`_LOCK_CONTENT` (a preshape lock: ours to remove)."""
     try:
-        return os.open(path, flags, 0o666)
-    except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise OutputPathError(
-                f"{what}: the lock file {path} is a symbolic link; refusing to follow it. "
-                "Remove it yourself"
-            ) from None
-        raise OutputPathError(f"{what}: cannot make the lock file {path} ({exc})") from None
+        return os.pread(fd, len(_LOCK_CONTENT) + 1, 0) == _LOCK_CONTENT
+    except OSError:
+        return False
 
 
 @contextlib.contextmanager
@@ -680,20 +981,24 @@ def output_lock(lock_file: str | os.PathLike[str], what: str) -> Iterator[None]:
     """Hold an exclusive ``flock`` on ``lock_file`` while the block runs.
 
     A second run waits up to ``PRESHAPE_LOCK_TIMEOUT`` seconds (default 600; 0 refuses at
-    once), saying once on stderr that it waits, then raises. The lock file is removed on the
-    way out; a waiter that finds its file removed takes a new one (so the lock stays exclusive
-    although the file comes and goes). A killed run's stale lock file holds no lock. A link
-    (dangling or not) where the lock file goes is refused, never followed.
+    once), saying once on stderr that it waits, then raises. The lock file is made by the
+    first run (``O_EXCL``, marked by its content as a preshape lock: :func:`_open_lock`) and
+    removed on the way out only when it is one; a waiter that finds its file removed takes a
+    new one (so the lock stays exclusive although the file comes and goes). A killed run's
+    stale lock file holds no lock. A link (dangling or not), a non-regular file or a user's
+    file where the lock file goes is refused, never followed, used or removed.
 
     Raises:
         OutputPathError: the lock is held by another run for longer than the timeout, or the
-            lock file cannot be made.
+            lock file cannot be made or is not preshape's.
     """
     path = Path(lock_file)
     deadline = time.monotonic() + _lock_timeout()
     said = False
     while True:
-        fd = _open_lock(path, what)
+        fd, _made = _open_lock(path, what)
+        if fd < 0:
+            continue
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
@@ -721,8 +1026,11 @@ def output_lock(lock_file: str | os.PathLike[str], what: str) -> Iterator[None]:
     try:
         yield
     finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(path)
+        try:  # only a preshape lock, and only the file we hold (not one made since)
+            if _is_our_lock(fd) and os.fstat(fd).st_ino == os.lstat(path).st_ino:
+                os.unlink(path)
+        except OSError:
+            pass
         os.close(fd)
 
 
@@ -758,15 +1066,19 @@ def output_dir(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
     sweeps; resumable runs).
 
     Checks it, creates it, holds its lock (:func:`lock_path`), removes killed runs' temporary
-    files, then marks it incomplete (its manifest listing what was there and the foreign
-    files) before yielding. On success the manifest lists every file now there but the
-    foreign ones, ``complete``; on failure it stays incomplete (readers refuse the folder)
-    unless nothing changed.
+    files, then marks it incomplete (its manifest listing the files of the last complete run
+    still there, and the foreign files) and starts its :data:`JOURNAL` before yielding: every
+    file the run puts there (:func:`atomic_path`, :func:`record_output`) is journaled before
+    it is renamed into place, so a run killed at any point leaves a folder whose every file is
+    either recorded as preshape's or foreign -- a file the user drops in later is never
+    adopted, replaced or cleaned. On success the manifest lists every file now there but the
+    foreign ones, ``complete``, and the journal goes; on failure it stays incomplete (readers
+    refuse the folder) unless nothing changed.
 
     Raises:
         OutputPathError: the folder is refused, cannot be made, or is busy.
     """
-    final = Path(path)
+    final = _lexical(path)
     _inspect(final, kind, replace=False)
     try:
         final.mkdir(parents=True, exist_ok=True)
@@ -776,13 +1088,14 @@ def output_dir(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
         before = _inspect(final, kind, replace=False)  # again: another run may have changed it
         since = os.lstat(final / MARKER).st_mtime_ns if before is not None else None
         listing = _walk(final)
-        foreign = set(_foreign(before, listing)) if before is not None else set()
+        foreign = set(_foreign(before, listing, final)) if before is not None else set()
         _clean_stale_inside(final, listing, foreign)
         _drop_manifest_temps(final)
         listing = _walk(final)
         kept = {} if before is None else {
             r: e for r, e in before.files.items() if listing.files.get(r) == e.get("size")
         }  # fmt: skip
+        _start_journal(final, before, listing)
         _write_manifest(final, Manifest(kind, False, kept, frozenset(foreign)))
         try:
             yield final
@@ -793,10 +1106,48 @@ def output_dir(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
             }
             if before is not None and before.complete and same and kept == before.files:
                 _write_manifest(final, before)  # nothing changed: still the old complete run
-            else:
-                _committed(final, kind, foreign, False, before, since)
-            raise
+                _drop_journal(final)
+            elif not _journal_holds(final, now):
+                _drop_journal(final)  # nothing the run wrote is left: the journal says nothing
+            raise  # else left incomplete: the manifest and the journal say what is the run's
         _committed(final, kind, foreign, True, before, since)
+        _drop_journal(final)
+
+
+def _start_journal(folder: Path, before: Manifest | None, listing: _Listing) -> None:
+    """Begin ``folder``'s :data:`JOURNAL` for a run, carrying over what a killed or failed
+    run's journal recorded of the files still there (they stay preshape's)."""
+    carried = _Journal()
+    if before is not None and not before.complete:
+        old = _read_journal(folder)
+        for rel, size in listing.files.items():
+            ino = listing.inos[rel]
+            if rel not in before.foreign and old.owns(folder, rel, ino, size):
+                carried.files.setdefault(rel, set()).add((ino, size))
+    fd, tmp_name = tempfile.mkstemp(prefix=f"{MARKER}.", suffix=".tmp", dir=folder)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(b"".join(carried.lines()))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp_name, folder / JOURNAL)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp_name)
+
+
+def _journal_holds(folder: Path, listing: _Listing) -> bool:
+    """Whether a file of ``listing`` is one ``folder``'s journal records."""
+    journal = _read_journal(folder)
+    return any(journal.owns(folder, r, listing.inos[r], s) for r, s in listing.files.items())
+
+
+def _drop_journal(folder: Path) -> None:
+    """Remove ``folder``'s journal (its manifest is complete: the journal says nothing more)."""
+    with contextlib.suppress(FileNotFoundError):
+        if _is_regular(folder / JOURNAL):
+            os.unlink(folder / JOURNAL)
 
 
 @contextlib.contextmanager
@@ -814,7 +1165,7 @@ def atomic_dir(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
     Raises:
         OutputPathError: ``path`` is refused (never replaced), or busy with another run.
     """
-    final = Path(path)
+    final = _lexical(path)
     _inspect(final, kind, replace=True)
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
@@ -831,7 +1182,7 @@ def atomic_dir(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
         tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
         try:
             os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700: the user's usual mode
-            _write_manifest(tmp, Manifest(kind, False))
+            _write_manifest(tmp, Manifest(kind, False, private=True))
             yield tmp
             _committed(tmp, kind, set(), True)  # written last: the folder is complete
             if os.path.lexists(final):
@@ -867,7 +1218,12 @@ def _inspect_old(old: Path, kind: str) -> None:
         raise OutputPathError(f"{old} exists and is not a folder preshape made; remove it yourself")
     manifest = read_manifest(old)
     listing = _walk(old)
-    if manifest is None or manifest.kind != kind or _foreign(manifest, listing) or listing.nested:
+    if (
+        manifest is None
+        or manifest.kind != kind
+        or _foreign(manifest, listing, old)
+        or listing.nested
+    ):
         raise OutputPathError(
             f"{old} holds files preshape did not write; refusing to remove it (remove it "
             "yourself, or move its files out)"
@@ -968,10 +1324,13 @@ def _check_target(final: Path) -> bool:
         )
     folder, manifest = owner
     rel = final.absolute().relative_to(folder).as_posix()
-    if manifest.complete:
-        ours = manifest.files.get(rel, {}).get("size") == st.st_size
-    else:
-        ours = rel not in manifest.foreign
+    ours = manifest.files.get(rel, {}).get("size") == st.st_size
+    if not manifest.complete:
+        ours = rel not in manifest.foreign and (
+            manifest.private
+            or ours
+            or _read_journal(folder).owns(folder, rel, st.st_ino, st.st_size)
+        )
     if not ours:
         raise OutputPathError(
             f"{final} exists and is not among the files preshape wrote in {folder} (its "
@@ -1004,7 +1363,7 @@ def check_output_file(path: str | os.PathLike[str]) -> None:
     Raises:
         OutputPathError: naming the path and why.
     """
-    _check_target(Path(path))
+    _check_target(_lexical(path))
 
 
 def _link_into_place(tmp: Path, final: Path) -> None:
@@ -1042,7 +1401,7 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path
     Raises:
         OutputPathError: ``path`` may not be written.
     """
-    final = Path(path)
+    final = _lexical(path)
     final.parent.mkdir(parents=True, exist_ok=True)
     with contextlib.suppress(FileNotFoundError):  # a FIFO, a device, a folder: refused now
         if not stat.S_ISREG(os.lstat(final).st_mode):
@@ -1054,6 +1413,7 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path
     os.close(fd)
     tmp = Path(tmp_name)
     try:
+        record_temporary(tmp)  # a killed run's leftover is its own, not a user's file
         yield tmp
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
@@ -1063,6 +1423,7 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[Path
             if _is_regular(final) and _same_bytes(final, tmp, final.stat().st_size):
                 return  # already exactly these bytes: left as it is, nothing to write
             raise
+        record_output(final, tmp)  # before the rename: killed after it, the file is still ours
         if exists:
             os.replace(tmp, final)
         else:
@@ -1088,7 +1449,7 @@ def file_output(path: str | os.PathLike[str], kind: str) -> Iterator[Path]:
     Raises:
         OutputPathError: ``path`` is a folder, or its folder is a link or another kind of output.
     """
-    final = Path(path)
+    final = _lexical(path)
     if final.is_dir() and not final.is_symlink():
         raise OutputPathError(f"{final} is a directory; expected a file path")
     folder = final.parent
@@ -1119,7 +1480,7 @@ def stamp(path: str | os.PathLike[str], text: str = "", kind: str | None = None)
         OutputPathError: ``path`` is in no preshape output (and ``kind`` is not given), or may
             not be written.
     """
-    final = Path(path)
+    final = _lexical(path)
     owner = _owner(final.parent) if final.parent.exists() else None
     if owner is None:
         if kind is None:
@@ -1192,7 +1553,16 @@ class CleanSummary:
     removed_files: int = 0
     removed_outputs: int = 0
     #: files left because no manifest lists them (the user's), or changed since preshape wrote
+    #: (each once: a file kept inside a nested output is met again by the outer one's walk)
     kept: list[Path] = field(default_factory=list)
+
+    def keep(self, path: Path) -> None:
+        """Count ``path`` as kept, once."""
+        if path not in self._kept:
+            self._kept.add(path)
+            self.kept.append(path)
+
+    _kept: set[Path] = field(default_factory=set, repr=False)
 
 
 def _check_clean_root(root: Path) -> None:
@@ -1236,21 +1606,23 @@ def _clean_one(folder: Path, summary: CleanSummary, log: Any) -> None:
             manifest = read_manifest(folder)
         except OutputPathError as exc:
             log(f"clean: kept {folder}: {exc}")
-            summary.kept.append(folder)
+            summary.keep(folder)
             return
         if manifest is None:
             return
         listing = _walk(folder)
-        foreign = set(_foreign(manifest, listing))
+        foreign = set(_foreign(manifest, listing, folder))
         for rel in sorted(listing.files):
             if rel in foreign:
-                summary.kept.append(folder / rel)
+                summary.keep(folder / rel)
                 continue
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(folder / rel)
                 summary.removed_files += 1
-        summary.kept.extend(folder / rel for rel in listing.other)
+        for rel in listing.other:
+            summary.keep(folder / rel)
         os.unlink(folder / MARKER)
+        _drop_journal(folder)
         _drop_manifest_temps(folder)
         summary.removed_outputs += 1
         for rel in sorted(listing.dirs, key=lambda r: -r.count("/")):

@@ -7,8 +7,18 @@ as rosbag2 and rosbags name it, is read directly and flagged ``recovered``; a ``
 without rosbag2's channel metadata is a plain MCAP). Paths may be files, folders (walked
 iteratively, sorted, so the order is deterministic, at most :data:`MAX_DEPTH` deep) or glob
 patterns (only a path that does not exist is taken for one). Files found while
-walking that are not logs (sidecar TOML, ``hmm.json``, ...) are passed over; a path named
-explicitly that is not a log, or a folder holding none, is a problem reported for that path.
+walking that are not logs (sidecar TOML, ``hmm.json``, ...) are passed over, except one whose
+name says it is a log (``*.mcap``, ``*.bag``, ``*.db3``: damaged first bytes, empty), which is
+a problem like one named explicitly; a path named explicitly that is not a log, or a folder
+holding none, is a problem reported for that path.
+
+A walk does not follow a symbolic link to a folder: it is a problem naming the link and its
+target (a link may point anywhere -- back up the tree, to ``/``, to another study's logs --
+and following it would make what is ingested depend on where links lead, not on the folder
+named; naming the target ingests it). Files behind links are read (a link names one file).
+Folders holding a preshape output manifest (``.preshape-output``) of any kind but a synthetic
+study's raw logs (``synth-study``) -- tables, replay runs and their MCAPs, reports -- are
+preshape's own outputs, not recordings: the walk skips them, and :func:`discover` says how many.
 """
 
 from __future__ import annotations
@@ -28,6 +38,13 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 ROSBAG_MAGIC = b"#ROSBAG V2.0"
 SQLITE_MAGIC = b"SQLite format 3\x00"
 _SNIFF = 16
+#: names that say a file is a log: when walked, one that is not (damaged first bytes, empty) is
+#: reported, not passed over
+_LOG_SUFFIXES = frozenset({".mcap", ".bag", ".db3"})
+#: the manifest a preshape output folder holds (:data:`preshape.io.MARKER`), and the one kind of
+#: output that is itself logs (a synthetic study's raw recordings)
+_OUTPUT_MARKER = ".preshape-output"
+_LOG_OUTPUT_KINDS = frozenset({"synth-study"})
 
 
 @dataclass(frozen=True)
@@ -253,11 +270,58 @@ def _sniff_quiet(path: Path) -> str | None:
 MAX_DEPTH = 100
 
 
-def _walk(folder: Path) -> tuple[list[LogSource], list[Problem]]:
+def _preshape_output(folder: Path) -> bool:
+    """Whether ``folder`` is a preshape output that holds no recordings (its manifest names a
+    kind other than :data:`_LOG_OUTPUT_KINDS`); a damaged manifest is not taken for one."""
+    marker = folder / _OUTPUT_MARKER
+    try:
+        if not stat.S_ISREG(os.lstat(marker).st_mode):
+            return False
+    except OSError:
+        return False
+    from preshape.io import OutputPathError, read_manifest
+
+    try:
+        manifest = read_manifest(folder)
+    except OutputPathError:
+        return False
+    return manifest is not None and manifest.kind not in _LOG_OUTPUT_KINDS
+
+
+def _linked_folder(path: Path) -> Problem:
+    try:
+        target = os.readlink(path)
+    except OSError:
+        target = "?"
+    return Problem(
+        path,
+        f"{path}: a symbolic link to a folder ({target}), not followed (a link may loop or "
+        "lead out of the folder named); name its target to ingest the logs there",
+    )
+
+
+def _walked_file(path: Path) -> LogSource | Problem | None:
+    """A file met while walking: its log, a problem (not regular, or named like a log but not
+    one), or ``None`` (another file: a sidecar, a note)."""
+    if (what := _not_regular(path)) is not None:
+        return Problem(path, f"{path}: {what}, not a log file (skipped)")
+    kind = _sniff_quiet(path)
+    if kind in {"mcap", "ros1"}:
+        return LogSource(path, kind, files=(path,))
+    if kind is None and path.suffix.lower() in _LOG_SUFFIXES:
+        try:
+            detect_file(path)
+        except IngestError as exc:
+            return Problem(path, str(exc))
+    return None
+
+
+def _walk(folder: Path, skipped: list[Path] | None = None) -> tuple[list[LogSource], list[Problem]]:
     """Logs under ``folder``, depth first in sorted order (as ``os.walk``, but iterative: a
     tree deeper than Python's recursion limit is walked too), at most :data:`MAX_DEPTH` deep.
-    Symbolic links to folders are not followed (a link may loop); unreadable folders and
-    non-regular files are problems."""
+    Symbolic links to folders are not followed (problems, see the module docstring);
+    preshape's output folders are skipped (added to ``skipped``); unreadable folders,
+    non-regular files and files named like logs that are not are problems."""
     found: list[LogSource] = []
     problems: list[Problem] = []
     todo: list[tuple[Path, int]] = [(folder, 0)]
@@ -273,17 +337,23 @@ def _walk(folder: Path) -> tuple[list[LogSource], list[Problem]]:
         if bag is not None:
             found.append(bag)
             continue  # a bag folder's contents belong to the bag
-        dirs = [Path(e.path) for e in children if _is_dir(e) and not e.is_symlink()]
+        dirs: list[Path] = []
         for entry in children:
-            if _is_dir(entry):
-                continue
             path = Path(entry.path)
-            if (what := _not_regular(path)) is not None:
-                problems.append(Problem(path, f"{path}: {what}, not a log file (skipped)"))
+            if _is_dir(entry):
+                if entry.is_symlink():
+                    problems.append(_linked_folder(path))
+                elif _preshape_output(path):
+                    if skipped is not None:
+                        skipped.append(path)
+                else:
+                    dirs.append(path)
                 continue
-            kind = _sniff_quiet(path)
-            if kind in {"mcap", "ros1"}:
-                found.append(LogSource(path, kind, files=(path,)))
+            item = _walked_file(path)
+            if isinstance(item, LogSource):
+                found.append(item)
+            elif item is not None:
+                problems.append(item)
         if dirs and depth >= MAX_DEPTH:
             problems.append(
                 Problem(
@@ -306,8 +376,14 @@ def _is_dir(entry: os.DirEntry[str]) -> bool:
         return False
 
 
-def discover(paths: list[str | os.PathLike[str]]) -> tuple[list[LogSource], list[Problem]]:
+def discover(
+    paths: list[str | os.PathLike[str]], skipped: list[Path] | None = None
+) -> tuple[list[LogSource], list[Problem]]:
     """Expand files, folders and globs into logs (deduplicated, in a deterministic order).
+
+    Args:
+        paths: files, folders (walked) and patterns.
+        skipped: when given, receives the preshape output folders the walks skipped.
 
     Returns:
         ``(sources, problems)``: the logs found, and the paths that named none.
@@ -329,7 +405,7 @@ def discover(paths: list[str | os.PathLike[str]]) -> tuple[list[LogSource], list
                 if bag is not None:
                     sources.append(bag)
                     continue
-                found, missing = _walk(path)
+                found, missing = _walk(path, skipped)
                 sources.extend(found)
                 problems.extend(missing)
             elif path.is_file():

@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,8 +50,18 @@ from preshape.ingest.errors import IngestError
 from preshape.ingest.limits import check_environment
 from preshape.ingest.logfile import LogResult, ingest_log
 from preshape.ingest.parts import PartFrames, PartWriter, is_complete_part, read_part_table
-from preshape.io import OutputPathError, atomic_path, atomic_write_json, file_sha256, output_dir
+from preshape.io import (
+    OutputPathError,
+    atomic_path,
+    atomic_write_json,
+    file_sha256,
+    output_dir,
+    record_output,
+    record_temporary,
+    remove_owned,
+)
 from preshape.tables import CONFIGURATIONS, EVENTS, INGEST_REPORT, TRIALS, frames_schema
+from preshape.text import for_terminal
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator, Sequence
@@ -224,6 +235,7 @@ def _ingest_one(
 ) -> FileOutcome:
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    record_temporary(tmp)  # the output's: a killed run's leftover is removed, never kept
     writer = PartWriter(tmp)
     try:
         try:
@@ -240,8 +252,15 @@ def _ingest_one(
             message = f"{source.path}: cannot be read ({type(exc).__name__}: {exc})"
             return FileOutcome(rel, source.format, "failed", message)
         writer.close(report)
-        with contextlib.suppress(FileNotFoundError):
-            shutil.rmtree(final)
+        kept = remove_owned([final])  # an old part: only the files preshape wrote there
+        if kept:
+            names = ", ".join(str(k) for k in kept[:3])
+            message = (
+                f"{final}: the part folder holds files preshape did not write ({names}); "
+                "refusing to replace it. Move them out and ingest again"
+            )
+            return FileOutcome(rel, source.format, "failed", message)
+        record_output(final, tmp)  # before the rename: the part's files are the output's
         os.replace(tmp, final)
         return FileOutcome(rel, source.format, status, error, writer.n_trials, writer.n_frames)
     finally:
@@ -349,6 +368,7 @@ class _StreamedFrames:
                 fd, name = tempfile.mkstemp(prefix=self.PREFIX, suffix=".tmp", dir=self._out)
                 os.close(fd)
                 self.path = Path(name)
+                record_temporary(self.path)  # a killed run's leftover: removed by the next
                 self.schema = frames_schema(self.n_configurations)
                 self._writer = _frames_writer(self.path, self.schema)
             if self._writer is not None:
@@ -368,6 +388,7 @@ class _StreamedFrames:
             self._writer.write_table(self.schema.empty_table())
         self._writer.close()
         self._writer = None
+        record_output(to, self.path)  # ``to`` is a temporary file: journal what it becomes
         os.replace(self.path, to)
         self.path = None
         return self.n_frames
@@ -612,9 +633,11 @@ def ingest_paths(
             ``out`` at the same paths).
 
     Raises:
-        IngestError: with ``strict``, the first failure (nothing is written); ``out``
-            cannot be created as a folder; bad executor options, or no Dask cluster; a limit
-            in the environment that is not a whole number (:mod:`ingest.limits`).
+        IngestError: with ``strict``, the first failure (nothing is written); bad executor
+            options, or no Dask cluster; a limit in the environment that is not a whole
+            number (:mod:`ingest.limits`).
+        OutputPathError: ``out`` is refused (a file, a user's folder, a link, a lock held
+            past the time-out, a linked cache folder).
     """
     check_environment()  # a bad limit is one error for the run, before any log is read
     # one worker reads sequentially, more read in processes, unless an executor is named
@@ -624,14 +647,12 @@ def ingest_paths(
     )
     out_dir = Path(out)
     if out_dir.exists() and not out_dir.is_dir():
-        raise IngestError(f"{out_dir}: cannot create the table folder (it is a file)")
-    try:
-        # a folder preshape did not make is refused; two ingests into one folder take turns
-        with output_dir(out_dir, _KIND) as locked:
-            _refuse_links(locked / _STATE)
-            return _ingest_locked(paths, locked, topic_map, strict, study, progress, run)
-    except OutputPathError as exc:
-        raise IngestError(str(exc)) from None
+        raise OutputPathError(f"{out_dir}: cannot create the table folder (it is a file)")
+    # a folder preshape did not make is refused; two ingests into one folder take turns; a
+    # refusal is an OutputPathError (the command's usage error), not a log's failure
+    with output_dir(out_dir, _KIND) as locked:
+        _refuse_links(locked / _STATE)
+        return _ingest_locked(paths, locked, topic_map, strict, study, progress, run)
 
 
 def _ingest_locked(
@@ -646,7 +667,9 @@ def _ingest_locked(
     """:func:`ingest_paths` once the table folder is checked, made and locked."""
     # data/tables/<study>: the table folder is named after the study (Makefile convention)
     study = study or out_dir.resolve().name
-    sources, problems = discover(list(paths))
+    skipped: list[Path] = []
+    sources, problems = discover(list(paths), skipped)
+    _say_skipped(skipped)
     root = _root(paths, sources)
     state = out_dir / _STATE
     manifest_path = state / "manifest.json"
@@ -655,7 +678,7 @@ def _ingest_locked(
     entries: list[tuple[str, object]] = [
         (Path(os.path.relpath(s.path.resolve(), root)).as_posix(), s) for s in sources
     ]
-    entries.extend((Path(os.path.relpath(p.path.resolve(), root)).as_posix(), p) for p in problems)
+    entries.extend((_problem_rel(p.path, root), p) for p in problems)
     entries.sort(key=lambda e: e[0])
     parts: list[Path] = []
     reports: list[pa.Table] = []
@@ -669,8 +692,7 @@ def _ingest_locked(
         rel: _part_key(e, rel, topic_map, study) for rel, e in entries if isinstance(e, LogSource)
     }
     bar = tqdm(total=total, unit="B", unit_scale=True, desc="ingest", disable=not progress)
-    for stale in out_dir.glob(f"{_StreamedFrames.PREFIX}*.tmp"):  # of a killed run (we hold
-        stale.unlink(missing_ok=True)  # the folder's lock: no other run is writing it)
+    # a killed run's frames file (journaled by record_temporary) was removed by output_dir
     streamed = _StreamedFrames(out_dir)
     ahead = _read_ahead(entries, keys, manifest, state, topic_map, study, run, bar)
     try:
@@ -744,13 +766,36 @@ def _ingest_locked(
     return summary
 
 
+def _problem_rel(path: Path, root: Path) -> str:
+    """A problem's name in the report: its path relative to ``root``; a link (a linked
+    folder not followed) by where it is, not where it leads."""
+    where = path.parent.resolve() / path.name if path.is_symlink() else path.resolve()
+    return Path(os.path.relpath(where, root)).as_posix()
+
+
+def _say_skipped(skipped: list[Path]) -> None:
+    """Say once, on stderr, which preshape output folders (tables, replay runs, reports) the
+    walk skipped: they are not recordings, and are not read as logs."""
+    if not skipped:
+        return
+    shown = ", ".join(str(p) for p in skipped[:3]) + (" ..." if len(skipped) > 3 else "")
+    n = len(skipped)
+    print(
+        for_terminal(
+            f"ingest: skipped {n} preshape output folder{'s' if n > 1 else ''} ({shown}): "
+            "preshape's own outputs, not recordings"
+        ),
+        file=sys.stderr,
+    )
+
+
 def _refuse_links(state: Path) -> None:
     """The cache folder ``.ingest``, its ``parts`` and every part must be real folders and
     files: a symbolic link there (not one preshape made) would have the parts written, read
     and pruned at its target, so it is refused, never followed.
 
     Raises:
-        IngestError: naming the link.
+        OutputPathError: naming the link.
     """
     candidates = [state, state / "manifest.json", state / "parts"]
     if (state / "parts").is_dir() and not (state / "parts").is_symlink():
@@ -758,22 +803,18 @@ def _refuse_links(state: Path) -> None:
             candidates.extend(Path(e.path) for e in entries if e.is_symlink())
     for path in candidates:
         if path.is_symlink():
-            raise IngestError(
+            raise OutputPathError(
                 f"{path} is a symbolic link preshape did not make; refusing to follow it (the "
                 "ingest cache would be written and pruned at its target). Remove the link"
             )
 
 
 def _prune_parts(folder: Path, keep: set[str]) -> None:
-    """Remove parts no log of this run uses (and leftovers of killed runs): real folders
-    only, never through a link (``lstat``; a link is left where it is)."""
+    """Remove parts no log of this run uses (and leftovers of killed runs): of each, only the
+    files the table folder's manifest lists or this run's journal records
+    (:func:`preshape.io.remove_owned`); a user's file or folder there, and a link, stay."""
     if folder.is_symlink() or not folder.is_dir():
         return
     with os.scandir(folder) as entries:
-        children = [e for e in entries if e.name not in keep]
-    for child in children:
-        if child.is_dir(follow_symlinks=False):
-            shutil.rmtree(child.path, ignore_errors=True)  # rmtree never follows links inside
-        elif not child.is_symlink():
-            with contextlib.suppress(OSError):
-                os.unlink(child.path)
+        children = [Path(e.path) for e in entries if e.name not in keep]
+    remove_owned(children)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -38,6 +39,7 @@ from pathlib import Path
 from preshape.ingest.errors import IngestError
 from preshape.ingest.fastpath import FieldPath, parse_path
 from preshape.ingest.typestores import normalize_type
+from preshape.small_files import SmallFileError, read_small_text
 
 __all__ = ["BUILTIN_DIR", "STREAMS", "QualitySettings", "StreamSpec", "TopicMap", "load_topic_map"]
 
@@ -311,13 +313,13 @@ def load_topic_map(name_or_path: str | Path) -> TopicMap:
     text_name = str(name_or_path)
     builtin = BUILTIN_DIR / f"{text_name}.toml"
     path = builtin if builtin.is_file() and "/" not in text_name else Path(name_or_path)
-    if not path.is_file():
+    if not os.path.lexists(path):
         raise IngestError(
             f"topic map {text_name!r}: no such file, and not a built-in map "
             f"({', '.join(builtin_names())})"
         )
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise IngestError(f"topic map {path}: cannot read ({exc})") from exc
+    try:  # a FIFO, a device or a folder is named as such, never opened to wait or read on
+        text = read_small_text(path, "topic map (a TOML file)")
+    except SmallFileError as exc:
+        raise IngestError(f"topic map {exc}") from None
     return _parse(text, text_name if path == builtin else str(path))

@@ -285,20 +285,109 @@ def _message_count(path: Path, topic: str, value: object) -> int:
     )
 
 
+_INFO = "rosbag2_bagfile_information"
+#: (field, expected type(s), words, required) of ``rosbag2_bagfile_information`` that this
+#: reader or rosbags' reads (a whole number is never a bool)
+_INFO_FIELDS: tuple[tuple[str, tuple[type, ...], str, bool], ...] = (
+    ("version", (int,), "a whole number", False),
+    ("storage_identifier", (str,), "a string (sqlite3 or mcap)", False),
+    ("relative_file_paths", (list,), "a list of file names", True),
+    ("topics_with_message_count", (list,), "a list of {topic_metadata, message_count}", True),
+    ("compression_mode", (str, type(None)), "a string (none, file or message)", False),
+    ("compression_format", (str, type(None)), "a string (zstd)", False),
+    ("duration", (dict,), "a mapping {nanoseconds: ...}", False),
+    ("starting_time", (dict,), "a mapping {nanoseconds_since_epoch: ...}", False),
+    ("message_count", (int,), "a whole number", False),
+    ("files", (list,), "a list", False),
+)
+#: (field, expected type(s), words, required) of each ``topic_metadata``
+_TOPIC_FIELDS: tuple[tuple[str, tuple[type, ...], str, bool], ...] = (
+    ("name", (str,), "a topic name (a string)", True),
+    ("type", (str,), "a message type name (a string)", False),
+    ("serialization_format", (str,), "a string (cdr)", False),
+    ("offered_qos_profiles", (str, list), "a string or a list", False),
+    ("type_description_hash", (str,), "a string", False),
+)
+
+
+def _schema_error(path: Path, where: str, value: object, expected: str) -> IngestError:
+    found = "missing" if value is _MISSING else f"{type(value).__name__} {value!r:.40}"
+    return IngestError(f"{path}: {where} is {found}, expected {expected}")
+
+
+_MISSING = object()
+
+
+def _check_fields(
+    path: Path,
+    record: dict[object, object],
+    where: str,
+    fields: tuple[tuple[str, tuple[type, ...], str, bool], ...],
+) -> None:
+    for name, types, words, required in fields:
+        value = record.get(name, _MISSING)
+        if value is _MISSING and not required:
+            continue
+        if value is _MISSING or isinstance(value, bool) or not isinstance(value, types):
+            raise _schema_error(path, f"{where}.{name}", value, words)
+
+
+def _check_metadata(path: Path, doc: object) -> dict[object, object]:
+    """The ``rosbag2_bagfile_information`` mapping of a parsed ``metadata.yaml``, each field
+    this reader and rosbags read checked for its type (a count given as a list, a list given
+    as a number) so a malformed file is refused naming the field and what was expected, not
+    with a ``TypeError`` from deep inside a reader.
+
+    Raises:
+        IngestError: naming the file, the field (dotted, with list indices) and its type.
+    """
+    if not isinstance(doc, dict) or not isinstance(doc.get(_INFO, _MISSING), dict):
+        value = doc.get(_INFO, _MISSING) if isinstance(doc, dict) else doc
+        raise _schema_error(path, _INFO, value, "a mapping (the bag's information)")
+    info: dict[object, object] = doc[_INFO]
+    _check_fields(path, info, _INFO, _INFO_FIELDS)
+    for key in ("duration", "starting_time"):
+        sub = info.get(key)
+        inner = "nanoseconds" if key == "duration" else "nanoseconds_since_epoch"
+        if isinstance(sub, dict) and inner in sub:
+            value = sub[inner]
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise _schema_error(path, f"{_INFO}.{key}.{inner}", value, "a whole number")
+    names = info["relative_file_paths"]
+    assert isinstance(names, list)
+    for i, name in enumerate(names):
+        if not isinstance(name, str):
+            raise _schema_error(path, f"{_INFO}.relative_file_paths[{i}]", name, "a file name")
+    topics = info["topics_with_message_count"]
+    assert isinstance(topics, list)
+    for i, entry in enumerate(topics):
+        where = f"{_INFO}.topics_with_message_count[{i}]"
+        if not isinstance(entry, dict):
+            raise _schema_error(path, where, entry, "a mapping {topic_metadata, message_count}")
+        meta = entry.get("topic_metadata", _MISSING)
+        if not isinstance(meta, dict):
+            raise _schema_error(path, f"{where}.topic_metadata", meta, "a mapping {name, type}")
+        _check_fields(path, meta, f"{where}.topic_metadata", _TOPIC_FIELDS)
+        if "message_count" not in entry:
+            raise _schema_error(path, f"{where}.message_count", _MISSING, "a message count")
+    return info
+
+
 def ros2_metadata(folder: Path) -> tuple[list[Path], dict[str, int], str]:
     """Storage files (in split order), declared counts per topic and compression mode of a
     ROS 2 bag folder, from its ``metadata.yaml``.
 
     Raises:
-        IngestError: the file is not valid YAML or lacks the keys every rosbag2 version has.
+        IngestError: the file is not valid YAML, lacks the keys every rosbag2 version has,
+            or a field has another type than rosbag2 writes (:func:`_check_metadata`).
     """
     from ruamel.yaml import YAML
 
     path = folder / "metadata.yaml"
     with library_errors(path, "not a rosbag2 metadata.yaml"):
-        info = YAML(typ="safe").load(path.read_text(encoding="utf-8"))[
-            "rosbag2_bagfile_information"
-        ]
+        doc = YAML(typ="safe").load(path.read_text(encoding="utf-8"))
+    info = _check_metadata(path, doc)
+    with library_errors(path, "not a rosbag2 metadata.yaml"):
         files = [folder / Path(str(p)).name for p in info["relative_file_paths"]]
         declared: dict[str, int] = {}
         counts = [

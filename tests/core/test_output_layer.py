@@ -96,7 +96,8 @@ def test_analyze_refuses_an_out_holding_a_users_stats_json(
     file is not overwritten and U is not marked."""
     user = _user_folder(tmp_path / "U", **{"stats.json": '{"mine": 1}'})
     argv = ["analyze", "--tables", str(study["tables"]), "--replay", str(study["replay"])]
-    assert main([*argv, "--out", str(user), "--no-progress"]) == 1
+    # issue 28: a refused output is a usage error
+    assert main([*argv, "--out", str(user), "--no-progress"]) == 2
     assert "not made by preshape" in capsys.readouterr().err
     assert _snapshot(user) == {"stats.json": '{"mine": 1}'}
 
@@ -253,7 +254,7 @@ def test_a_symlinked_parts_folder_is_not_followed_by_a_reingest(
     os.rename(parts, tmp_path / "parts.moved")
     parts.symlink_to(victim, target_is_directory=True)
     capsys.readouterr()
-    assert main(["ingest", str(logs), "--out", str(out), "--quiet"]) == 1
+    assert main(["ingest", str(logs), "--out", str(out), "--quiet"]) == 2  # refused: 2
     err = capsys.readouterr().err
     assert "symbolic link" in err
     assert "parts" in err
@@ -272,7 +273,7 @@ def test_a_symlink_inside_parts_is_neither_followed_nor_pruned(tmp_path: Path) -
     victim = _user_folder(tmp_path / "victim", **{"thesis.tex": "years"})
     link = out / ".ingest" / "parts" / "0000stale"
     link.symlink_to(victim, target_is_directory=True)
-    assert main(["ingest", str(logs), "--out", str(out), "--quiet"]) == 1
+    assert main(["ingest", str(logs), "--out", str(out), "--quiet"]) == 2  # refused: 2
     _prune_parts(out / ".ingest" / "parts", keep=set())
     assert link.is_symlink()
     assert _snapshot(victim) == {"thesis.tex": "years"}
@@ -384,11 +385,13 @@ def test_train_out_onto_a_fifo_or_a_users_file_is_refused(
     preshape did not make, is refused before the fit and leaves them as they were."""
     fifo = tmp_path / "hmm.json"
     os.mkfifo(fifo)
-    assert main(["train", "--tables", str(study["tables"]), "--out", str(fifo)]) == 1
+    # issue 28: a refused output is a usage error
+    assert main(["train", "--tables", str(study["tables"]), "--out", str(fifo)]) == 2
     assert "is a FIFO; refusing to write over it" in capsys.readouterr().err
     assert stat.S_ISFIFO(os.lstat(fifo).st_mode)
     mine = _user_folder(tmp_path / "models", **{"hmm.json": "my model"})
-    assert main(["train", "--tables", str(study["tables"]), "--out", str(mine / "hmm.json")]) == 1
+    argv = ["train", "--tables", str(study["tables"]), "--out", str(mine / "hmm.json")]
+    assert main(argv) == 2  # issue 28: a refused output is a usage error
     assert "preshape has no record of writing it" in capsys.readouterr().err
     assert (mine / "hmm.json").read_text() == "my model"
 
@@ -618,7 +621,8 @@ def test_an_ingest_killed_between_its_tables_leaves_tables_readers_refuse(
     model = tmp_path / "m.json"
     kit.hmm(kit.configurations()).save(model)
     replay = ["replay", "--all", "--tables", str(out), "--model", str(model)]
-    assert main([*replay, "--out", str(tmp_path / "run")]) == 2
+    # issue 28: incomplete tables are bad input content
+    assert main([*replay, "--out", str(tmp_path / "run")]) == 1
     assert f"{out}: incomplete" in capsys.readouterr().err
     assert main(["train", "--tables", str(out), "--out", str(tmp_path / "t" / "hmm.json")]) == 1
     assert f"{out}: incomplete" in capsys.readouterr().err

@@ -259,13 +259,13 @@ def test_ingest_refuses_an_out_holding_the_users_files_and_the_current_folder(
     user = _user_folder(tmp_path / "mine")
     logs = tmp_path / "logs"
     logs.mkdir()
-    assert main(["ingest", str(logs), "--out", str(user), "--quiet"]) == 1
+    assert main(["ingest", str(logs), "--out", str(user), "--quiet"]) == 2  # refused: 2
     err = capsys.readouterr().err
     assert "not made by preshape" in err
     assert "Traceback" not in err
     _untouched(user)
     monkeypatch.chdir(user)
-    assert main(["ingest", str(logs), "--out", ".", "--quiet"]) == 1
+    assert main(["ingest", str(logs), "--out", ".", "--quiet"]) == 2  # refused: 2
     assert "the current folder" in capsys.readouterr().err
     _untouched(user)
 
@@ -282,7 +282,7 @@ def test_a_second_ingest_into_one_out_refuses_with_a_message(
     capsys.readouterr()
     monkeypatch.setenv("PRESHAPE_LOCK_TIMEOUT", "0")
     with output_lock(lock_path(out), str(out)):  # the first ingest, still running
-        assert main(["ingest", str(logs), "--out", str(out), "--quiet"]) == 1
+        assert main(["ingest", str(logs), "--out", str(out), "--quiet"]) == 2  # refused: 2
     err = capsys.readouterr().err
     assert "being written by another preshape run" in err
     assert "Traceback" not in err
@@ -297,9 +297,10 @@ def test_analyze_and_report_refuse_an_out_holding_the_users_files(
     tables.mkdir()
     (tables / "trials.parquet").write_bytes(b"")
     common = ["--tables", str(tables), "--replay", str(tmp_path / "run"), "--out", str(user)]
-    assert main(["analyze", *common, "--no-progress"]) == 1
+    # issue 28: a refused output is a usage error
+    assert main(["analyze", *common, "--no-progress"]) == 2
     assert "not made by preshape" in capsys.readouterr().err
-    assert main(["report", *common]) == 1
+    assert main(["report", *common]) == 2  # issue 28: a refused output is a usage error
     assert "not made by preshape" in capsys.readouterr().err
     _untouched(user)
 
