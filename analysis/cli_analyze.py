@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from preshape.analysis.errors import AnalysisError
+from preshape.cli import check_inputs, input_path
 from preshape.io import OutputPathError, check_output_dir, output_dir, require_complete
 from preshape.text import for_terminal
 
@@ -17,18 +18,20 @@ __all__ = ["add_arguments", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``preshape analyze``."""
-    parser.add_argument("--tables", required=True, type=Path, help="ingested tables directory")
-    parser.add_argument("--replay", required=True, type=Path, help="replay run directory")
+    parser.add_argument("--tables", required=True, type=input_path, help="ingested tables folder")
+    parser.add_argument("--replay", required=True, type=input_path, help="replay run folder")
     parser.add_argument(
-        "--out", required=True, type=Path, help="report directory (reports/<study>)"
+        "--out",
+        required=True,
+        type=Path,
+        help="report folder to write stats.json and the CSVs into (make's reports/<study>)",
     )
     parser.add_argument(
         "--model",
-        type=Path,
+        type=input_path,
         default=None,
         help="the model file the replay used; its training report is folded into stats.json",
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,9 +39,14 @@ def run(args: argparse.Namespace) -> int:
     from preshape.analysis.analyze import analyze
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:  # before reading: a refused --out is a usage error (exit 2), named first
+        check_output_dir(args.out, "analysis-report", in_place=True)
+    except OutputPathError as exc:
+        print(f"preshape analyze: {for_terminal(str(exc))}", file=sys.stderr)
+        return 2
+    check_inputs(args)
     try:
         # only complete tables and a complete replay run are read (never a killed run's mix)
-        check_output_dir(args.out, "analysis-report", in_place=True)  # before reading
         require_complete(args.tables, "ingest-tables")
         require_complete(args.replay, "replay-run")
         # a folder preshape did not make is refused; two runs into one folder take turns; the
@@ -49,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
                 args.replay,
                 args.out,
                 model_path=args.model,
-                progress=not args.no_progress,
+                progress=not args.quiet,
             )
     except (AnalysisError, OutputPathError) as exc:
         print(f"preshape analyze: {for_terminal(str(exc))}", file=sys.stderr)

@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from pathlib import Path
 
+from preshape.cli import check_inputs, input_path
 from preshape.text import for_terminal
 
 __all__ = ["add_arguments", "run"]
@@ -21,7 +21,9 @@ _COLUMNS = ("trial_id", "phase", "subject", "task", "mode", "duration_s", "compl
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``preshape trials``."""
-    parser.add_argument("--tables", required=True, type=Path, help="ingested tables directory")
+    parser.add_argument(
+        "--tables", required=True, type=input_path, help="ingested tables folder (ingest's --out)"
+    )
     parser.add_argument(
         "--phase", default=None, help="comma-separated phases to list (train,test,compare)"
     )
@@ -44,9 +46,11 @@ def _cell(value: object) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Print the trials; exit 1 when the tables cannot be read."""
+    """Print the trials; exit 2 for a folder that does not exist, 1 when the tables in it
+    cannot be read."""
     import pyarrow.parquet as pq
 
+    check_inputs(args)
     path = args.tables / "trials.parquet"
     try:
         schema = pq.read_schema(path)

@@ -16,7 +16,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--study", required=True, help="study name in datasets/studies (paper, smoke) or a file"
     )
-    parser.add_argument("--out", required=True, help="output directory (replaced atomically)")
+    parser.add_argument(
+        "--out",
+        required=True,
+        help="log folder to write, replaced atomically (make's data/raw/<study>)",
+    )
     parser.add_argument(
         "--format",
         choices=["mcap", "bag", "ros2-sqlite", "ros2-mcap"],
@@ -54,7 +58,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="trials per lockstep batch (default: 64 sequentially, else 2 batches per worker)",
     )
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
             workers=args.workers,
             scheduler=args.scheduler,
             chunk_size=args.chunk_size,
-            progress_bar=not args.no_progress,
+            progress_bar=not args.quiet,
         )
     except DatasetError as exc:
         print(f"preshape synth: {exc}", file=sys.stderr)

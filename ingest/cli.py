@@ -3,9 +3,12 @@
 Prints a one-line summary, above it one line per log that was not read completely (status,
 trials, what went wrong) with the topics whose counts read differ from the counts declared or
 that carry quality flags; ``--verbose`` lists every log. The
-full report is ``<out>/ingest_report.parquet``. The exit code is 0 only when every log was
-ingested completely (1 otherwise, 2 for a bad topic map or a bad limit in the
-environment, e.g. ``PRESHAPE_MAX_CHUNK_BYTES=abc``). ``--workers N`` reads N logs at
+full report is ``<out>/ingest_report.parquet``. Exit codes (``preshape.cli``'s rule): 0 when
+every log was ingested completely; 1 when some log was not (the tables hold the others) or no
+log at all was found under the paths given (then nothing is written); 2, before anything is
+read or written, for a path that does not exist (a mistyped folder), a pattern matching
+nothing, a table folder that is refused, a bad topic map or a bad limit in the environment
+(e.g. ``PRESHAPE_MAX_CHUNK_BYTES=abc``). ``--workers N`` reads N logs at
 once in worker processes, ``--scheduler ADDR`` on an existing Dask cluster; the tables are the
 same whatever the executor and the worker count.
 """
@@ -13,7 +16,10 @@ same whatever the executor and the worker count.
 from __future__ import annotations
 
 import argparse
+import glob
+import os
 import sys
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from preshape.cli import worker_count
@@ -30,7 +36,11 @@ __all__ = ["add_arguments", "run"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``preshape ingest``."""
     parser.add_argument("paths", nargs="+", help="log files, folders (walked) or glob patterns")
-    parser.add_argument("--out", required=True, help="table folder, e.g. data/tables/<study>")
+    parser.add_argument(
+        "--out",
+        required=True,
+        help="table folder to write (trials, frames, ...; make's data/tables/<study>)",
+    )
     parser.add_argument(
         "--topic-map",
         default="default",
@@ -40,7 +50,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--study", default=None, help="study name for logs whose metadata names none"
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--verbose", action="store_true", help="one line per log, also the ok ones")
     parser.add_argument(
         "--executor",
@@ -63,13 +72,23 @@ def run(args: argparse.Namespace) -> int:
     from preshape.ingest.limits import check_environment
     from preshape.ingest.run import ingest_paths
     from preshape.ingest.topicmap import load_topic_map
+    from preshape.io import OutputPathError, check_output_dir
 
     try:  # bad options, the environment's limits among them, before any log is read
         check_environment()
         topic_map = load_topic_map(args.topic_map)
-    except IngestError as exc:
+        _check_paths(args.paths)
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise IngestError(f"{out}: cannot create the table folder (it is a file)")
+        check_output_dir(out, "ingest-tables", in_place=True)
+    except (IngestError, OutputPathError) as exc:
         print(f"preshape ingest: {for_terminal(str(exc))}", file=sys.stderr)
         return 2
+    found = _found_logs(args.paths)
+    if found is not None:  # no log at all: the tables would be empty, and train's error a riddle
+        print(f"preshape ingest: {for_terminal(found)}", file=sys.stderr)
+        return 1
     try:
         summary = ingest_paths(
             args.paths,
@@ -82,11 +101,44 @@ def run(args: argparse.Namespace) -> int:
             workers=args.workers,
             scheduler=args.scheduler,
         )
+    except OutputPathError as exc:  # the table folder refused (a link, a lock): a usage error
+        print(f"preshape ingest: {for_terminal(str(exc))}", file=sys.stderr)
+        return 2
     except IngestError as exc:
         print(f"preshape ingest: {for_terminal(str(exc))}", file=sys.stderr)
         return 1
     _print_summary(summary, topic_map.name, verbose=args.verbose)
     return 0 if summary.all_ingested else 1
+
+
+def _check_paths(paths: list[str]) -> None:
+    """Every path given exists, and every pattern matches something (a usage error if not).
+
+    Raises:
+        IngestError: naming the paths that name nothing.
+    """
+    missing = [
+        p for p in paths
+        if not os.path.lexists(p) and not (glob.has_magic(p) and glob.glob(p))
+    ]  # fmt: skip
+    if missing:
+        what = "no file or folder matches" if len(missing) == 1 else "no files or folders match"
+        raise IngestError(f"{what} {', '.join(map(repr, missing))} (nothing was read or written)")
+
+
+def _found_logs(paths: list[str]) -> str | None:
+    """``None`` when the paths hold at least one log, else why not (what was found instead)."""
+    from preshape.ingest.detect import discover
+
+    sources, problems = discover(list(paths))
+    if sources:
+        return None
+    shown = "; ".join(p.message for p in problems[:5])
+    more = f"; and {len(problems) - 5} more" if len(problems) > 5 else ""
+    return (
+        f"no logs found under {', '.join(paths)} (MCAP, rosbag 1, rosbag 2 sqlite3 / MCAP "
+        f"folders){': ' + shown + more if problems else ''}; nothing was written"
+    )
 
 
 def _log_line(f: FileOutcome, status: str, cached: bool) -> str:

@@ -23,11 +23,17 @@ from typing import Any
 
 import numpy as np
 
+from preshape.cli import check_inputs, input_path
 from preshape.model.errors import ModelError
 from preshape.model.hmm import GaussianHMM
 from preshape.text import for_terminal
 
 __all__ = ["AGREEMENT_TOL", "add_arguments", "compare_models", "run", "train"]
+
+
+class _UsageError(ModelError):
+    """A command-line value the tables contradict (``--holdout-subject`` of no subject): exit 2."""
+
 
 #: Largest absolute parameter difference at which a trained and a recorded model "agree".
 AGREEMENT_TOL = 1e-6
@@ -35,8 +41,16 @@ AGREEMENT_TOL = 1e-6
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``preshape train``."""
-    parser.add_argument("--tables", required=True, type=Path, help="ingested tables directory")
-    parser.add_argument("--out", required=True, type=Path, help="model file to write (hmm.json)")
+    parser.add_argument(
+        "--tables", required=True, type=input_path, help="ingested tables folder (ingest's --out)"
+    )
+    parser.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="model file to write, with its training report beside it (make's "
+        "data/models/<study>/hmm.json)",
+    )
     parser.add_argument(
         "--holdout-subject", default=None, help="leave this subject's training trials out"
     )
@@ -51,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--recorded",
-        type=Path,
+        type=input_path,
         default=None,
         help="the model the logs were recorded with (the raw directory's hmm.json), to compare",
     )
@@ -163,7 +177,7 @@ def train(
     train_trials = trials[trials["phase"] == "train"]
     if holdout_subject is not None:
         if holdout_subject not in set(trials["subject"]):
-            raise ModelError(
+            raise _UsageError(
                 f"{trials_path}: --holdout-subject {holdout_subject!r} is not a subject of the "
                 f"study ({sorted(set(trials['subject']))})"
             )
@@ -253,13 +267,21 @@ def train(
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``preshape train``; print a one-line summary."""
-    from preshape.io import OutputPathError, require_complete
+    """Run ``preshape train``; print a one-line summary. Exit 2 for a usage error (an output
+    refused, an input that does not exist, a ``--holdout-subject`` of no subject), 1 when the
+    tables cannot give a model (``preshape.cli``'s rule)."""
+    from preshape.io import OutputPathError, check_output_file, require_complete
 
+    try:  # before anything is read: a FIFO, a folder or a user's file is never written over
+        check_output_file(args.out)
+        check_output_file(args.out.with_name(args.out.stem + ".train.json"))
+    except OutputPathError as exc:
+        print(f"preshape train: {for_terminal(str(exc))}", file=sys.stderr)
+        return 2
+    check_inputs(args)
     try:
-        try:  # tables a killed or unfinished ingest left are refused, not read (a missing
-            if args.tables.is_dir():  # folder is named by train, with the file it looked for)
-                require_complete(args.tables, "ingest-tables")
+        try:  # tables a killed or unfinished ingest left are refused, not read
+            require_complete(args.tables, "ingest-tables")
         except OutputPathError as exc:
             raise ModelError(str(exc)) from None
         report = train(
@@ -273,7 +295,7 @@ def run(args: argparse.Namespace) -> int:
         )
     except ModelError as exc:
         print(f"preshape train: {for_terminal(str(exc))}", file=sys.stderr)
-        return 1
+        return 2 if isinstance(exc, _UsageError) else 1
     frames = ", ".join(
         f"{n}={k}" for n, k in zip(report["names"], report["n_train_frames"], strict=True)
     )

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from preshape.cli import positive_int, worker_count
+from preshape.cli import check_inputs, input_path, positive_int, worker_count
 from preshape.executors import EXECUTORS, executor_options
 from preshape.io import (
     OutputPathError,
@@ -38,7 +38,7 @@ from preshape.io import (
     require_complete,
     safe_component,
 )
-from preshape.replay.errors import ReplayError
+from preshape.replay.errors import ReplayError, ReplayUsageError
 from preshape.replay.executors import EngineFactory
 from preshape.replay.resample import MASTER_ESTIMATORS
 from preshape.replay.types import DECODERS, MAX_SCALE, SCALING_MODES, EngineConfig, TrialResult
@@ -49,7 +49,7 @@ if TYPE_CHECKING:
     from preshape.replay.tables_io import TableTrial
     from preshape.replay.types import OpenLoopTrial
 
-__all__ = ["add_arguments", "detection_summary", "run"]
+__all__ = ["DEFAULT_STUDY", "add_arguments", "detection_summary", "run"]
 
 #: command-line overrides → EngineConfig fields (any of them makes the replay counterfactual)
 _CONFIG_OVERRIDES = {
@@ -62,6 +62,8 @@ _CONFIG_OVERRIDES = {
     "scaling_mode": "scaling_mode",
     "wmra_table": "wmra_table",
 }
+#: the study whose make layout gives the default folders (the Makefile's STUDY)
+DEFAULT_STUDY = "paper"
 #: the kind of output a replay run folder is (``preshape.io`` manifest)
 _RUN_KIND = "replay-run"
 #: largest --s-up / --s-down accepted (the paper's s_up is 3)
@@ -74,9 +76,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``preshape replay``."""
     parser.add_argument("trial_id", nargs="?", help="replay this one trial (else --all)")
     parser.add_argument("--all", action="store_true", help="replay every trial of the tables")
-    parser.add_argument("--tables", required=True, type=Path, help="ingested tables directory")
-    parser.add_argument("--model", required=True, type=Path, help="the HMM (hmm.json)")
-    parser.add_argument("--out", required=True, type=Path, help="run directory to write")
+    parser.add_argument(
+        "--tables",
+        type=input_path,
+        default=None,
+        help="ingested tables folder (default: make's data/tables/<study>)",
+    )
+    parser.add_argument(
+        "--model",
+        type=input_path,
+        default=None,
+        help="the HMM (default: make's data/models/<study>/hmm.json)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="run folder to write (run.json, frames, figure); needed with --all; default for "
+        "one trial reports/<study>/trials/<trial>, closed loop reports/<study>/whatif/<trial>",
+    )
     parser.add_argument(
         "--executor",
         choices=EXECUTORS,
@@ -117,7 +135,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     # issue 13: the closed-loop "what if", the toggle of recordings without one, the figure
     parser.add_argument(
-        "--study", default=None, help="closed loop: the trial's study (name or file)"
+        "--study",
+        default=None,
+        help=f"the study (name or file; default {DEFAULT_STUDY}): names the default folders "
+        "and, closed loop, the trial's study (default: the one the tables name)",
     )
     parser.add_argument(
         "--assist-toggle",
@@ -156,7 +177,9 @@ def _load_model(path: Path, transmat_diag: float | None) -> GaussianHMM:
             return hmm
         n = hmm.n_states
         if not 0.0 < transmat_diag < 1.0:
-            raise ReplayError(f"--transmat-diag: expected a value in (0, 1), got {transmat_diag}")
+            raise ReplayUsageError(
+                f"--transmat-diag: expected a value in (0, 1), got {transmat_diag}"
+            )
         A = np.full((n, n), (1.0 - transmat_diag) / (n - 1))
         np.fill_diagonal(A, transmat_diag)
         # eq. 6 generalised: a on the diagonal, (1 - a)/(N - 1) elsewhere; emissions kept
@@ -174,11 +197,11 @@ def _scene_configurations(scene: str | None) -> GraspConfigurations | None:
     try:
         from preshape.datasets import load_scene
     except ImportError as exc:  # the composition root's optional dependency
-        raise ReplayError(f"--scene needs the datasets package ({exc})") from None
+        raise ReplayUsageError(f"--scene needs the datasets package ({exc})") from None
     try:
         return load_scene(scene).configurations
     except Exception as exc:
-        raise ReplayError(f"--scene {scene}: {exc}") from None
+        raise ReplayUsageError(f"--scene {scene}: {exc}") from None
 
 
 def _check_names(hmm: GaussianHMM, conf: GraspConfigurations, where: str) -> None:
@@ -205,18 +228,20 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
         value = out.get(name)
         if value is not None and not (math.isfinite(value) and 0.0 < value <= _MAX_SCALE):
             flag = "--" + name.replace("_", "-")
-            raise ReplayError(f"{flag}: expected a factor in (0, {_MAX_SCALE:g}], got {value}")
+            raise ReplayUsageError(f"{flag}: expected a factor in (0, {_MAX_SCALE:g}], got {value}")
     s_up = out.get("s_up", EngineConfig.s_up)
     s_down = out.get("s_down", EngineConfig.s_down)
     if s_down > s_up:
         # eq. 12 scales up along the intended direction and down across it
-        raise ReplayError(f"--s-down {s_down} is above --s-up {s_up}: eq. 12 needs s_down <= s_up")
+        raise ReplayUsageError(
+            f"--s-down {s_down} is above --s-up {s_up}: eq. 12 needs s_down <= s_up"
+        )
     window = out.get("window")
     if window is not None and not 1 <= window <= _MAX_WINDOW:
-        raise ReplayError(f"--window: expected an integer in [1, {_MAX_WINDOW}], got {window}")
+        raise ReplayUsageError(f"--window: expected an integer in [1, {_MAX_WINDOW}], got {window}")
     threshold = out.get("filter_threshold")
     if threshold is not None and not (math.isfinite(threshold) and 0.0 < threshold <= 1.0):
-        raise ReplayError(f"--threshold: expected a probability in (0, 1], got {threshold}")
+        raise ReplayUsageError(f"--threshold: expected a probability in (0, 1], got {threshold}")
     return out
 
 
@@ -358,7 +383,7 @@ def _write_mcap(
     try:
         from preshape.datasets.recording.foxglove import write_replay_mcap
     except ImportError as exc:
-        raise ReplayError(f"--out-mcap needs datasets.recording ({exc})") from None
+        raise ReplayUsageError(f"--out-mcap needs datasets.recording ({exc})") from None
     from preshape.replay.omni import MASTER_TO_WMRA
 
     f = res.frames
@@ -372,6 +397,8 @@ def _write_mcap(
             "config": json.dumps(config.to_dict(), sort_keys=True),
         }
     }
+    if tt.info.get("assist_toggle") is not None:  # --assist-toggle: the input was changed
+        meta["replay"]["assist_toggle"] = str(tt.info["assist_toggle"])
     try:
         with atomic_path(path, suffix=".mcap") as tmp:  # refuses a FIFO, a device, a user's file
             write_replay_mcap(
@@ -406,11 +433,60 @@ def _mcap_path(out: Path, mcap: Path) -> Path:
     base = out.resolve()
     target = (base / mcap).resolve()
     if target != base and base not in target.parents:
-        raise ReplayError(f"--out-mcap {mcap}: a relative path must stay inside --out {out}")
+        raise ReplayUsageError(f"--out-mcap {mcap}: a relative path must stay inside --out {out}")
     return target
 
 
 # ---- the command ------------------------------------------------------------------------------
+
+
+def study_name(study: str | None) -> str:
+    """The study that names make's folders: ``--study`` (a file by its stem) or the default."""
+    ref = study or DEFAULT_STUDY
+    return Path(ref).stem if ref.endswith(".toml") else ref
+
+
+def whatif_name(trial_id: str, args: argparse.Namespace) -> str:
+    """The default what-if folder's name: the trial and its changes (``S03-compare-002_s_up-5``),
+    so what-ifs of one trial with different changes do not replace each other."""
+    parts = [f"{k}-{v:g}" if isinstance(v, float) else f"{k}-{v}" for k, v in
+             sorted(_overrides(args).items())]  # fmt: skip
+    if args.transmat_diag is not None:
+        parts.append(f"transmat_diag-{args.transmat_diag:g}")
+    if args.assist_toggle is not None:
+        parts.append(f"toggle-{args.assist_toggle}")
+    name = "_".join([trial_id, *parts])
+    return "".join(c if c.isalnum() or c in "._-" else "-" for c in name)
+
+
+def _layout_defaults(args: argparse.Namespace) -> None:
+    """``--tables``, ``--model`` and (one trial) ``--out`` from make's layout when not given:
+    ``data/tables/<study>``, ``data/models/<study>/hmm.json``, ``reports/<study>/trials/<trial>``
+    (closed loop: ``reports/<study>/whatif/<trial>_<changes>``).
+
+    Raises:
+        ReplayUsageError: a default input that does not exist, or ``--all`` without ``--out``.
+    """
+    study = study_name(args.study)
+    for option, attr, path in (
+        ("--tables", "tables", Path("data") / "tables" / study),
+        ("--model", "model", Path("data") / "models" / study / "hmm.json"),
+    ):
+        if getattr(args, attr) is not None:
+            continue
+        if not path.exists():
+            raise ReplayUsageError(
+                f"{option} not given and its default {path} (make's layout for study "
+                f"{study!r}) does not exist: give {option}, --study, or run make first"
+            )
+        setattr(args, attr, path)
+    if args.out is None:
+        if args.all:
+            raise ReplayUsageError("--all needs --out (the run folder to write)")
+        if args.mode == "closed-loop":
+            args.out = Path("reports") / study / "whatif" / whatif_name(args.trial_id, args)
+        else:
+            args.out = Path("reports") / study / "trials" / safe_component(args.trial_id)
 
 
 def _meta(
@@ -442,6 +518,8 @@ def _meta(
         "scene": args.scene,
         "study": studies[0] if len(studies) == 1 else studies,
         "trial_ids": [args.trial_id] if args.trial_id else None,
+        # issue 28: a run with its toggle set says so (absent otherwise: bytes unchanged)
+        **({"assist_toggle": args.assist_toggle} if args.assist_toggle is not None else {}),
     }
 
 
@@ -455,7 +533,7 @@ def _mode_after_estimation(args: argparse.Namespace, mode: str, changed_logged: 
     if not changed_logged:
         return mode
     if args.mode == "fidelity":
-        raise ReplayError(
+        raise ReplayUsageError(
             f"--master-estimator {args.master_estimator} changes the logged master input of "
             "trials with a logged arm, which makes the replay counterfactual; drop --mode fidelity"
         )
@@ -470,30 +548,44 @@ def _replay(args: argparse.Namespace) -> int:
     from preshape.replay.tables_io import load_trials
 
     if bool(args.trial_id) == bool(args.all):
-        raise ReplayError("give either a TRIAL_ID or --all")
+        raise ReplayUsageError("give either a TRIAL_ID or --all")
+    _layout_defaults(args)
     # before the replay: a folder preshape did not make (or of another kind: an ingest's
     # tables) is refused, and so are tables a killed or unfinished ingest left
     check_output_dir(args.out, _RUN_KIND)
     if args.out_mcap is not None and not args.trial_id:
-        raise ReplayError("--out-mcap is for one trial (TRIAL_ID)")
+        raise ReplayUsageError("--out-mcap is for one trial (TRIAL_ID)")
     if args.out_mcap is not None:  # relative: inside --out (issue 13)
         args.out_mcap = _mcap_path(args.out, args.out_mcap)
         if _inside(args.out, args.out_mcap) is None:  # before the replay: a FIFO, a device,
             check_output_file(args.out_mcap)  # a user's file is refused, never written over
+    check_inputs(args)  # after the outputs: a refused --out is named first
     if args.mode == "closed-loop" and not args.trial_id:
-        raise ReplayError("--mode closed-loop is for one trial (TRIAL_ID)")
+        raise ReplayUsageError("--mode closed-loop is for one trial (TRIAL_ID)")
+    if args.mode == "closed-loop" and args.out_mcap is not None:
+        raise ReplayUsageError(
+            "--out-mcap is written by open-loop replays; drop --mode closed-loop"
+        )
+    if args.mode == "closed-loop" and args.assist_toggle is not None:
+        raise ReplayUsageError(
+            "--assist-toggle sets a recording's toggle; a re-simulated operator toggles the "
+            "assistance itself (drop one of --assist-toggle, --mode closed-loop)"
+        )
     overrides = _overrides(args)  # checked before anything is loaded
     hmm = _load_model(args.model, args.transmat_diag)
     counterfactual = bool(overrides) or args.transmat_diag is not None
     if args.mode == "fidelity" and counterfactual:
-        raise ReplayError(
+        raise ReplayUsageError(
             "parameter overrides make the replay counterfactual; drop --mode fidelity"
         )
     mode = "counterfactual" if counterfactual else (args.mode or "fidelity")
     if args.mode == "closed-loop":
         mode = "closed-loop"
     phases = [p.strip() for p in args.phase.split(",")] if args.phase else None
-    require_complete(args.tables, "ingest-tables")  # never a killed or unfinished ingest's
+    try:  # never a killed or unfinished ingest's tables (their content: exit 1)
+        require_complete(args.tables, "ingest-tables")
+    except OutputPathError as exc:
+        raise ReplayError(str(exc)) from None
     if args.all:
         return _replay_all(args, hmm, overrides, mode, phases)
     trials = load_trials(
@@ -514,7 +606,7 @@ def _replay(args: argparse.Namespace) -> int:
         from preshape.replay.cli_whatif import with_assist_toggle
 
         if args.mode == "fidelity":
-            raise ReplayError("--assist-toggle changes the logged input; drop --mode fidelity")
+            raise ReplayUsageError("--assist-toggle changes the logged input; drop --mode fidelity")
         trials = [with_assist_toggle(tt, args.assist_toggle) for tt in trials]
         mode = "closed-loop" if args.mode == "closed-loop" else "counterfactual"
     groups = _groups(trials)
@@ -611,7 +703,7 @@ def _replay_all(
     mode = _mode_after_estimation(args, mode, changes_logged)
     if args.assist_toggle is not None:
         if args.mode == "fidelity":
-            raise ReplayError("--assist-toggle changes the logged input; drop --mode fidelity")
+            raise ReplayUsageError("--assist-toggle changes the logged input; drop --mode fidelity")
         mode = "counterfactual"
     groups: dict[tuple[str, float], tuple[GraspConfigurations, float, list[str]]] = {}
     for p in planned:
@@ -688,9 +780,14 @@ def _replay_all(
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``preshape replay``; errors are reported on one line (exit code 2)."""
+    """Run ``preshape replay``; an error is reported on one line: exit 2 for a usage error
+    (:class:`ReplayUsageError`, an output folder refused), 1 for inputs the replay cannot use
+    or a failed trial (``preshape.cli``'s rule)."""
     try:
         return _replay(args)
-    except (ReplayError, OutputPathError) as exc:
+    except (ReplayUsageError, OutputPathError) as exc:
         print(f"preshape replay: {for_terminal(str(exc))}", file=sys.stderr)
         return 2
+    except ReplayError as exc:
+        print(f"preshape replay: {for_terminal(str(exc))}", file=sys.stderr)
+        return 1

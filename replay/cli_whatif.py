@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from preshape.replay.errors import ReplayError
+from preshape.replay.errors import ReplayError, ReplayUsageError
 from preshape.replay.types import ClosedLoopTrial, EngineConfig, TrialResult
 from preshape.text import for_terminal
 
@@ -41,6 +41,7 @@ if TYPE_CHECKING:
 __all__ = [
     "HUMAN_RECORDING",
     "closed_loop_replay",
+    "describe_changes",
     "figure_options",
     "parse_toggle",
     "trial_study",
@@ -76,14 +77,14 @@ def parse_toggle(spec: str) -> list[tuple[float, float]]:
     for part in text.split(","):
         m = _INTERVAL.match(part)
         if not m:
-            raise ReplayError(
+            raise ReplayUsageError(
                 f"--assist-toggle {spec!r}: {part!r} is not an interval T0-T1 in seconds "
                 "(expected on, off, or e.g. 2-10,15-)"
             )
         t0 = float(m.group(1))
         t1 = float(m.group(2)) if m.group(2) is not None else float("inf")
         if not t1 > t0:
-            raise ReplayError(f"--assist-toggle {spec!r}: {part!r} ends before it starts")
+            raise ReplayUsageError(f"--assist-toggle {spec!r}: {part!r} ends before it starts")
         out.append((t0, t1))
     return out
 
@@ -117,20 +118,20 @@ def trial_study(tt: TableTrial, study_ref: str | None = None) -> Study:
     info = tt.info
     seed = info.get("seed")
     if seed is None or (isinstance(seed, float) and not np.isfinite(seed)):
-        raise ReplayError(f"trial {tt.trial.trial_id!r} {HUMAN_RECORDING}")
+        raise ReplayUsageError(f"trial {tt.trial.trial_id!r} {HUMAN_RECORDING}")
     ref = study_ref or info.get("study")
     if not ref:
-        raise ReplayError(
+        raise ReplayUsageError(
             f"trial {tt.trial.trial_id!r}: the tables name no study; pass --study FILE"
         )
     try:
         from preshape.datasets import load_study
     except ImportError as exc:  # the composition root's optional dependency
-        raise ReplayError(f"--mode closed-loop needs the datasets package ({exc})") from None
+        raise ReplayUsageError(f"--mode closed-loop needs the datasets package ({exc})") from None
     try:
         study = load_study(str(ref), bundled=not study_ref)
     except Exception as exc:
-        raise ReplayError(
+        raise ReplayUsageError(
             f"trial {tt.trial.trial_id!r}: its study {ref!r} cannot be loaded ({exc}); pass "
             "--study FILE"
         ) from None
@@ -147,7 +148,7 @@ def _check_reproduces(tt: TableTrial, study: Study, q0: np.ndarray, spec: Any) -
         ("change_to", info.get("change_to") or None, spec.change_to),
     ):
         if logged != mine:
-            raise ReplayError(
+            raise ReplayUsageError(
                 f"trial {tid!r}: study {study.name!r} (seed {study.seed}) has {key} {mine!r}, "
                 f"the log {logged!r}; it is not the study this trial was generated from "
                 "(pass --study FILE)"
@@ -155,7 +156,7 @@ def _check_reproduces(tt: TableTrial, study: Study, q0: np.ndarray, spec: Any) -
     logged_q0 = np.asarray(tt.trial.q0, dtype=np.float64)
     if not np.allclose(logged_q0, q0, rtol=0.0, atol=1e-6):
         gap = float(np.max(np.abs(logged_q0 - q0)))
-        raise ReplayError(
+        raise ReplayUsageError(
             f"trial {tid!r}: study {study.name!r} gives a start pose {gap:.3g} rad from the "
             "logged one; the study file has changed since the log was made (pass --study with "
             "the file it was generated from)"
@@ -175,7 +176,7 @@ def _closed_loop(
     prep = prepare(study)
     spec = next((s for s in prep.specs if s.trial_id == tt.trial.trial_id), None)
     if spec is None:
-        raise ReplayError(
+        raise ReplayUsageError(
             f"trial {tt.trial.trial_id!r} is not in study {study.name!r} (seed {study.seed})"
         )
     _check_reproduces(tt, study, prep.q0[spec.trial_id], spec)
@@ -192,10 +193,19 @@ def _closed_loop(
     return result, float(study.tolerance_deg)
 
 
-def _changes(args: argparse.Namespace, overrides: dict[str, Any]) -> str:
-    parts = [f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in overrides.items()]
+def _value(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def describe_changes(args: argparse.Namespace, overrides: dict[str, Any]) -> str:
+    """The what-if's changes, each with the paper's value: ``s_up = 5 (paper 3), window = 50
+    (paper 100)``; ``A_ii`` for ``--transmat-diag``, and a set assistance toggle."""
+    base = EngineConfig()
+    parts = [f"{k} = {_value(v)} (paper {_value(getattr(base, k))})" for k, v in overrides.items()]
     if getattr(args, "transmat_diag", None) is not None:
-        parts.append(f"A_ii = {args.transmat_diag:g}")
+        parts.append(f"A_ii = {args.transmat_diag:g} (paper: the model's)")
+    if getattr(args, "assist_toggle", None) is not None:
+        parts.append(f"assistance toggle {args.assist_toggle}")
     return ", ".join(parts) or "no parameter changed"
 
 
@@ -228,7 +238,7 @@ def closed_loop_replay(
     )[0]
     new_config = dataclasses.replace(config, max_duration_s=study.max_duration_s)
     new, tolerance = _closed_loop(tt, study, hmm, new_config)
-    changes = _changes(args, overrides)
+    changes = describe_changes(args, overrides)
     meta = {**meta, "replay_mode": "closed-loop", "study_seed": study.seed, "changes": changes}
     tid = tt.trial.trial_id
 
@@ -248,9 +258,9 @@ def closed_loop_replay(
             tolerance_deg=tolerance,
             wmra_table=config.wmra_table,
             compare=new,
-            compare_label=f"closed loop, {changes}",
-            title=f"{tid} — logged run (solid) and its operator re-simulated closed loop\nwith "
-            f"{changes} (dashed)",
+            compare_label="re-simulated",
+            title=f"{tid} — logged run (solid) and its operator re-simulated closed loop "
+            f"(dashed)\nchanged: {changes}",
             mark="simulated subject",
         )
 

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from preshape.arrow import to_numpy
 from preshape.model import GraspConfigurations, ModelError, quat_to_matrix
 from preshape.parquet import read_trial_rows
-from preshape.replay.errors import ReplayError
+from preshape.replay.errors import ReplayError, ReplayUsageError
 from preshape.replay.types import LoggedTrial, OpenLoopTrial
 
 if TYPE_CHECKING:
@@ -225,7 +225,7 @@ def plan_trials(
         selected = list(trial_ids)
         for tid in selected:
             if tid not in by_id:
-                raise ReplayError(unknown_trial(tid, list(by_id), tables_dir))
+                raise ReplayUsageError(unknown_trial(tid, list(by_id), tables_dir))
     if phases is not None:
         allowed = set(phases)
         selected = [tid for tid in selected if by_id[tid]["phase"] in allowed]
@@ -236,7 +236,7 @@ def plan_trials(
     for tid in selected:
         conf = configurations if configurations is not None else confs.get(tid)
         if conf is None:
-            raise ReplayError(
+            raise ReplayUsageError(
                 f"{Path(tables_dir) / 'configurations.parquet'}: no grasp configurations for "
                 f"trial {tid!r}; give a scene (--scene NAME)"
             )

@@ -8,13 +8,15 @@ Examples::
     preshape sweep SWEEP.toml --status                                 # progress, no run
     preshape sweep SWEEP.toml --report-only                            # figures from what is done
 
-Results go to ``data/sweeps/<name>/`` (``--out``), the report to ``reports/sweeps/<name>/``
+The runs (every finished (point, trial) row) go to ``data/sweeps/<name>/`` (``--out``, the
+command's primary output as in every command), the report to ``reports/sweeps/<name>/``
 (``--report-dir``). Re-running the same command resumes: finished (point, trial) rows are kept.
 The client prepares everything once (the study's HMM, start poses) and ships a small context;
 workers of an existing cluster (``--scheduler``, e.g. started by dask-jobqueue on SLURM) need the
 same installation of this project and, for open-loop sweeps, the tables at the same path.
-Exit code: 0 when every trial succeeded, 1 when some failed (recorded, see ``--status``), 2 on
-invalid input.
+Exit code (``preshape.cli``'s rule): 0 when every trial succeeded, 1 when some failed
+(recorded, see ``--status``), 2 on a usage error (a sweep file that does not exist or is
+wrong, a refused output folder).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from preshape.cli import worker_count
+from preshape.cli import check_inputs, input_path, worker_count
 from preshape.executors import EXECUTORS
 from preshape.sweeps.errors import SweepError
 from preshape.sweeps.results import sweep_status
@@ -63,15 +65,19 @@ def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``preshape sweep``."""
-    parser.add_argument("sweep", type=Path, help="the sweep file (TOML)")
+    parser.add_argument("sweep", type=input_path, help="the sweep file (TOML)")
     parser.add_argument(
-        "--out", type=Path, default=None, help="results directory (default data/sweeps/<name>)"
+        "--out",
+        type=Path,
+        default=None,
+        help="runs folder: every finished (point, trial) row, resumable "
+        "(default data/sweeps/<name>)",
     )
     parser.add_argument(
         "--report-dir",
         type=Path,
         default=None,
-        help="report directory (default reports/sweeps/<name>)",
+        help="report folder: report.md, figures, tables (default reports/sweeps/<name>)",
     )
     add_executor_arguments(parser)
     parser.add_argument(
@@ -84,7 +90,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--retry-failed", action="store_true", help="redo the tasks that recorded failed trials"
     )
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def _report(out: Path, report_dir: Path) -> str:
@@ -109,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
     from preshape.sweeps.runner import prepare, run_sweep
 
     prog = "preshape sweep"
+    check_inputs(args)
     try:
         spec = load_sweep(args.sweep, population_fields=population_fields())
         out = args.out or Path("data") / "sweeps" / spec.name
@@ -135,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
                 scheduler=args.scheduler,
                 stop_after=args.stop_after,
                 retry_failed=args.retry_failed,
-                progress=not args.no_progress,
+                progress=not args.quiet,
             )
         status = sweep_status(out)
         print(summary.summary(spec.name))

@@ -7,12 +7,18 @@ Examples::
     preshape sensitivity FILE --status                                   # progress, no run
 
 The runs (one sweep-results row per pair of trials of every sample) go to
-``data/sensitivity/<name>[-sobol]/`` (``--runs``) and resume there: re-running the same command
-keeps the finished samples. When every sample is done, the report is written to
-``reports/sensitivity/<name>[-sobol]/`` (``--out``): ``samples.parquet``, ``indices.csv``,
-``summary.json``, ``report.md``, ``report.html`` and ``figures/``
-(:mod:`preshape.sweeps.sensitivity_report`). Exit code: 0 when the report was written, 1 when
-samples failed or the run stopped early (resumable), 2 on invalid input.
+``data/sensitivity/<name>[-sobol]/`` (``--out``, the primary output as in ``preshape sweep``)
+and resume there: re-running the same command keeps the finished samples. When every sample is
+done, the report is written to ``reports/sensitivity/<name>[-sobol]/`` (``--report-dir``):
+``samples.parquet``, ``indices.csv``, ``summary.json``, ``report.md``, ``report.html`` and
+``figures/`` (:mod:`preshape.sweeps.sensitivity_report`). Exit code (``preshape.cli``'s rule):
+0 when the report was written, 1 when samples failed or the run stopped early (resumable), 2 on
+a usage error (a prior file that does not exist or is wrong, a refused output folder).
+
+Until this release ``--runs`` named the runs folder and ``--out`` the report folder. The old
+spelling keeps working for one release, with a deprecation message on stderr: ``--runs R`` is
+``--out R``, and beside it an ``--out`` keeps its old meaning (the report folder); an ``--out``
+alone that names an existing sensitivity report folder is taken as ``--report-dir`` too.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from preshape.cli import Deprecated, check_inputs, input_path
 from preshape.sweeps.cli import add_executor_arguments
 from preshape.sweeps.errors import SweepError
 
@@ -34,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``preshape sensitivity``."""
     parser.add_argument(
         "priors",
-        type=Path,
+        type=input_path,
         nargs="?",
         default=DEFAULT_FILE,
         help=f"the prior file (TOML; default {DEFAULT_FILE})",
@@ -46,13 +53,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="override the file's method (morris screening, or Sobol S1/ST)",
     )
     parser.add_argument(
-        "--runs", type=Path, default=None, help="runs directory (default data/sensitivity/<name>)"
-    )
-    parser.add_argument(
         "--out",
         type=Path,
         default=None,
-        help="report directory (default reports/sensitivity/<name>)",
+        help="runs folder: a sweep-results row per pair of trials of every sample, resumable "
+        "(default data/sensitivity/<name>)",
+    )
+    parser.add_argument(
+        "--report-dir",
+        type=Path,
+        default=None,
+        help="report folder: samples.parquet, indices.csv, summary.json, report.md/.html, "
+        "figures/ (default reports/sensitivity/<name>)",
+    )
+    parser.add_argument(
+        "--runs", action=Deprecated, type=Path, default=None, dest="old_runs", use="--out"
     )
     add_executor_arguments(parser)
     parser.add_argument(
@@ -61,7 +76,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--retry-failed", action="store_true", help="redo the samples that recorded failures"
     )
-    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,13 +90,13 @@ def run(args: argparse.Namespace) -> int:
     from preshape.sweeps.sensitivity_report import write_sensitivity_report
 
     prog = "preshape sensitivity"
+    check_inputs(args)
     try:
         spec = load_sensitivity(args.priors)
         if args.method is not None:
             spec = spec.with_method(args.method)
         name = spec.name if spec.method == "morris" else f"{spec.name}-{spec.method}"
-        runs = args.runs or Path("data") / "sensitivity" / name
-        out = args.out or Path("reports") / "sensitivity" / name
+        runs, out = _folders(args, name)
         if args.status:
             print(sweep_status(runs).summary())
             return 0
@@ -114,6 +128,46 @@ def run(args: argparse.Namespace) -> int:
     return 1 if status.trials_failed else 0
 
 
+def _folders(args: argparse.Namespace, name: str) -> tuple[Path, Path]:
+    """(runs folder, report folder) from ``--out`` and ``--report-dir``, or from the old
+    spelling (``--runs R [--out REPORT]``, an ``--out`` that is a report folder), said on
+    stderr.
+
+    Raises:
+        SweepError: the old and the new spelling of the report folder together.
+    """
+    from preshape.io import read_manifest
+
+    runs = Path("data") / "sensitivity" / name
+    report = Path("reports") / "sensitivity" / name
+    old = "preshape sensitivity: --out is now the runs folder and --report-dir the report"
+    if args.old_runs is not None:  # the old spelling: --runs RUNS [--out REPORT]
+        if args.out is not None and args.report_dir is not None:
+            raise SweepError(
+                "give --out RUNS --report-dir REPORT, or the old --runs RUNS --out REPORT"
+            )
+        if args.out is not None:
+            print(
+                f"{old} folder; with the old --runs, --out is read as the report folder",
+                file=sys.stderr,
+            )
+        return args.old_runs, args.report_dir or args.out or report
+    if args.out is not None and args.report_dir is None:
+        try:
+            manifest = read_manifest(args.out)
+        except OSError:
+            manifest = None
+        except ValueError:  # a damaged manifest is the output layer's to name, below
+            manifest = None
+        if manifest is not None and manifest.kind == "sensitivity-report":
+            print(
+                f"{old} folder; {args.out} is a report folder: taken as --report-dir",
+                file=sys.stderr,
+            )
+            return runs, args.out
+    return args.out or runs, args.report_dir or report
+
+
 def _run(args: argparse.Namespace, spec: Any, runs: Path, name: str) -> tuple[Any, Any]:
     """Plan the samples and run them in ``runs`` (held by the caller's output folder)."""
     from preshape.sweeps.sensitivity import plan_sensitivity, run_sensitivity
@@ -132,6 +186,6 @@ def _run(args: argparse.Namespace, spec: Any, runs: Path, name: str) -> tuple[An
         scheduler=args.scheduler,
         stop_after=args.stop_after,
         retry_failed=args.retry_failed,
-        progress=not args.no_progress,
+        progress=not args.quiet,
     )
     return plan, summary

@@ -13,6 +13,10 @@ from preshape.cli import main
 
 
 def _replay(tmp_path: Path, *extra: str) -> list[str]:
+    # inputs that exist: a missing one is refused before any option's value (issue 28)
+    (tmp_path / "tables").mkdir(exist_ok=True)
+    if not (tmp_path / "hmm.json").exists():
+        (tmp_path / "hmm.json").write_text("{}", encoding="utf-8")
     return [
         "replay",
         "--all",
@@ -52,7 +56,7 @@ def test_a_model_json_nested_too_deep_is_a_clean_error(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     (tmp_path / "hmm.json").write_text("[" * 100_000 + "]" * 100_000)
-    assert main(_replay(tmp_path)) == 2
+    assert main(_replay(tmp_path)) == 1  # bad content in an input (issue 28's exit rule)
     err = capsys.readouterr().err
     assert "nested too deeply" in err
     assert "RecursionError" not in err

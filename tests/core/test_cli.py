@@ -37,12 +37,14 @@ def test_suggestions_leave_known_options_and_prefixes_alone() -> None:
     ]
 
 
-def test_every_command_takes_quiet() -> None:
+def test_every_command_that_shows_progress_takes_quiet() -> None:
+    from preshape.cli import SUBCOMMANDS
+
     parser = build_parser()
     commands = {a.dest: a for a in parser._actions}["command"].choices  # type: ignore[union-attr]
     for name, sub in commands.items():
         if sub.get_default("_run") is not None:
-            assert "--quiet" in sub._option_string_actions, name
+            assert ("--quiet" in sub._option_string_actions) == SUBCOMMANDS[name].progress, name
 
 
 def test_no_progress_bars_off_a_terminal_or_when_quiet(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -82,7 +84,10 @@ def test_trials_lists_ids_with_task_and_mode(
     assert all("-compare-" in i for i in ids)
     assert any("plate → knob" in line for line in out)
     assert any(" assisted " in f" {line} " for line in out)
-    assert main(["trials", "--tables", str(tmp_path / "nope")]) == 1
+    assert main(["trials", "--tables", str(tmp_path / "nope")]) == 2  # no such folder: usage
+    assert "argument --tables: " in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["trials", "--tables", str(tmp_path / "empty")]) == 1  # a folder without tables
     err = capsys.readouterr().err
     assert err.count("trials.parquet") == 1
 
@@ -92,16 +97,19 @@ def test_ingest_prints_a_summary_unless_verbose(
 ) -> None:
     logs = tmp_path / "logs"
     write_log(logs / "a.mcap", _two_trials())
-    assert main(["ingest", str(logs), "--out", str(tmp_path / "t1"), "--quiet"]) == 0
+    assert main(["ingest", str(logs), "--out", str(tmp_path / "t1")]) == 0
     out = capsys.readouterr().out
     assert out.count("\n") == 1
     assert out.startswith("ingest: 1 logs (ok 1)")
+    assert main(["ingest", str(logs), "--out", str(tmp_path / "t0"), "--quiet"]) == 0
+    assert capsys.readouterr().out == ""  # --quiet: no summary line either (issue 28)
     assert main(["ingest", str(logs), "--out", str(tmp_path / "t2"), "--verbose"]) == 0
     assert "  ok       a.mcap" in capsys.readouterr().out
-    assert main(["ingest", str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "t3")]) == 1
-    failed = capsys.readouterr().out
+    (logs / "junk.mcap").write_bytes(b"not a log")
+    assert main(["ingest", str(logs / "*.mcap"), "--out", str(tmp_path / "t3"), "--quiet"]) == 1
+    failed = capsys.readouterr().out  # a failing run shows what --quiet held back
     assert "failed" in failed
-    assert failed.count("nope.mcap") == 1  # the failure line names the file once
+    assert failed.count("junk.mcap") == 1  # the failure line names the file once
 
 
 def test_an_error_names_its_file_once(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -216,7 +216,7 @@ def test_cli_ingest_prints_summary_and_exit_code(tmp_path: Path, capsys) -> None
     logs = tmp_path / "logs"
     write_log(logs / "a.mcap", _two_trials())
     out = tmp_path / "tables"
-    assert main(["ingest", str(logs), "--out", str(out), "--quiet"]) == 0
+    assert main(["ingest", str(logs), "--out", str(out)]) == 0  # --quiet: no summary (issue 28)
     text = capsys.readouterr().out
     assert "ingest: 1 logs (ok 1), 2 trials, 210 frames" in text
     (logs / "junk.mcap").write_bytes(b"not a log at all")
@@ -224,7 +224,7 @@ def test_cli_ingest_prints_summary_and_exit_code(tmp_path: Path, capsys) -> None
     assert "not a log" in capsys.readouterr().out
     assert main(["ingest", str(logs), "--out", str(out), "--topic-map", "nope", "--quiet"]) == 2
     (tmp_path / "a_file").write_text("")
-    assert main(["ingest", str(logs), "--out", str(tmp_path / "a_file"), "--quiet"]) == 1
+    assert main(["ingest", str(logs), "--out", str(tmp_path / "a_file"), "--quiet"]) == 2
     assert "cannot create the table folder" in capsys.readouterr().err
 
 

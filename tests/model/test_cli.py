@@ -98,10 +98,11 @@ def test_counted_transmat_and_errors_name_the_file(
     assert main(["train", "--tables", str(study), "--out", str(out), "--transmat", "counted"]) == 0
     A = GaussianHMM.load(out).transmat_
     assert A[0, 0] > 0.95  # one label per trial: almost no counted transitions
-    assert main(["train", "--tables", str(tmp_path / "nope"), "--out", str(out)]) == 1
-    assert "nope/trials.parquet" in capsys.readouterr().err
+    # issue 28: a path that does not exist and a subject the tables lack are usage errors
+    assert main(["train", "--tables", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    assert "argument --tables: " in capsys.readouterr().err
     argv = ["train", "--tables", str(study), "--out", str(out), "--holdout-subject", "S99"]
-    assert main(argv) == 1
+    assert main(argv) == 2
     assert "S99" in capsys.readouterr().err
 
 

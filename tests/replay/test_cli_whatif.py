@@ -72,7 +72,7 @@ def test_closed_loop_with_changed_scaling_prints_both_times_and_draws_both(
     out_dir = tmp_path / "changed"
     assert _closed_loop(synth, row["trial_id"], out_dir, "--s-up", "1", "--s-down", "1") == 0
     out = capsys.readouterr().out
-    assert "with s_up = 1, s_down = 1" in out
+    assert "with s_up = 1 (paper 3), s_down = 1 (paper 0.2)" in out
     logged = re.search(r"completion \(logged\): +completed in ([0-9.]+) s", out)
     new = re.search(
         r"completion \(closed loop\): +(?:completed|not completed \(time-out\)) in ([0-9.]+) s", out
@@ -91,7 +91,7 @@ def test_closed_loop_with_changed_scaling_prints_both_times_and_draws_both(
     n = min(len(q_new), len(q_old))
     assert np.abs(q_new[:n] - q_old[:n]).max() > 1e-3
     meta = json.loads((out_dir / "run.json").read_text())
-    assert meta["changes"] == "s_up = 1, s_down = 1"
+    assert meta["changes"] == "s_up = 1 (paper 3), s_down = 1 (paper 0.2)"
     png = out_dir / f"{row['trial_id']}.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -167,3 +167,119 @@ def test_out_mcap_relative_lands_in_the_output_folder_and_cannot_leave_it(
     assert main([*argv, "--out-mcap", "../escape.mcap"]) == 2
     assert "must stay inside --out" in capsys.readouterr().err
     assert not (tmp_path / "escape.mcap").exists()
+
+
+def _layout(synth: dict[str, Any], root: Path) -> None:
+    """make's layout for study ``whatif`` under ``root``: data/tables/whatif and its model."""
+    import shutil
+
+    shutil.copytree(synth["tables"], root / "data" / "tables" / "whatif")
+    (root / "data" / "models" / "whatif").mkdir(parents=True)
+    shutil.copy(synth["model"], root / "data" / "models" / "whatif" / "hmm.json")
+
+
+def test_what_if_folders_default_to_the_make_layout(
+    synth: dict[str, Any],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Issue 28 item 4: ``--tables``, ``--model`` and ``--out`` default to make's layout of the
+    study (``--study``): the what-if lands in reports/<study>/whatif/<trial>_<changes>."""
+    _layout(synth, tmp_path)
+    monkeypatch.chdir(tmp_path)
+    tid = _trial(synth, "assisted")["trial_id"]
+    argv = ["replay", tid, "--mode", "closed-loop", "--study", str(synth["study"])]
+    assert main([*argv, "--s-up", "5"]) == 0
+    run = tmp_path / "reports" / "whatif" / "whatif" / f"{tid}_s_up-5"
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["tables"] == "../../../../data/tables/whatif"
+    assert meta["overrides"] == {"s_up": 5.0}
+    assert main([*argv, "--window", "50"]) == 0  # another what-if does not replace the first
+    assert (tmp_path / "reports" / "whatif" / "whatif" / f"{tid}_window-50" / "run.json").is_file()
+    assert run.is_dir()
+    capsys.readouterr()
+    assert main(["replay", "--all", "--study", str(synth["study"])]) == 2
+    assert "--all needs --out" in capsys.readouterr().err
+    assert main(["replay", tid, "--study", "nosuch"]) == 2
+    err = capsys.readouterr().err
+    assert "--tables not given and its default data/tables/nosuch" in err
+    assert not (tmp_path / "reports" / "nosuch").exists()
+
+
+def test_the_replay_help_names_the_defaults() -> None:
+    """Issue 28 item 4: --help says where --tables, --model and --out default to."""
+    from preshape.cli import build_parser
+
+    parser = build_parser(["replay"])
+    sub = {a.dest: a for a in parser._actions}["command"].choices["replay"]  # type: ignore[union-attr]
+    text = " ".join(sub.format_help().split())
+    assert "default: make's data/tables/<study>" in text
+    assert "default: make's data/models/<study>/hmm.json" in text
+    assert "reports/<study>/whatif/<trial>" in text
+
+
+def test_assist_toggle_is_recorded_in_run_json_and_the_mcap_metadata(
+    synth: dict[str, Any], tmp_path: Path
+) -> None:
+    """Issue 28 item 4: a replay with its toggle set says so in run.json and in the MCAP's
+    metadata (a replay without one has neither key: its outputs are unchanged)."""
+    from mcap.reader import make_reader
+
+    row = _trial(synth, "unassisted")
+    argv = ["replay", row["trial_id"], "--tables", str(synth["tables"]), "--model"]
+    argv += [str(synth["model"]), "--out-mcap", "t.mcap"]
+    assert main([*argv, "--out", str(tmp_path / "t"), "--assist-toggle", "0.5-"]) == 0
+    assert main([*argv, "--out", str(tmp_path / "plain")]) == 0
+    for name, toggle in (("t", "0.5-"), ("plain", None)):
+        assert json.loads((tmp_path / name / "run.json").read_text()).get("assist_toggle") == toggle
+        with (tmp_path / name / "t.mcap").open("rb") as fh:
+            meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+        assert meta["replay"].get("assist_toggle") == toggle
+
+
+def test_closed_loop_refuses_what_it_would_not_use(
+    synth: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A closed loop writes no MCAP and cannot set a simulated operator's toggle: both are
+    refused (exit 2) rather than dropped silently."""
+    tid = _trial(synth, "assisted")["trial_id"]
+    assert _closed_loop(synth, tid, tmp_path / "a", "--out-mcap", "x.mcap") == 2
+    assert "--out-mcap is written by open-loop replays" in capsys.readouterr().err
+    assert _closed_loop(synth, tid, tmp_path / "b", "--assist-toggle", "on") == 2
+    assert "toggles the assistance itself" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+    assert not (tmp_path / "b").exists()
+
+
+def test_the_what_if_figure_shows_both_runs_on_every_panel_with_room_for_its_title(
+    synth: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 28 item 4: every one of the seven panels draws the re-simulated run, the legends
+    sit right of the panels (not over the completion lines at the trial's end), and the
+    two-line title, which names the changes, lies inside the figure."""
+    import matplotlib.pyplot as plt
+
+    figures: list[Any] = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", figures.append)  # keep the figure to look at
+    tid = _trial(synth, "assisted")["trial_id"]
+    assert _closed_loop(synth, tid, tmp_path / "fig", "--s-up", "5") == 0
+    (fig,) = figures
+    axes = fig.get_axes()
+    assert len(axes) == 7
+    for ax in axes:
+        labels = [a.get_label() for a in [*ax.lines, *ax.collections]]
+        assert any("re-simulated" in str(label) for label in labels), ax.get_ylabel()
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    for ax in axes:
+        legend = ax.get_legend()
+        if legend is not None:
+            assert legend.get_window_extent(renderer).x0 >= ax.get_window_extent(renderer).x1
+    title = fig._suptitle
+    assert "changed: s_up = 5 (paper 3)" in title.get_text()
+    box, top_axes = title.get_window_extent(renderer), axes[0].get_window_extent(renderer)
+    assert box.y1 <= fig.bbox.y1
+    assert box.y0 >= top_axes.y1
+    close(fig)
