@@ -55,6 +55,10 @@ Array = NDArray[np.float64]
 
 FORMAT = "preshape.hmm"
 VERSION = 1
+#: the most a model file may hold: a model is K means, K covariances of D x D and K x K
+#: transitions as JSON (~1 KiB for the smoke study, ~25 bytes a number: 10 states of 60
+#: features are ~1 MiB), so 16 MiB is ample margin while /dev/zero or a huge file is refused
+MAX_MODEL_BYTES = 16 << 20
 _SOURCES = ("paper", "counted", "given", "baum_welch")
 _SUM_TOL = 1e-8
 
@@ -644,11 +648,13 @@ class GaussianHMM:
         Raises:
             ModelError: unreadable file or invalid content; the message names the file.
         """
+        from preshape.small_files import SmallFileError, read_small_text
+
         p = Path(path)
-        try:
-            text = p.read_bytes()
-        except OSError as exc:
-            raise ModelError(f"{p}: cannot read the model file ({exc.strerror})") from None
+        try:  # never a FIFO (hangs) or /dev/zero (unbounded); at most MAX_MODEL_BYTES
+            text = read_small_text(p, "model file", limit=MAX_MODEL_BYTES)
+        except SmallFileError as exc:
+            raise ModelError(str(exc)) from None
         return cls.from_json(text, source=str(p))
 
     def __repr__(self) -> str:

@@ -231,3 +231,29 @@ def test_clean_reports_a_file_kept_inside_a_nested_output_once(tmp_path: Path) -
     assert [m for m in said if "kept" in m] == [f"clean: kept {mine} (not written by preshape)"]
     assert mine.read_text() == "mine"
     assert summary.removed_files == 2
+
+
+def test_a_model_file_that_is_a_fifo_or_a_device_is_refused_at_once(tmp_path: Path) -> None:
+    """Issue 29 class 16: ``--model fifo.json`` (replay) and ``--recorded fifo.json``
+    (train) hung in ``open``; ``--model /dev/zero`` was read without bound. Both go through
+    :meth:`GaussianHMM.load`, which now reads through ``read_small_text``: refused at once,
+    naming the path and what it is; a model file larger than 16 MiB is refused too."""
+    from preshape.model.errors import ModelError
+    from preshape.model.hmm import MAX_MODEL_BYTES, GaussianHMM
+
+    fifo = tmp_path / "fifo.json"
+    os.mkfifo(fifo)
+    signal.signal(signal.SIGALRM, lambda *_: pytest.fail("the model load hung on a FIFO"))
+    signal.alarm(10)
+    try:
+        with pytest.raises(ModelError, match=r"fifo\.json: expected a model file .*a FIFO"):
+            GaussianHMM.load(fifo)
+        with pytest.raises(ModelError, match=r"/dev/zero: expected a model file .*device"):
+            GaussianHMM.load("/dev/zero")
+    finally:
+        signal.alarm(0)
+    big = tmp_path / "big.json"
+    with big.open("wb") as fh:
+        fh.truncate(MAX_MODEL_BYTES + 1)  # sparse: costs no disk
+    with pytest.raises(ModelError, match=f"more than the {MAX_MODEL_BYTES} allowed"):
+        GaussianHMM.load(big)
