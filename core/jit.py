@@ -1,15 +1,74 @@
 """numba's ``njit`` with the on-disk cache where one can be written: the one way every stage
 compiles its loops (the replay kernel, the operator's frame update, the MCAP reader's fallback
-walk, the log writers' byte gather), and that byte gather."""
+walk, the log writers' byte gather), and that byte gather; and the one line a process prints
+before it compiles the heavy kernels for the first time (:func:`announce_cold_compile`)."""
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Callable
 from typing import Any
 
 import numba
 
-__all__ = ["gather_bytes", "njit_cached"]
+__all__ = [
+    "COLD_COMPILE_LINE",
+    "announce_cold_compile",
+    "gather_bytes",
+    "is_cached",
+    "njit_cached",
+]
+
+#: the line :func:`announce_cold_compile` prints on stderr (one per process, cold cache only)
+COLD_COMPILE_LINE = (
+    "preshape: compiling the numba kernels once (about {seconds} s); later runs load them "
+    "from numba's cache ({where})"
+)
+#: the cold compile's measured order of magnitude (the replay kernel and the simulated
+#: operator with its fused closed loop, on the 2-core development machine)
+_COLD_SECONDS = "30-50"
+
+#: whether the line was printed, and the functions already looked up
+_looked: dict[str, Any] = {"printed": False, "ids": set()}
+
+
+def is_cached(dispatcher: Any) -> bool:
+    """Whether numba's on-disk cache holds a fresh compiled version of ``dispatcher``.
+
+    numba keeps an index file per function (``<name>-<line>.py311.nbi``) stamped with the
+    source file's time and size; it is fresh when it exists, is of this numba version and
+    matches the source (numba's own ``IndexDataCacheFile._load_index``). A function without
+    an on-disk cache (a read-only install) counts as not cached.
+    """
+    cache_file = getattr(getattr(dispatcher, "_cache", None), "_cache_file", None)
+    if cache_file is None:
+        return False
+    try:
+        return bool(cache_file._load_index())
+    except Exception:  # an unreadable or foreign index: numba recompiles too
+        return False
+
+
+def announce_cold_compile(*dispatchers: Any) -> None:
+    """Before compiling ``dispatchers`` (the drivers a call is about to run), say once on
+    stderr that the kernels are compiled now.
+
+    Prints :data:`COLD_COMPILE_LINE` when one of them is neither compiled in this process
+    nor freshly cached on disk (a first run, a changed source, a new numba), at most once
+    per process; a warm run prints nothing. Each function is looked up once.
+    """
+    if _looked["printed"]:
+        return
+    for d in dispatchers:
+        if d.overloads or id(d) in _looked["ids"]:
+            continue
+        _looked["ids"].add(id(d))
+        if not is_cached(d):
+            _looked["printed"] = True
+            where = os.environ.get("NUMBA_CACHE_DIR") or "the __pycache__ folders"
+            print(COLD_COMPILE_LINE.format(seconds=_COLD_SECONDS, where=where), file=sys.stderr)
+            return
 
 
 def njit_cached(**options: Any) -> Callable[[Callable], Callable]:

@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from preshape.jit import njit_cached
+from preshape.jit import announce_cold_compile, njit_cached
 from preshape.model.hmm import HMMKernelArrays
 from preshape.model.online import windowed_intention
 from preshape.replay.errors import ReplayError
@@ -1023,6 +1023,7 @@ class KernelState:
             assist_active=np.zeros(B, dtype=np.bool_),
         )
         a = self.arrays
+        announce_cold_compile(_chain_rows)
         chain_batch(a.q, kernel.con.arm.table, np.ones(B, dtype=np.bool_), a.Rg, a.pg, a.J)
 
     def _check_record(self, rec_f: Array, rec_i: IntArray, rec_b: BoolArray) -> None:
@@ -1070,6 +1071,7 @@ class KernelState:
             ReplayError: record rows of the wrong shape (the kernel checks no bounds).
         """
         self._check_record(rec_f, rec_i, rec_b)
+        announce_cold_compile(frame_batch, stylus_rows)
         c = np.ascontiguousarray
         mq = np.full((self.B, 4), np.nan) if master_q is None else c(master_q, dtype=np.float64)
         frame_batch(
@@ -1121,6 +1123,7 @@ class KernelState:
         for name, shape in (("rec_f", rec_f.shape), ("rec_i", rec_i.shape), ("rec_b", rec_b.shape)):
             if len(shape) != 3 or shape[2] < T:
                 raise ReplayError(f"kernel {name}: expected (B, ·, >= {T}), got {shape}")
+        announce_cold_compile(_run)
         c = np.ascontiguousarray
         # _run itself, called from here: a compiled wrapper around it would link and optimise
         # the whole driver and frame once more (1.8 s of every cold compile), for the work

@@ -30,7 +30,7 @@ from preshape.datasets.operator.laws import (
     operator_reset,
     operator_step,
 )
-from preshape.jit import njit_cached
+from preshape.jit import announce_cold_compile, njit_cached
 from preshape.replay.errors import ReplayError
 from preshape.replay.kernel import (
     _STAGE,
@@ -178,6 +178,7 @@ def run_chunk(
             )
     if kernel.B != B:
         raise ReplayError(f"closed loop: {kernel.B} trials in the engine, {B} operators")
+    announce_cold_compile(closed_loop_chunk)
     closed_loop_chunk(
         t0, limit, float(rate_hz), active, completed, n_run, kernel.available, op.stylus_R,
         op.stylus_p, np.empty((3, 3)), rec_f, rec_i, rec_b, kernel.k.con, kernel.arrays,

@@ -148,7 +148,9 @@ from preshape.datasets.operator.laws import (
     OperatorConstants,
     OperatorState,
 )
+from preshape.datasets.operator.loop import run_chunk
 from preshape.datasets.operator.params import SubjectParams, TrialParams
+from preshape.jit import announce_cold_compile
 from preshape.replay.types import MasterCommand, OperatorView
 
 if TYPE_CHECKING:
@@ -263,6 +265,7 @@ class SimulatedOperators:
     def reset(self, view: OperatorView) -> MasterCommand:
         """Frame 0: stylus at its neutral pose; the operator starts after its reaction time."""
         t, R, intention = _seen(view)
+        announce_cold_compile(laws.reset_rows, laws.step_rows)
         laws.reset_rows(self.constants, self.state, t, R, intention)
         return self._command()
 
@@ -342,8 +345,6 @@ class SimulatedOperators:
         operator (:func:`~datasets.operator.laws.operator_step`, from the pose and intention
         the trial shows) and the engine's frame (``replay.kernel``), frame after frame
         (:func:`datasets.operator.loop.closed_loop_chunk`, which documents the arguments)."""
-        from preshape.datasets.operator.loop import run_chunk
-
         run_chunk(self, kernel, t0, limit, rate_hz, active, completed, n_run, rec_f, rec_i, rec_b)
 
 
