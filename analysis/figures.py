@@ -361,7 +361,7 @@ def _fig_forest(stats: dict[str, Any], out: Path, mark: str | None) -> FigureInf
 
 
 def _fig_recognition(recognition: pd.DataFrame, out: Path, mark: str | None) -> FigureInfo:
-    fig, axes = plt.subplots(1, 2, figsize=(7.2, 2.6), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(7.2, 3.0), sharey=True)
     for ax, curve, title in (
         (axes[0], "since_start", "Test trials: time since the start"),
         (axes[1], "since_change", "Change trials: time since the change"),
@@ -380,8 +380,8 @@ def _fig_recognition(recognition: pd.DataFrame, out: Path, mark: str | None) -> 
         ax.set_title(title)
         ax.set_xlabel("time (s)")
         ax.set_ylim(-0.02, 1.02)
-        if not r.empty:  # where it covers the least of the curves, framed
-            ax.legend(frameon=True, loc="best", framealpha=0.9, edgecolor="#cccccc")
+        if not r.empty:  # below the panel: never over a curve
+            ax.legend(frameon=False, loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=4)
     axes[0].set_ylabel("fraction of running trials\nwith the right intention")
     fig.tight_layout()
     stem = out / "recognition_over_time"
