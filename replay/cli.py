@@ -347,7 +347,11 @@ def _print_summary(
         print(
             f"  assistance toggle set to {info['assist_toggle']!r}: scaling applied {share:.0f} %"
         )
-    print(f"  wrote {out}" + (f" and {mcap}" if mcap is not None else ""))
+    if mcap is not None:
+        print(f"  wrote {out} and {mcap}; in Foxglove open {mcap.name}, then import the layout "
+              f"{out / 'foxglove_layout.json'} (Layouts menu, Import from file)")  # fmt: skip
+        return
+    print(f"  wrote {out}")
 
 
 def _master_figure(
@@ -416,6 +420,16 @@ def _write_mcap(
         raise
     except Exception as exc:
         raise ReplayError(f"{path}: could not write the MCAP ({exc})") from exc
+
+
+def _write_layout(run: Path, tt: TableTrial) -> None:
+    """The Foxglove layout of the trial's MCAP, its plots naming the trial's configurations,
+    in the run folder (``foxglove_layout.json``)."""
+    try:
+        from preshape.datasets.recording.foxglove import LAYOUT_NAME, write_foxglove_layout
+    except ImportError as exc:
+        raise ReplayError(f"--out-mcap needs datasets.recording ({exc})") from None
+    write_foxglove_layout(contained(run, LAYOUT_NAME), tt.configurations.names)
 
 
 def _inside(out: Path, mcap: Path) -> str | None:
@@ -652,6 +666,8 @@ def _replay(args: argparse.Namespace) -> int:
         inside = _inside(args.out, args.out_mcap) if args.out_mcap is not None else None
         if inside is not None and res.status == "ok":  # part of the run: swapped in with it
             _write_mcap(contained(tmp, inside), res, tt, hmm, config)
+        if args.out_mcap is not None and res.status == "ok":  # the layout that opens it
+            _write_layout(tmp, tt)
 
     write_run(args.out, [res], n_configurations=tt.configurations.n, meta=meta, extra=extra)
     mcap: Path | None = args.out_mcap

@@ -20,14 +20,22 @@ What :func:`write_replay_mcap` writes (ROS 2 messages, CDR; times on the trial's
 - the replay's own topics: ``/omni/pose``, ``/wmra/joint_states``, ``/wmra/gripper_pose``,
   ``/intention``, ``/assist/enabled``; the model as attachment, the replay's metadata.
 
-:data:`LAYOUT` is a Foxglove layout (3D panel following ``wmra_base`` with the URDF and the
-markers, a plot of the signals, the intention); import it in Foxglove ("Import layout").
+:func:`foxglove_layout` is the Foxglove layout of such a file (a 3D panel following
+``wmra_base`` with the URDF and the markers, a plot of the signals, one of the orientation
+errors, the intention): the panels that depend on the scene (a curve of z·C and of the
+orientation error per grasp configuration) are generated from the trial's configurations, the
+rest comes from the template :data:`LAYOUT`, which names no configuration. ``preshape replay
+TRIAL --out-mcap FILE`` writes it beside the run as ``foxglove_layout.json``
+(:func:`write_foxglove_layout`); in Foxglove, open the MCAP, then import that file from the
+Layouts menu ("Import from file…").
 """
 
 from __future__ import annotations
 
+import json
 import os
-from collections.abc import Mapping
+import re
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -43,17 +51,22 @@ if TYPE_CHECKING:
 
 __all__ = [
     "LAYOUT",
+    "LAYOUT_NAME",
     "OMNI_BASE_IN_WMRA_M",
     "SIGNALS",
     "TOPICS",
+    "foxglove_layout",
     "scene_markers",
+    "write_foxglove_layout",
     "write_replay_mcap",
 ]
 
 #: where the master's base is drawn in the WMRA base frame (m): beside the arm, for display
 OMNI_BASE_IN_WMRA_M = (0.0, -0.6, 0.0)
-#: the Foxglove layout that opens the replay MCAP's panels
+#: the template of the Foxglove layout (:func:`foxglove_layout` adds the configurations' curves)
 LAYOUT = Path(__file__).resolve().parent / "foxglove_layout.json"
+#: the name of the generated layout beside a replay's MCAP
+LAYOUT_NAME = "foxglove_layout.json"
 
 TOPICS = {
     "master_pose": "/omni/pose",
@@ -76,6 +89,47 @@ SIGNALS = {
 
 _ARROW, _SPHERE, _CUBE, _TEXT = 0, 2, 1, 9
 _COLORS = ((0.0, 0.447, 0.698), (0.902, 0.624, 0.0), (0.0, 0.62, 0.451), (0.8, 0.475, 0.655))
+
+
+#: a topic that Foxglove's message-path syntax takes unquoted
+_PLAIN_TOPIC = re.compile(r"^[A-Za-z0-9_/]+$")
+
+
+def _plot_path(topic: str, label: str) -> dict[str, Any]:
+    """One plotted series: ``topic``'s ``data`` field (the topic quoted when a configuration's
+    name puts a space, a dot or a quote in it)."""
+    if not _PLAIN_TOPIC.match(topic):
+        topic = '"' + topic.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return {"value": f"{topic}.data", "enabled": True, "timestampMethod": "receiveTime",
+            "label": label}  # fmt: skip
+
+
+def foxglove_layout(names: Sequence[str]) -> dict[str, Any]:
+    """The Foxglove layout of a replay MCAP of a scene with grasp configurations ``names``.
+
+    The template :data:`LAYOUT` with, per configuration, its z·C curve (eq. 1) in the signal
+    plot (before |ω_i| and |ω_new|) and its orientation-error curve in the error plot.
+
+    Raises:
+        DatasetError: the template is missing its plots (an edited file).
+    """
+    layout = json.loads(LAYOUT.read_text(encoding="utf-8"))
+    try:
+        signals = layout["configById"]["Plot!signals"]
+        errors = layout["configById"]["Plot!errors"]
+    except (KeyError, TypeError):
+        raise DatasetError(f"{LAYOUT}: no Plot!signals and Plot!errors panels") from None
+    zc = [_plot_path(SIGNALS["zC"].format(name=n), f"z·C {n}") for n in names]
+    signals["paths"] = [*zc, *signals.get("paths", [])]
+    errors["paths"] = [_plot_path(SIGNALS["error"].format(name=n), str(n)) for n in names]
+    return dict(layout)
+
+
+def write_foxglove_layout(path: str | os.PathLike[str], names: Sequence[str]) -> None:
+    """Write :func:`foxglove_layout` of ``names`` to ``path`` (deterministic JSON, UTF-8); the
+    caller puts ``path`` inside its output (the replay's run folder)."""
+    text = json.dumps(foxglove_layout(names), indent=2, ensure_ascii=False) + "\n"
+    Path(path).write_text(text, encoding="utf-8")
 
 
 def _default(store: Any, msgtype: str) -> Any:

@@ -16,7 +16,12 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from preshape.datasets.recording.foxglove import LAYOUT, write_replay_mcap
+from preshape.datasets.recording.foxglove import (
+    LAYOUT,
+    foxglove_layout,
+    write_foxglove_layout,
+    write_replay_mcap,
+)
 from preshape.datasets.trial_log import _LINKS as SYNTH_LINKS
 from preshape.replay import Engine
 from preshape.replay.omni import MASTER_TO_WMRA
@@ -113,12 +118,45 @@ def test_signals_are_topics_and_the_layout_opens_them(mcap_file: tuple[Path, Any
     omega_new = np.array([m.data for m in msgs["/signals/omega_new"]])
     assert omega_i.shape == omega_new.shape == (n,)
     assert np.isfinite(omega_i).all()
-    layout = json.loads(LAYOUT.read_text(encoding="utf-8"))
+    wanted = _layout_topics(foxglove_layout(conf.names))
+    assert {f"/signals/zC/{name}" for name in conf.names} <= wanted
+    assert wanted <= set(msgs), wanted - set(msgs)
+
+
+def _layout_topics(layout: dict[str, Any]) -> set[str]:
+    """Every topic a layout's panels open (plot paths with quoted topics unquoted)."""
     wanted = set()
     for panel in layout["configById"].values():
-        wanted |= {p["value"].rsplit(".", 1)[0] for p in panel.get("paths", [])}
+        for p in panel.get("paths", []):
+            topic = p["value"].rsplit(".", 1)[0]
+            wanted.add(json.loads(topic) if topic.startswith('"') else topic)
         wanted |= set(panel.get("topics", {}))
         wanted |= {lay["topic"] for lay in panel.get("layers", {}).values() if "topic" in lay}
-    # the layout is for the tripod's knob and plate; the kit's names are the same
-    assert set(conf.names) == {"knob", "plate"}
-    assert wanted <= set(msgs), wanted - set(msgs)
+    return wanted
+
+
+def test_the_layout_is_generated_from_the_scenes_configurations(tmp_path: Path) -> None:
+    """Issue 28 item 10: the template names no configuration; the layout's z·C and error
+    plots have one curve per configuration of the scene, in its order, whatever the names
+    (quoted where Foxglove's path syntax needs it), and nothing else is changed."""
+    template = LAYOUT.read_text(encoding="utf-8")
+    assert "knob" not in template
+    assert "plate" not in template
+    names = ["mug handle", "pen", 'lid "top"']
+    path = tmp_path / "layout.json"
+    write_foxglove_layout(path, names)
+    layout = json.loads(path.read_text(encoding="utf-8"))
+    panels = layout["configById"]
+    assert [p["label"] for p in panels["Plot!errors"]["paths"]] == names
+    labels = [p["label"] for p in panels["Plot!signals"]["paths"]]
+    assert labels == [f"z·C {n}" for n in names] + ["|ω_i| (rad/s)", "|ω_new| (rad/s)"]
+    topics = _layout_topics(layout)
+    assert {f"/signals/orientation_error_deg/{n}" for n in names} <= topics
+    assert '"/signals/zC/mug handle".data' in {p["value"] for p in panels["Plot!signals"]["paths"]}
+    base = json.loads(template)
+    for key in ("3D!preshape", "RawMessages!intention"):
+        assert panels[key] == base["configById"][key]
+    assert layout["layout"] == base["layout"]
+    again = tmp_path / "again.json"
+    write_foxglove_layout(again, names)
+    assert again.read_bytes() == path.read_bytes()

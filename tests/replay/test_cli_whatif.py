@@ -236,6 +236,10 @@ def test_assist_toggle_is_recorded_in_run_json_and_the_mcap_metadata(
         with (tmp_path / name / "t.mcap").open("rb") as fh:
             meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
         assert meta["replay"].get("assist_toggle") == toggle
+    layout = json.loads((tmp_path / "t" / "foxglove_layout.json").read_text(encoding="utf-8"))
+    errors = layout["configById"]["Plot!errors"]["paths"]  # issue 28 item 10: the trial's names
+    names = pq.read_table(synth["tables"] / "configurations.parquet").column("name").to_pylist()
+    assert [p["label"] for p in errors] == sorted(set(names), key=names.index)
 
 
 def test_closed_loop_refuses_what_it_would_not_use(
