@@ -185,6 +185,56 @@ def _out_of_design(
     return trials[~trials["trial_id"].astype(str).isin(bad)].reset_index(drop=True), rows
 
 
+#: the most a training report (``hmm.train.json``, a few KiB) may hold
+_MAX_TRAINING_BYTES = 16 << 20
+
+
+def _model_training(model_path: str | Path | None, replay: ReplayRun) -> Any:
+    """The training report of ``--model`` (``hmm.train.json`` beside it; ``None`` when there
+    is none), once the model is checked to be the one the replay used: its sha256 (with the
+    replay's ``--transmat-diag`` applied, as replay applies it) must be ``run.json``'s
+    ``model_sha256``. Both files are read bounded, never a FIFO or a device; the report as
+    strict JSON (a key given twice is refused).
+
+    Raises:
+        AnalysisError: another model than the replay's (naming both sha256s), or a model or
+            training report that cannot be read.
+    """
+    if model_path is None:
+        return None
+    from preshape.jsonio import loads_strict
+    from preshape.model import GaussianHMM, ModelError
+    from preshape.small_files import SmallFileError, read_small_text
+
+    path = Path(model_path)
+    try:
+        hmm = GaussianHMM.load(path)
+    except ModelError as exc:
+        raise AnalysisError(f"--model: {exc}") from None
+    overrides = replay.run.get("overrides")
+    diag = overrides.get("transmat_diag") if isinstance(overrides, dict) else None
+    if isinstance(diag, float) and 0.0 < diag < 1.0 and hmm.n_states > 1:
+        a = np.full((hmm.n_states, hmm.n_states), (1.0 - diag) / (hmm.n_states - 1))
+        np.fill_diagonal(a, diag)
+        hmm = hmm.replace(transmat=a, transmat_source="given")
+    used, given = replay.run.get("model_sha256"), hmm.sha256()
+    if isinstance(used, str) and used != given:
+        raise AnalysisError(
+            f"--model {path}: sha256 {given}, but the replay {replay.root} used another model "
+            f"(run.json: model_sha256 {used}, model_file {replay.run.get('model_file')}): give "
+            "the model the replay used, or replay again with this one"
+        )
+    report = train_report_path(path)
+    if not report.exists():
+        return None
+    try:
+        return loads_strict(read_small_text(report, "training report", limit=_MAX_TRAINING_BYTES))
+    except SmallFileError as exc:
+        raise AnalysisError(str(exc)) from None
+    except ValueError as exc:
+        raise AnalysisError(f"{report}: not a training report (JSON: {exc})") from None
+
+
 def _run_studies(run: Mapping[str, object]) -> set[str]:
     """The studies a replay's ``run.json`` says it replayed (empty when it does not say)."""
     study = run.get("study")
@@ -694,6 +744,7 @@ def analyze(
         )
     rate = rates[0]
     coverage = _check_replay(tables, replay)
+    training = _model_training(model_path, replay)  # the replay's model, or refused
     trials, out_of_design = _out_of_design(trials, names)
     steps.update()
 
@@ -738,11 +789,6 @@ def analyze(
     n_subjects_compare = int(completion["subject"].nunique())
     seeds = [int(s) for s in trials["seed"].dropna().unique()]
     studies = sorted(trials["study"].astype(str).unique())
-    training = None
-    if model_path is not None:
-        tr_path = train_report_path(Path(model_path))
-        if tr_path.is_file():
-            training = json.loads(tr_path.read_text(encoding="utf-8"))
     stats: dict[str, Any] = {
         "stats_version": STATS_VERSION,
         "study": {
