@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from scipy.spatial.transform import Rotation
 from preshape.cli import main
 from preshape.ingest.run import ingest_paths
 from preshape.ingest.topicmap import BUILTIN_DIR, load_topic_map
+from preshape.io import output_dir, record_temporary
 from preshape.tables import CONFIGURATIONS, EVENTS, INGEST_REPORT, TRIALS, frames_schema
 from tests.ingest.fixtures import TrialSpec, ros1_bag_to_mcap, tripod_like, write_log
 
@@ -291,7 +293,11 @@ def test_frames_written_while_reading_equal_the_assembled_table(
     taken = _watch_streamed_frames(monkeypatch)
     assert _ingest([logs], tmp_path / "streamed").all_ingested
     # again, the logs now cached, over what a killed run would have left
-    (tmp_path / "streamed" / ".frames.killed.tmp").write_bytes(b"left by a killed ingest")
+    streamed = tmp_path / "streamed"
+    with contextlib.suppress(KeyboardInterrupt), output_dir(streamed, "ingest-tables"):
+        (streamed / ".frames.killed.tmp").write_bytes(b"left by a killed ingest")
+        record_temporary(streamed / ".frames.killed.tmp")  # as the run's frames file is
+        raise KeyboardInterrupt
     assert _ingest([logs], tmp_path / "streamed").all_ingested
     assert taken == [not interleaved] * 2
 
