@@ -257,3 +257,47 @@ def test_a_model_file_that_is_a_fifo_or_a_device_is_refused_at_once(tmp_path: Pa
         fh.truncate(MAX_MODEL_BYTES + 1)  # sparse: costs no disk
     with pytest.raises(ModelError, match=f"more than the {MAX_MODEL_BYTES} allowed"):
         GaussianHMM.load(big)
+
+
+def test_analyze_refuses_a_model_other_than_the_replays(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 29 class 12: ``analyze --model`` of another model than the one the replay used
+    (``run.json``'s ``model_sha256``: a hold-out model given with the main replay) is refused,
+    naming both sha256s; the replay's own model is taken, and its ``hmm.train.json`` is read
+    strictly (a key given twice is refused) and bounded."""
+    from preshape.io import seal
+    from tests.analysis.fixtures import random_study_specs, write_study
+    from tests.replay import kit
+
+    w = write_study(tmp_path / "s", random_study_specs(n_subjects=2))
+    used = kit.hmm(kit.configurations())
+    other = kit.hmm(kit.configurations(), var=0.07)  # e.g. trained without one subject
+    (tmp_path / "m").mkdir()
+    used.save(tmp_path / "m" / "hmm.json")
+    (tmp_path / "ho").mkdir()
+    other.save(tmp_path / "ho" / "hmm.json")
+    run = json.loads((w.replay / "run.json").read_text())
+    run["model_sha256"] = used.sha256()
+    (w.replay / "run.json").write_text(json.dumps(run))
+    seal(w.replay, "replay-run")
+    argv = ["analyze", "--tables", str(w.tables), "--replay", str(w.replay), "--quiet"]
+    assert main(
+        [*argv, "--model", str(tmp_path / "ho" / "hmm.json"), "--out", str(tmp_path / "a3")]
+    )
+    err = capsys.readouterr().err
+    assert other.sha256() in err
+    assert used.sha256() in err
+    assert "used another model" in err
+    assert not (tmp_path / "a3" / "stats.json").exists()
+    (tmp_path / "m" / "hmm.train.json").write_text('{"n": 1, "n": 2}')
+    assert main([*argv, "--model", str(tmp_path / "m" / "hmm.json"), "--out", str(tmp_path / "a4")])
+    err = capsys.readouterr().err
+    assert "hmm.train.json: not a training report" in err
+    assert "'n'" in err
+    (tmp_path / "m" / "hmm.train.json").write_text('{"n": 1}')
+    assert (
+        main([*argv, "--model", str(tmp_path / "m" / "hmm.json"), "--out", str(tmp_path / "a5")])
+        == 0
+    )
+    assert json.loads((tmp_path / "a5" / "stats.json").read_text())["training"] == {"n": 1}
