@@ -130,3 +130,39 @@ def test_the_key_is_pressed_a_reaction_time_after_the_goal_is_seen() -> None:
         assert 0.1 < due[b] - first_look / RATE < 3.0  # a lognormal choice reaction time
         press = next(k for k in range(first_look, 2000) if k % every == 0 and k / RATE >= due[b])
         assert flipped[b] == press
+
+
+def test_the_fused_loop_shows_the_operator_only_what_a_user_sees() -> None:
+    """In the compiled closed loop the operator's step is given the time, the gripper
+    orientation of q_t and the displayed intention, nothing else of the engine's state; and
+    no identifier of the laws or the loop names the scaling or the engine's options."""
+    import ast
+    import inspect
+
+    from preshape.datasets.operator import loop
+
+    for fn in (laws.operator_reset, laws.operator_step):
+        params = list(inspect.signature(fn.py_func).parameters)
+        assert params == ["c", "s", "b", "t", "R", "intention"]
+    tree = ast.parse(inspect.getsource(loop))
+    calls = [
+        n
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Call)
+        and isinstance(n.func, ast.Name)
+        and n.func.id in ("operator_reset", "operator_step")
+    ]
+    assert len(calls) == 2
+    for call in calls:
+        args = [ast.unparse(a) for a in call.args]
+        assert args == ["oc", "os", "b", "t_s", "Rg[b]", "st.intention[b]"]
+    for module in (laws, loop):
+        names = {
+            n.id for n in ast.walk(ast.parse(inspect.getsource(module))) if isinstance(n, ast.Name)
+        }
+        names |= {
+            n.attr
+            for n in ast.walk(ast.parse(inspect.getsource(module)))
+            if isinstance(n, ast.Attribute)
+        }
+        assert not names & {"s_up", "s_down", "scaling_mode", "toward", "EngineConfig", "Engine"}
