@@ -46,6 +46,7 @@ from preshape.io import (
     atomic_write_json,
     atomic_write_text,
     contained,
+    remove_owned,
     safe_component,
 )
 from preshape.tables import obs_columns
@@ -587,9 +588,11 @@ def _trial_figure_jobs(
     folder = contained(out_dir, "figures", "trials")
     folder.mkdir(parents=True, exist_ok=True)
     keep = {trial_figure_name(t)[: -len(".png")] for t in ids}
-    for old in sorted(folder.iterdir()):  # a trial's figure, PDF, frames and page
-        if old.suffix in TRIAL_FILE_SUFFIXES and old.is_file() and old.stem not in keep:
-            old.unlink()
+    remove_owned(  # a trial's figure, PDF, frames and page: only those the manifest lists
+        old
+        for old in sorted(folder.iterdir())
+        if old.suffix in TRIAL_FILE_SUFFIXES and old.is_file() and old.stem not in keep
+    )
     if not ids:
         return ids, []
     trials = pd.read_parquet(tables_dir / "trials.parquet")

@@ -931,11 +931,16 @@ def _figures(figures: Sequence[FigureInfo]) -> list[Block]:
 
 def _data_files(out_dir: Path) -> list[Block]:
     """Links to every table behind the report (the CSVs and stats.json)."""
-    files = [
-        "stats.json",
-        *(f"tables/{p.name}" for p in sorted((out_dir / "tables").glob("*.csv"))),
-    ]
-    files += [f"figures/{p.name}" for p in sorted((out_dir / "figures").glob("*.csv"))]
+    from preshape.io import owned_files
+
+    owned = owned_files(out_dir)  # what preshape wrote there, never a file dropped in (a glob)
+    files = ["stats.json"]
+    for folder in ("tables", "figures"):
+        files += sorted(
+            f
+            for f in owned
+            if f.startswith(f"{folder}/") and f.count("/") == 1 and f.endswith(".csv")
+        )
     entries: list[Cell] = ["Every number above comes from these files: "]
     for f in files:
         entries += [Link(f, f), ", "]

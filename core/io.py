@@ -109,6 +109,7 @@ __all__ = [
     "lock_path",
     "output_dir",
     "output_lock",
+    "owned_files",
     "read_manifest",
     "record_output",
     "record_temporary",
@@ -658,6 +659,18 @@ def _remove_owned_one(folder: Path, manifest: Manifest, path: Path) -> list[Path
         with contextlib.suppress(OSError):
             os.rmdir(folder / d)
     return kept
+
+
+def owned_files(folder: str | os.PathLike[str]) -> set[str]:
+    """The regular files in output ``folder`` (relative POSIX paths, nested outputs left
+    out) that are preshape's: its manifest lists them with their size or, while a run writes
+    the folder, its journal records them. What a report may link -- never a file the user
+    dropped in, as a glob would take it. Empty for a folder without a manifest."""
+    base = Path(folder)
+    manifest = read_manifest(base)
+    if manifest is None:
+        return set()
+    return _owned(base, manifest, _walk(base))
 
 
 def _owned(folder: Path, manifest: Manifest, listing: _Listing) -> set[str]:
