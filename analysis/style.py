@@ -23,6 +23,7 @@ from matplotlib.rcsetup import cycler
 
 from preshape.analysis.labels import task_label
 from preshape.io import atomic_write_bytes
+from preshape.text import visible_text
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -82,7 +83,7 @@ RC: dict[RcKeyType, Any] = {
 @contextmanager
 def figure_style() -> Iterator[None]:
     """Draw inside the fixed style (nothing leaks into the caller's rcParams)."""
-    with plt.rc_context(RC):
+    with plt.rc_context(RC), visible_text():  # names from logs: controls drawn as escapes
         yield
 
 

@@ -48,9 +48,10 @@ import importlib
 import io
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, ClassVar, NamedTuple, NoReturn
+from typing import Any, ClassVar, NamedTuple, NoReturn, TextIO
 
 from preshape import __version__
 
@@ -359,6 +360,25 @@ def _run_quietly(args: argparse.Namespace) -> int:
     return code
 
 
+def _show_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: TextIO | None = None,
+    line: str | None = None,
+) -> None:
+    """Show a warning as :func:`warnings.showwarning` does, what it quotes made visible
+    (:func:`preshape.text.for_terminal`, line by line): a name from a log quoted by a library
+    (matplotlib's "Glyph 27 (\\x1b) missing") never reaches the terminal raw."""
+    from preshape.text import for_terminal
+
+    text = warnings.formatwarning(message, category, filename, lineno, line)
+    stream = sys.stderr if file is None else file
+    with contextlib.suppress(OSError, ValueError):  # as the standard one: a closed stream
+        stream.write("\n".join(for_terminal(part) for part in text.split("\n")))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``preshape`` command; returns the process exit code."""
     from preshape.pages import tune_memory
@@ -385,6 +405,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     before = os.environ.get("TQDM_DISABLE")
     silent = bool(getattr(args, "quiet", False))  # the user's --quiet (not a pipe's)
     _progress_switches(args)
+    shown = warnings.showwarning
+    warnings.showwarning = _show_warning  # the command's warnings only, not on import
     try:
         return _run_quietly(args) if silent else int(args._run(args) or 0)
     except UsageError as exc:  # check_inputs: a path that does not exist
@@ -392,6 +414,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{sub.prog}: error: {exc}", file=sys.stderr)
         return 2
     finally:  # in-process callers (tests) get their environment back
+        warnings.showwarning = shown
         if before is None:
             os.environ.pop("TQDM_DISABLE", None)
         else:

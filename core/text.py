@@ -24,10 +24,11 @@ exactly as it is (the same bytes as without the escaping).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import html
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 if TYPE_CHECKING:
@@ -47,6 +48,7 @@ __all__ = [
     "from_csv_cell",
     "literal_figure_text",
     "visible",
+    "visible_text",
 ]
 
 #: The characters a spreadsheet reads as the start of a formula (OWASP, CSV injection).
@@ -191,16 +193,50 @@ LITERAL_TEXT_RC: dict[RcKeyType, bool] = {"text.parse_math": False, "text.usetex
 _F = TypeVar("_F", bound=Callable[..., Any])
 
 
+def _visible_lines(text: str) -> str:
+    """:func:`visible` line by line: a label's own line breaks stay line breaks."""
+    return "\n".join(visible(line) for line in text.split("\n"))
+
+
+@contextlib.contextmanager
+def visible_text() -> Iterator[None]:
+    """While the block draws matplotlib figures, every text given to a figure (titles,
+    labels, legends, annotations, tick labels: all pass through ``Text.set_text``) is made
+    :func:`visible`, line breaks kept. A control character in a name from a log is then drawn
+    as its escape (``\\x1b``), in the figure as on the terminal, and never reaches the font
+    (where matplotlib warns "Glyph 27 missing", quoting the raw ESC to stderr). Ordinary
+    text is passed on as it is (the same bytes); nested blocks patch once."""
+    from matplotlib.text import Text
+
+    original = Text.set_text
+    if getattr(original, "_preshape_visible", False):
+        yield
+        return
+
+    def set_text(self: Text, s: Any) -> None:
+        if isinstance(s, str) and _INVISIBLE.search(s.replace("\n", "")):
+            s = _visible_lines(s)
+        original(self, s)
+
+    set_text._preshape_visible = True  # type: ignore[attr-defined]
+    Text.set_text = set_text  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        Text.set_text = original  # type: ignore[method-assign]
+
+
 def literal_figure_text(func: _F) -> _F:
     """Run ``func`` (a function that draws and saves a matplotlib figure) with
     :data:`LITERAL_TEXT_RC`: every title, label, legend, tick label and annotation it makes,
-    names from logs among them, is drawn literally (a ``$`` is a dollar sign)."""
+    names from logs among them, is drawn literally (a ``$`` is a dollar sign), control
+    characters as visible escapes (:func:`visible_text`)."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         import matplotlib  # only where a figure is drawn
 
-        with matplotlib.rc_context(LITERAL_TEXT_RC):
+        with matplotlib.rc_context(LITERAL_TEXT_RC), visible_text():
             return func(*args, **kwargs)
 
     return cast("_F", wrapper)

@@ -14,6 +14,7 @@ import pytest
 
 from preshape.cli import main
 from preshape.io import read_manifest, seal
+from preshape.text import visible
 from tests.analysis.fixtures import random_study_specs, write_study
 
 NAME_COLUMNS = ("target", "change_to", "task", "name")
@@ -157,7 +158,8 @@ def test_dollar_names_are_drawn_literally_in_every_figure(hostile_report: Hostil
     for s, (shown, math) in named:
         assert math is False
         assert shown == s
-    assert any(HOSTILE in s for s, _ in named)  # a legend or tick label: the whole name
+    whole = "\n".join(visible(line) for line in HOSTILE.split("\n"))  # controls as escapes
+    assert any(whole in s for s, _ in named)  # a legend or tick label: the whole name
 
 
 def test_report_md_shows_names_as_text_never_markup(hostile_report: HostileReport) -> None:

@@ -301,3 +301,87 @@ def test_analyze_refuses_a_model_other_than_the_replays(
         == 0
     )
     assert json.loads((tmp_path / "a5" / "stats.json").read_text())["training"] == {"n": 1}
+
+
+def _analysed(root: Path, hostile: bool = False) -> tuple[Path, Path, Path]:
+    """A small study analysed into ``root/report`` (its configurations renamed to the
+    hostile-name test's names when ``hostile``)."""
+    from tests.analysis.fixtures import random_study_specs, write_study
+
+    w = write_study(root, random_study_specs(n_subjects=2, n_compare=2))
+    if hostile:
+        from tests.analysis.test_hostile_names import HOSTILE, _rename
+
+        _rename(w.tables, "knob", HOSTILE)
+        _rename(w.replay, "knob", HOSTILE)
+    report = root / "report"
+    argv = ["--tables", str(w.tables), "--replay", str(w.replay), "--out", str(report)]
+    assert main(["analyze", *argv, "--quiet"]) == 0
+    return w.tables, w.replay, report
+
+
+def test_report_keeps_a_users_png_among_the_trial_figures_and_links_no_foreign_csv(
+    tmp_path: Path,
+) -> None:
+    """Issue 29 classes 4 and 23: ``report`` removed every ``*.png`` in
+    ``REPORT/figures/trials/`` that is not a selected trial, the user's too (now only the
+    files the report folder's manifest lists go), and listed a CSV the user dropped into
+    ``REPORT/tables/`` (``=cmd|calc``) under "Every number above comes from these files"
+    (now only the files preshape wrote there are listed)."""
+    tables, replay, report = _analysed(tmp_path)
+    argv = ["report", "--tables", str(tables), "--replay", str(replay), "--out", str(report)]
+    assert main([*argv, "--quiet", "--trials", "all"]) == 0
+    trials = report / "figures" / "trials"
+    drawn = sorted(p.name for p in trials.glob("*.png"))
+    assert len(drawn) > 1
+    (trials / "my-sketch.png").write_bytes(b"\x89PNG the user's")
+    (report / "tables" / "evil.csv").write_text("=cmd|calc\n")
+    assert main([*argv, "--quiet", "--trials", "none"]) == 0
+    assert (trials / "my-sketch.png").read_bytes() == b"\x89PNG the user's"
+    left = sorted(p.name for p in trials.glob("*.png"))
+    assert left == ["my-sketch.png"] or set(left) < {*drawn, "my-sketch.png"}
+    assert len(left) < len(drawn) + 1  # preshape's own unselected trial figures went
+    md = (report / "report.md").read_text(encoding="utf-8")
+    assert "evil.csv" not in md
+    assert "tables/stats_summary.csv" in md or "tables/" in md.split("Data files", 1)[1]
+    assert (report / "tables" / "evil.csv").read_text() == "=cmd|calc\n"
+
+
+def test_the_report_commands_warnings_reach_the_terminal_without_raw_controls(
+    tmp_path: Path,
+) -> None:
+    """Issue 29 class 23: ESC and BEL reached the terminal through matplotlib's warnings
+    ("Glyph 27 (<ESC>) missing ...", 93 lines for one report). ``preshape report`` on a
+    hostile-name study, run as a user runs it (a process of its own, warnings shown, none
+    filtered): no raw control character on stderr -- names are drawn as visible escapes
+    (no glyph warning), and any warning still shown goes through ``for_terminal``."""
+    import subprocess
+    import sys
+
+    tables, replay, report = _analysed(tmp_path, hostile=True)
+    cmd = [sys.executable, "-W", "default", "-m", "preshape.cli", "report", "--quiet"]
+    cmd += ["--tables", str(tables), "--replay", str(replay), "--out", str(report)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr
+    raw = [c for c in done.stderr if ord(c) < 0x20 and c not in "\n\t"]
+    assert raw == []
+    assert "\u202e" not in done.stderr
+    assert "Glyph 27" not in done.stderr  # drawn as "\x1b", not sent to the font
+
+
+def test_a_warning_shown_by_a_command_is_made_visible(capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 29 class 23: the hook ``preshape``'s entry installs writes a warning's text
+    through ``for_terminal``, line by line; it is the command's only (restored after)."""
+    import warnings
+
+    from preshape.cli import _show_warning
+
+    before = warnings.showwarning
+    _show_warning(UserWarning("Glyph 27 (\x1b) missing\x07"), UserWarning, "f.py", 3)
+    err = capsys.readouterr().err
+    assert "\x1b" not in err
+    assert "\x07" not in err
+    assert "Glyph 27 (\\x1b) missing\\x07" in err
+    assert err.endswith("\n")
+    assert main(["clean", str(Path("/nonexistent-preshape-test"))]) in (0, 1, 2)
+    assert warnings.showwarning is before
