@@ -15,7 +15,7 @@ import os
 import sqlite3
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from rosbags.interfaces import MessageDefinitionFormat
 from rosbags.rosbag1 import Reader as Reader1
@@ -27,7 +27,7 @@ from preshape.ingest.readers.rosbag1_scan import BagScan, ChunkBoundError, bound
 from preshape.ingest.typestores import normalize_type
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator, Sequence
+    from collections.abc import Iterator, Mapping, Sequence
 
     from rosbags.interfaces import Connection
 
@@ -320,7 +320,7 @@ _MISSING = object()
 
 def _check_fields(
     path: Path,
-    record: dict[object, object],
+    record: Mapping[str, Any],
     where: str,
     fields: tuple[tuple[str, tuple[type, ...], str, bool], ...],
 ) -> None:
@@ -332,7 +332,7 @@ def _check_fields(
             raise _schema_error(path, f"{where}.{name}", value, words)
 
 
-def _check_metadata(path: Path, doc: object) -> dict[object, object]:
+def _check_metadata(path: Path, doc: object) -> dict[str, Any]:
     """The ``rosbag2_bagfile_information`` mapping of a parsed ``metadata.yaml``, each field
     this reader and rosbags read checked for its type (a count given as a list, a list given
     as a number) so a malformed file is refused naming the field and what was expected, not
@@ -344,7 +344,7 @@ def _check_metadata(path: Path, doc: object) -> dict[object, object]:
     if not isinstance(doc, dict) or not isinstance(doc.get(_INFO, _MISSING), dict):
         value = doc.get(_INFO, _MISSING) if isinstance(doc, dict) else doc
         raise _schema_error(path, _INFO, value, "a mapping (the bag's information)")
-    info: dict[object, object] = doc[_INFO]
+    info: dict[str, Any] = doc[_INFO]
     _check_fields(path, info, _INFO, _INFO_FIELDS)
     for key in ("duration", "starting_time"):
         sub = info.get(key)
