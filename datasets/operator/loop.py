@@ -111,14 +111,10 @@ def closed_loop_chunk(
             )  # fmt: skip
             _quat_matrix(mq, Rw)
             clutch = os.i[b, I_CLUTCH] != 0
-            if t == 0:
-                _master_twist(
-                    Rw, Rw, os.v[b, V_CMD_P], os.v[b, V_CMD_P], not clutch, dt, M, omega_i, v_mm
-                )
-            else:
-                _master_twist(
-                    sty_R[b], Rw, sty_p[b], os.v[b, V_CMD_P], not clutch, dt, M, omega_i, v_mm
-                )
+            # frame 0 has no increment: its "previous" pose is itself (one inlined twist)
+            R_prev = Rw if t == 0 else sty_R[b]
+            p_prev = os.v[b, V_CMD_P] if t == 0 else sty_p[b]
+            _master_twist(R_prev, Rw, p_prev, os.v[b, V_CMD_P], not clutch, dt, M, omega_i, v_mm)
             for i in range(3):
                 sty_p[b, i] = os.v[b, V_CMD_P, i]
                 for j in range(3):
