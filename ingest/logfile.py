@@ -8,7 +8,10 @@ stream keeps raw bytes and decodes them in batches (:mod:`ingest.fastpath`) of
 (or at the end of the file), so data stamped exactly at the end still belongs to it. Only the
 current trial's decoded columns are held in memory; its frames go to the part writer as one
 row group. A log without events is one trial (metadata from a sidecar ``<file>.toml`` or the
-file name). Stream data outside every trial is not tabled (it is counted in the report).
+file name: :func:`_sidecar_meta`), or the trials the folder's ``trials.csv`` cuts out of it
+(:mod:`ingest.labels`: its rows become the start, change and complete events the log lacks).
+A trial without a target has no task, so its ``completed`` is null (never "completed").
+Stream data outside every trial is not tabled (it is counted in the report).
 
 Storage order (issue 12): MCAP allows messages in any order, and the trials must not depend
 on it. Streaming is exact whenever no message arrives after the trial it belongs to was
@@ -32,8 +35,9 @@ from __future__ import annotations
 import os
 import re
 import tomllib
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any, NotRequired, TypedDict, cast
 
 import numpy as np
@@ -41,6 +45,7 @@ import numpy as np
 from preshape.ingest.errors import IngestError
 from preshape.ingest.fastpath import FieldPath, decode_fields, is_string_array, resolve_path
 from preshape.ingest.frames import AlignedStream
+from preshape.ingest.labels import LABELS_FILE, TrialWindow, windows_for
 from preshape.ingest.parts import TrialMeta
 from preshape.ingest.quality import index_flags, order_and_flag, quaternion_norm, value_flags
 from preshape.ingest.readers.base import library_errors
@@ -69,6 +74,8 @@ CHUNK = 4096
 #: messages (bytes) a log stored out of log-time order may hold to be sorted in memory
 MAX_SORT_BYTES = 1 << 30
 _END = 2**63 - 1
+#: the channel id of the trial events made from ``trials.csv`` rows (no reader's id is negative)
+_LABEL_CID = -1
 _STAMP = (FieldPath(("header", "stamp", "sec")), FieldPath(("header", "stamp", "nanosec")))
 _COLUMN_ORDER: tuple[str, ...] = ("px", "py", "pz", "qx", "qy", "qz", "qw", "value")
 _COLUMN_ORDER += (*(f"j{i}" for i in range(7)), "online_state", "intention", "assist_active")
@@ -286,20 +293,46 @@ class _SidecarMeta(TypedDict):
     seed: NotRequired[int]
 
 
+#: the sidecar's keys and their types (docs/own-logs.md lists their meaning)
+SIDECAR_KEYS: dict[str, type] = {
+    "trial_id": str,
+    "study": str,
+    "subject": str,
+    "trial_index": int,
+    "phase": str,
+    "mode": str,
+    "target": str,
+    "change_to": str,
+    "start_kind": str,
+    "seed": int,
+}
+
+
+def sidecar_path(path: Path) -> Path:
+    """The sidecar of a log: ``<log>.toml`` beside it (``run.bag`` -> ``run.bag.toml``)."""
+    return path.with_name(path.name + ".toml")
+
+
 def _sidecar_meta(path: Path, study: str | None) -> _SidecarMeta:
-    sidecar = path.with_name(path.name + ".toml")
+    """A whole-log trial's metadata: the sidecar's keys (:data:`SIDECAR_KEYS`) over what the
+    file name ``<subject>-<phase>-<index>`` says (phase one of train, test, compare), over the
+    trial id = the file's stem and the study ingest was given.
+
+    Raises:
+        IngestError: the sidecar is not TOML, has an unknown key or a value of another type.
+    """
+    sidecar = sidecar_path(path)
     meta: dict[str, object] = {}
     if sidecar.is_file():
         try:
             meta = tomllib.loads(sidecar.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise IngestError(f"{sidecar}: sidecar metadata is not valid TOML ({exc})") from exc
-        allowed = {"trial_id", "study", "subject", "trial_index", "phase", "mode", "target"}
-        allowed |= {"change_to", "start_kind", "seed"}
+        allowed = set(SIDECAR_KEYS)
         if unknown := sorted(set(meta) - allowed):
             raise IngestError(f"{sidecar}: unknown key(s) {unknown}; allowed {sorted(allowed)}")
         for key, value in meta.items():
-            expected = int if key in ("trial_index", "seed") else str
+            expected = SIDECAR_KEYS[key]
             if not isinstance(value, expected) or isinstance(value, bool):
                 raise IngestError(
                     f"{sidecar}: {key} must be {'an integer' if expected is int else 'a string'}"
@@ -329,6 +362,7 @@ class _LogIngest:
         rel_source: str,
         study: str | None,
         in_time_order: bool = False,
+        windows: list[TrialWindow] | None = None,
     ) -> None:
         self.source = source
         self.path = source.path
@@ -365,6 +399,10 @@ class _LogIngest:
         self.reader: LogReader | None = None
         #: (events topic, event kind outside tables.EVENT_KINDS) -> events of it in the log
         self.unknown_kinds: dict[tuple[str, str], int] = {}
+        #: the trials ``trials.csv`` cuts out of this log, and the events made of them that
+        #: were given to the loop and not yet handled (:meth:`_with_windows`)
+        self.windows = windows
+        self.label_events: deque[tuple[int, str, TrialWindow]] = deque()
 
     # ---- binding -------------------------------------------------------------------------
     def _bind(self, cid: int) -> _Stream | Callable[[int, bytes], None] | None:
@@ -478,6 +516,11 @@ class _LogIngest:
         return sink
 
     def _event_sink(self, channel: Channel) -> Callable[[int, bytes], None]:
+        if self.windows is not None:
+            raise IngestError(
+                f"{self.path}, topic {channel.topic}: the log has trial events and "
+                f"{LABELS_FILE} cuts trials out of it too: label it one way (drop its rows)"
+            )
         self.event_cids.add(channel.id)
 
         def sink(t: int, raw: bytes) -> None:
@@ -668,9 +711,59 @@ class _LogIngest:
             seed=meta.get("seed"),
             t_start_ns=self.first_t or 0,
             t_end_ns=self.last_t or 0,
-            completed=True,
+            # the recording ended; a task it completed needs a target (else: no task, null)
+            completed=True if meta.get("target") else None,
             whole_log=True,
         )
+
+    # ---- trials.csv ----------------------------------------------------------------------
+    def _with_windows(self, batches: Iterator[Batch]) -> Iterator[Batch]:
+        """``batches`` (sorted by log time) with the events of :attr:`windows` put in: each
+        just before the first message at or after its time, so data stamped at a window's
+        start or end belongs to its trial, as with a log's own events. The windows' times
+        count from the log's first message."""
+        assert self.windows is not None
+        events: deque[tuple[int, str, TrialWindow]] | None = None
+
+        def one(t: int) -> Batch:
+            return np.array([_LABEL_CID], np.int64), np.array([t], np.int64), Raws.from_list([b""])
+
+        for cids, times, datas in batches:
+            if len(cids) == 0:
+                continue
+            if events is None:
+                events = _window_events(self.windows, int(times[0]))
+            lo = 0
+            while events and events[0][0] <= int(times[-1]):
+                cut = max(lo, int(np.searchsorted(times, events[0][0], side="left")))
+                if cut > lo:
+                    yield cids[lo:cut], times[lo:cut], datas.take(np.arange(lo, cut))
+                self.label_events.append(events.popleft())
+                yield one(self.label_events[-1][0])
+                lo = cut
+            if lo < len(cids):
+                yield (cids[lo:], times[lo:], datas.take(np.arange(lo, len(cids))))
+        while events:  # windows that end after the log's last message
+            self.label_events.append(events.popleft())
+            yield one(self.label_events[-1][0])
+
+    def _label_sink(self, t: int, _raw: bytes) -> None:
+        """A ``trials.csv`` event (see :meth:`_with_windows`), handled as a log's own."""
+        _, kind, w = self.label_events.popleft()
+        target = (w.change_to if kind == "intention_change" else w.target) or ""
+        msg = SimpleNamespace(
+            event=kind, target=target, detail=f"{LABELS_FILE} row {w.line}",
+            trial_id=w.trial_id, study="", subject=w.subject or "", trial_index=0,
+            phase=w.phase or "", mode=w.mode or "", change_to=w.change_to or "",
+            start_kind="", seed=0,
+        )  # fmt: skip
+        self._on_event(t, msg, LABELS_FILE)
+        trial = self.open_trial
+        assert trial is not None
+        if kind == "start":  # what the CSV does not say is unknown, not 0
+            trial.trial_index, trial.seed = w.trial_index, None
+        elif kind == "complete" and not w.target:
+            trial.completed = None  # a window without a target has no task to complete
 
     # ---- the loop -----------------------------------------------------------------------
     def _route(self, cids: np.ndarray, times: np.ndarray, datas: Raws, lo: int, hi: int) -> None:
@@ -746,6 +839,10 @@ class _LogIngest:
             first: int | None = None
             last: int | None = None
             batches = _in_time_order(reader) if self.in_time_order else reader.batches()
+            if self.windows is not None:
+                routes[_LABEL_CID] = self._label_sink
+                self.event_cids.add(_LABEL_CID)
+                batches = self._with_windows(batches)
             for cids, times, datas in batches:
                 if len(cids) == 0:
                     continue
@@ -800,7 +897,7 @@ class _LogIngest:
                 last = t_max if last is None else max(last, t_max)
                 self.last_t = last
             self.first_t, self.last_t = first, last
-            if self.in_time_order:
+            if self.in_time_order and self.windows is None:  # labelled logs are read sorted
                 self.flags.append("storage_not_in_time_order")
             if self.open_trial is not None:
                 if self.open_trial.t_end_ns is None:
@@ -835,7 +932,7 @@ class _LogIngest:
             for cid, channel in reader.channels.items():
                 read[channel.topic] = read.get(channel.topic, 0) + counts.get(cid, 0)
             for cid, n in counts.items():
-                if cid not in reader.channels:
+                if cid not in reader.channels and cid != _LABEL_CID:
                     read[f"<channel {cid}>"] = read.get(f"<channel {cid}>", 0) + n
             self._flag_empty_streams(read)
             for (topic, kind), n in sorted(self.unknown_kinds.items()):
@@ -867,6 +964,18 @@ def ingest_log(
         IngestError: the log cannot be read, lacks a required stream, has a bound topic of
             the wrong or an unknown type, or the map names a field the type lacks.
     """
+    windows = windows_for(source.path, rel_source)
+    if windows is not None:
+        # labelled by trials.csv: read sorted by log time, so its times count from the log's
+        # first message and its events fall among the messages where they belong
+        if sidecar_path(source.path).is_file():
+            raise IngestError(
+                f"{source.path}: labelled twice, by {sidecar_path(source.path).name} and by "
+                f"{LABELS_FILE}: keep one"
+            )
+        return _LogIngest(
+            source, topic_map, writer, rel_source, study, in_time_order=True, windows=windows
+        ).run()
     try:
         return _LogIngest(source, topic_map, writer, rel_source, study).run()
     except _UnorderedError as unordered:
@@ -882,6 +991,19 @@ def ingest_log(
             # the stream was missing when the first trial ended; whether it comes later
             # cannot be known without the sort: say both
             raise IngestError(f"{unordered.missing} (by the first trial's end; {exc})") from None
+
+
+def _window_events(windows: list[TrialWindow], t0: int) -> deque[tuple[int, str, TrialWindow]]:
+    """The start, intention-change and complete events of ``windows`` (times since the log's
+    first message ``t0``), in log-time order (a start before an end at the same time)."""
+    events: list[tuple[int, int, str, TrialWindow]] = []
+    for w in windows:
+        events.append((t0 + w.start_ns, 1, "start", w))
+        if w.change_ns is not None:
+            events.append((t0 + w.start_ns + w.change_ns, 2, "intention_change", w))
+        events.append((t0 + w.end_ns, 0, "complete", w))
+    events.sort(key=lambda e: (e[0], e[1]))
+    return deque((t, kind, w) for t, _, kind, w in events)
 
 
 class _UnorderedError(Exception):

@@ -63,7 +63,7 @@ class TrialMeta:
     seed: int | None
     t_start_ns: int
     t_end_ns: int | None = None
-    completed: bool = False
+    completed: bool | None = False  # None: a trial without a task (no target)
     change_time_ns: int | None = None
     events: list[tuple[int, str, str, str]] = field(default_factory=list)
     flags: list[str] = field(default_factory=list)
