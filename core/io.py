@@ -516,19 +516,43 @@ def _journal_line(rel: str, ino: int, size: int | None, *, folder: bool = False)
     return (json.dumps(record, sort_keys=True) + "\n").encode("utf-8")
 
 
+#: journals read so far: path -> (device, inode, bytes parsed, what they say); a journal only
+#: grows while its run writes (appends), so a reader parses only the lines added since
+_JOURNALS: dict[Path, tuple[int, int, int, _Journal]] = {}
+
+
 def _read_journal(folder: Path) -> _Journal:
     """``folder``'s :data:`JOURNAL` (empty when absent, not a regular file, or damaged: a
-    line a killed run cut short is skipped, so nothing more than it says is ever owned)."""
-    out = _Journal()
-    path = folder / JOURNAL
+    line a killed run cut short is skipped, so nothing more than it says is ever owned).
+
+    Read incrementally: a journal met before (same file, grown) is parsed from where the last
+    read stopped, so checking each of many files a run rewrites costs no re-read of the whole
+    journal. The result is shared: callers do not change it."""
+    path = (folder / JOURNAL).absolute()
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK)
     except OSError:
-        return out
+        _JOURNALS.pop(path, None)
+        return _Journal()
     with os.fdopen(fd, "rb") as fh:
-        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
-            return out
-        raw = fh.read(_MAX_MANIFEST_BYTES + 1)
+        st = os.fstat(fh.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            return _Journal()
+        known = _JOURNALS.get(path)
+        if known is not None and known[:2] == (st.st_dev, st.st_ino) and known[2] <= st.st_size:
+            offset, out = known[2], known[3]
+        else:
+            offset, out = 0, _Journal()
+        fh.seek(offset)
+        raw = fh.read(max(0, min(st.st_size, _MAX_MANIFEST_BYTES) - offset))
+    whole = raw[: raw.rfind(b"\n") + 1]  # a line being appended is read next time
+    _parse_journal(whole, out)
+    _JOURNALS[path] = (st.st_dev, st.st_ino, offset + len(whole), out)
+    return out
+
+
+def _parse_journal(raw: bytes, out: _Journal) -> None:
+    """Add the records of the journal lines ``raw`` to ``out`` (damaged lines skipped)."""
     for line in raw.splitlines():
         try:
             rec = json.loads(line)
@@ -543,7 +567,6 @@ def _read_journal(folder: Path) -> _Journal:
             out.dirs.setdefault(rec["path"], set()).add(ino)
         else:
             out.files.setdefault(rec["path"], set()).add((ino, size))
-    return out
 
 
 def _journal_folder(path: Path) -> tuple[Path, str] | None:
@@ -561,14 +584,13 @@ def _journal_folder(path: Path) -> tuple[Path, str] | None:
 
 def _append_journal(folder: Path, lines: list[bytes]) -> None:
     """Append ``lines`` to ``folder``'s journal (``O_APPEND``: runs' workers in other
-    processes append to one file; each line is one ``write``) and flush them to disk."""
+    processes append to one file; each line is one ``write``)."""
     if not lines:
         return
     fd = os.open(folder / JOURNAL, os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW | os.O_CLOEXEC)
     try:
-        for line in lines:
-            os.write(fd, line)
-        os.fsync(fd)
+        for line in lines:  # no fsync: a kill loses nothing written; a power cut losing a
+            os.write(fd, line)  # line leaves that file foreign (kept), never a user's taken
     finally:
         os.close(fd)
 
@@ -1145,6 +1167,7 @@ def _start_journal(folder: Path, before: Manifest | None, listing: _Listing) -> 
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp_name, folder / JOURNAL)
+        _JOURNALS.pop((folder / JOURNAL).absolute(), None)  # a new file (its inode may recur)
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp_name)
@@ -1158,6 +1181,7 @@ def _journal_holds(folder: Path, listing: _Listing) -> bool:
 
 def _drop_journal(folder: Path) -> None:
     """Remove ``folder``'s journal (its manifest is complete: the journal says nothing more)."""
+    _JOURNALS.pop((folder / JOURNAL).absolute(), None)
     with contextlib.suppress(FileNotFoundError):
         if _is_regular(folder / JOURNAL):
             os.unlink(folder / JOURNAL)
