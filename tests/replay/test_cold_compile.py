@@ -1,45 +1,37 @@
-"""The first run on a machine says that the kernels are being compiled, once; a warm run is
-silent (issue 25). One pair of subprocesses against an empty numba cache: slow by nature (the
-first of them compiles the replay kernel and the simulated operator's fused closed loop)."""
+"""The drivers that compile the heavy kernels announce it before their first call (issue 25):
+the replay kernel's open loop and the simulated operators' fused closed loop each hand their
+compiled drivers to :func:`preshape.jit.announce_cold_compile`. The announcement itself (once
+per process, only against a cold cache) is held in tests/core/test_jit.py on a tiny function,
+so this test never pays for a cold compile of the real kernels."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
+from typing import Any
 
-from preshape.jit import COLD_COMPILE_LINE
-
-ROOT = Path(__file__).resolve().parents[2]
-
-# a closed loop of the simulated operators (fused into the kernel) and an open-loop replay
-_SCRIPT = """
 import numpy as np
+import pytest
+
+from preshape.datasets.operator import loop, model
+from preshape.replay import Engine, kernel
 from tests.replay import kit
 from tests.replay.test_engine import _simulated
-from preshape.replay import Engine
-conf = kit.configurations()
-engine = Engine(kit.hmm(conf), conf)
-trials = kit.closed_loop_trials(2, max_duration_s=0.1)
-runs = engine.run_closed_loop(trials, _simulated(conf, trials, [0, 1]))
-assert [r.n_frames for r in runs] == [45, 45]
-engine.run_open_loop([kit.open_loop_trial("o", 20, np.array([0.0, 0.0, 1.0]))])
-"""
 
 
-def test_a_cold_cache_is_announced_once_and_a_warm_one_not(tmp_path: Path) -> None:
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
-    prefix = COLD_COMPILE_LINE.split("(")[0]
+def test_the_closed_and_open_loops_announce_their_drivers(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[str] = []
 
-    def run() -> list[str]:
-        out = subprocess.run(
-            [sys.executable, "-c", _SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True
-        )
-        assert out.returncode == 0, out.stderr
-        return [line for line in out.stderr.splitlines() if line.startswith(prefix)]
+    def spy(*dispatchers: Any) -> None:
+        seen.extend(getattr(d, "__name__", repr(d)) for d in dispatchers)
 
-    cold = run()
-    assert len(cold) == 1
-    assert str(tmp_path / "numba") in cold[0]
-    assert run() == []  # warm: every kernel is loaded from the cache, nothing said
+    for module in (kernel, loop, model):
+        monkeypatch.setattr(module, "announce_cold_compile", spy)
+    conf = kit.configurations()
+    engine = Engine(kit.hmm(conf), conf)
+    trials = kit.closed_loop_trials(2, max_duration_s=0.1)
+    runs = engine.run_closed_loop(trials, _simulated(conf, trials, [0, 1]))
+    assert [r.n_frames for r in runs] == [45, 45]
+    assert "closed_loop_chunk" in seen
+    seen.clear()
+    engine.run_open_loop([kit.open_loop_trial("o", 20, np.array([0.0, 0.0, 1.0]))])
+    assert seen, "the open loop's drivers were not announced"
+    assert set(seen) <= {"_run", "frame_batch", "stylus_rows", "_chain_rows"}
