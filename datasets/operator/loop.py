@@ -16,7 +16,7 @@ The module sits in ``datasets`` because it composes the operator's laws with the
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,12 +45,25 @@ from preshape.replay.kernel import (
 )
 
 if TYPE_CHECKING:
-    from preshape.datasets.operator.model import SimulatedOperators
+    from preshape.datasets.operator.laws import OperatorConstants, OperatorState
     from preshape.replay.kernel import KernelState
 
 __all__ = ["closed_loop_chunk", "run_chunk"]
 
 Array = NDArray[np.float64]
+
+
+class Operators(Protocol):
+    """What the fused loop reads and writes of a batch of simulated operators
+    (:class:`datasets.operator.model.SimulatedOperators`, which imports this module: a Protocol
+    keeps the two free of an import circle)."""
+
+    B: int
+    stylus_R: Array  # noqa: N815 - R, the rotation matrix, as in the operator model
+    stylus_p: Array
+    constants: OperatorConstants
+    state: OperatorState
+
 
 _HOT = {"fastmath": False, "error_model": "numpy", "nogil": True, "_nrt": False}
 
@@ -139,7 +152,7 @@ def closed_loop_chunk(
 
 
 def run_chunk(
-    op: SimulatedOperators,
+    op: Operators,
     kernel: KernelState,
     t0: NDArray[np.int64],
     limit: NDArray[np.int64],
