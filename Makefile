@@ -18,6 +18,11 @@ PRESHAPE := $(BIN)/preshape
 LAYER := $(BIN)/preshape
 
 LOGS ?=
+# MODEL=FILE: replay with this model (a model json, e.g. data/models/paper/hmm.json) instead of
+# training one; SCENE=NAME|FILE: the scene of trials whose logs carry no grasp configurations
+# (a master-only recording). docs/own-logs.md says what each output needs.
+MODEL ?=
+SCENE ?=
 STUDY ?= $(if $(LOGS),$(notdir $(abspath $(LOGS))),paper)
 TOPIC_MAP ?= default
 DATA ?= data
@@ -33,10 +38,22 @@ TEST_WORKERS ?= auto
 
 .PHONY: help setup browser test lint typecheck imports format bench clean clean-data analysis data tables model replay stats figures report replay-trial sensitivity
 
-# colour only on a terminal (and not with NO_COLOR): piped or logged help is plain text
-help: ## list the targets
+# colour only on a terminal (and not with NO_COLOR): piped or logged help is plain text; the
+# pipeline's variables are the `#: NAME default ...: meaning` lines below
+help: ## list the targets and the pipeline's variables
 	@if [ -t 1 ] && [ -z "$${NO_COLOR:-}" ]; then on=$$'\033[36m'; off=$$'\033[0m'; else on=; off=; fi; \
-	grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -v on="$$on" -v off="$$off" 'BEGIN {FS = ":.*## "}; {printf "  %s%-14s%s %s\n", on, $$1, off, $$2}'
+	grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -v on="$$on" -v off="$$off" 'BEGIN {FS = ":.*## "}; {printf "  %s%-14s%s %s\n", on, $$1, off, $$2}'; \
+	echo "variables (make analysis NAME=value ...):"; \
+	grep -E '^#: ' $(MAKEFILE_LIST) | sed -E 's/^#: //' | awk -v on="$$on" -v off="$$off" '{name = $$1; $$1 = ""; printf "  %s%-14s%s%s\n", on, name, off, $$0}'
+
+#: LOGS       default none (the synthetic study): a folder of your own logs (docs/own-logs.md)
+#: TOPIC_MAP  default "default": the logs' topic map (a built-in name, e.g. geomagic, or a file)
+#: STUDY      default paper, or LOGS's folder name: the study; names the outputs
+#: MODEL      default none (trained on the logs' training trials): a model json to replay with
+#: SCENE      default none (the logs' own): a scene name or file, e.g. tripod, for logs without one
+#: HOLDOUT    default none: train without this subject
+#: TRIALS     default "default": the single-trial figures (default, all, or ID,ID,...)
+#: WORKERS    default 2: worker processes (EXECUTOR default sequential; SCHEDULER a Dask address)
 
 # The project's own modules, byte-compiled as pip compiles an installed package's: an editable
 # install does not, and with PYTHONDONTWRITEBYTECODE set no process writes them, so each of the
@@ -124,7 +141,9 @@ STUDY_FILE := datasets/studies/$(STUDY).toml
 RAW := $(if $(LOGS),$(LOGS),$(DATA)/raw/$(STUDY))
 RAW_DONE := $(DATA)/raw/$(STUDY)/.complete
 TABLES := $(DATA)/tables/$(STUDY)
-MODEL := $(DATA)/models/$(STUDY)/hmm$(HOLD).json
+# the model the replay uses: MODEL when given (never trained over), else the one train writes
+TRAINED := $(DATA)/models/$(STUDY)/hmm$(HOLD).json
+MODEL_FILE := $(if $(MODEL),$(MODEL),$(TRAINED))
 REPLAY := $(DATA)/replay/$(STUDY)/$(RUN)$(HOLD)
 REPORT := $(REPORTS)/$(STUDY)$(HOLD)
 SETTINGS := $(DATA)/.settings/$(STUDY)
@@ -144,6 +163,12 @@ ifneq ($(filter $(PIPELINE_GOALS),$(MAKECMDGOALS)),)
 LOG_FILES := $(if $(LOGS),$(shell find $(LOGS) -type f 2>/dev/null | sort),$(RAW_DONE))
 TOPIC_MAP_FILE := $(wildcard $(TOPIC_MAP))
 TABLES_SETTINGS := $(call settings,tables,raw=$(abspath $(RAW)) topic_map=$(TOPIC_MAP))
+REPLAY_SETTINGS := $(call settings,replay$(HOLD),model=$(abspath $(MODEL_FILE)) scene=$(SCENE))
+ifneq ($(MODEL),)
+ifeq ($(wildcard $(MODEL)),)
+$(error MODEL=$(MODEL): no such file (a model json, e.g. data/models/paper/hmm.json))
+endif
+endif
 endif
 
 # synth replaces its own earlier output (and refuses any other folder); with EXECUTOR=sequential
@@ -171,20 +196,33 @@ tables: $(TABLES)/.complete ## ingest the logs into tidy tables
 
 # The recorded model (the raw directory's sidecar hmm.json), when the logs came with one, is
 # compared with the trained one; $(wildcard) in a recipe is expanded after the logs exist.
-$(MODEL): $(TABLES)/.complete $(call code,model) | $(STAMP)
-	$(PRESHAPE) train --tables $(TABLES) --out $@ $(if $(HOLDOUT),--holdout-subject $(HOLDOUT),) $(if $(wildcard $(RAW)/hmm.json),--recorded $(RAW)/hmm.json,)
+# Logs (LOGS) without what training needs (labelled training trials, the scene, the arm) train
+# nothing: make says what a model needs and how to give one (MODEL=), and the report says what
+# the logs allow without one (python -m preshape.analysis.coverage answers: 3 = cannot).
+COVERAGE = $(BIN)/python -m preshape.analysis.coverage
+cannot_train = test -n "$(LOGS)" && { rc=0; $(COVERAGE) $(TABLES) model >/dev/null 2>&1 || rc=$$?; test $$rc -eq 3; }
+$(TRAINED): $(TABLES)/.complete $(call code,model) | $(STAMP)
+	@if $(cannot_train); then rm -f $@; \
+	  echo "make: no model trained: these logs cannot train one (model: $$($(COVERAGE) $(TABLES) model 2>&1 | sed "s/^model: //"))" >&2; \
+	  echo "make: give one: make analysis LOGS=$(LOGS) MODEL=<a model json> (e.g. data/models/paper/hmm.json); the report says what the logs allow without it" >&2; \
+	else set -x; $(PRESHAPE) train --tables $(TABLES) --out $@ $(if $(HOLDOUT),--holdout-subject $(HOLDOUT),) $(if $(wildcard $(RAW)/hmm.json),--recorded $(RAW)/hmm.json,); fi
 
-model: $(MODEL) ## train the HMM on the training trials (HOLDOUT=S leaves subject S out)
+model: $(MODEL_FILE) ## train the HMM on the training trials (HOLDOUT=S leaves subject S out; MODEL=FILE: none)
 
-$(REPLAY)/.complete: $(MODEL) $(TABLES)/.complete $(call code,replay model) | $(STAMP)
+# without a model (own logs that cannot train one, no MODEL) there is no replay: the stages
+# after it write the report of what the tables allow
+$(REPLAY)/.complete: $(MODEL_FILE) $(TABLES)/.complete $(REPLAY_SETTINGS) $(call code,replay model) | $(STAMP)
 	@rm -f $@
-	$(PRESHAPE) replay --all --tables $(TABLES) --model $(MODEL) --out $(REPLAY) --workers $(WORKERS) $(if $(SCHEDULER),--scheduler $(SCHEDULER),--executor $(EXECUTOR))
-	@$(call stamp_done)
+	@test -f $(MODEL_FILE) || echo "make: no model: replay skipped (the report says what the logs allow)" >&2
+	test ! -f $(MODEL_FILE) || $(PRESHAPE) replay --all --tables $(TABLES) --model $(MODEL_FILE) --out $(REPLAY) $(if $(SCENE),--scene $(SCENE),) --workers $(WORKERS) $(if $(SCHEDULER),--scheduler $(SCHEDULER),--executor $(EXECUTOR))
+	@test ! -f $(MODEL_FILE) || $(call stamp_done)
 
 replay: $(REPLAY)/.complete ## replay every trial against the kinematic WMRA
 
-$(REPORT)/stats.json: $(REPLAY)/.complete $(TABLES)/.complete $(MODEL) $(call code,analysis) | $(STAMP)
-	$(PRESHAPE) analyze --tables $(TABLES) --replay $(REPLAY) --out $(REPORT) --model $(MODEL) --quiet
+# the replay run when there is one (a shell expression, expanded in the recipe)
+REPLAY_ARG = $$(test -f $(REPLAY)/.complete && echo "--replay $(REPLAY)")
+$(REPORT)/stats.json: $(REPLAY)/.complete $(TABLES)/.complete $(MODEL_FILE) $(call code,analysis) | $(STAMP)
+	$(PRESHAPE) analyze --tables $(TABLES) $(REPLAY_ARG) --out $(REPORT) $$(test -f $(REPLAY)/.complete && echo "--model $(MODEL_FILE)") --quiet
 
 stats: $(REPORT)/stats.json ## compute the estimands and statistics
 
@@ -197,14 +235,14 @@ endif
 
 $(REPORT)/figures/.complete: $(REPORT)/stats.json $(REPLAY)/.complete $(FIGURES_SETTINGS) $(call code,analysis) | $(STAMP)
 	@rm -f $@
-	$(PRESHAPE) report --figures-only --tables $(TABLES) --replay $(REPLAY) --out $(REPORT) --trials $(TRIALS) --workers $(WORKERS)
+	$(PRESHAPE) report --figures-only --tables $(TABLES) $(REPLAY_ARG) --out $(REPORT) --trials $(TRIALS) --workers $(WORKERS)
 	@$(call stamp_done)
 
 figures: $(REPORT)/figures/.complete ## draw the report figures (TRIALS=all: every trial's too)
 
 # a global sensitivity analysis written since (make sensitivity) is shown in the report
 $(REPORT)/report.html: $(REPORT)/figures/.complete $(REPORT)/stats.json $(wildcard $(REPORTS)/sensitivity/*/summary.json) $(call code,analysis) | $(STAMP)
-	$(PRESHAPE) report --no-figures --tables $(TABLES) --replay $(REPLAY) --out $(REPORT)
+	$(PRESHAPE) report --no-figures --tables $(TABLES) $(REPLAY_ARG) --out $(REPORT)
 
 report: $(REPORT)/report.html ## write report.md and report.html
 
@@ -212,9 +250,9 @@ analysis: report ## the whole pipeline, from logs (or the synthetic study) to th
 	@echo "report: $(REPORT)/report.html"
 
 TRIAL ?=
-replay-trial: $(MODEL) | $(STAMP) ## replay one trial: make replay-trial TRIAL=<trial_id>
+replay-trial: $(MODEL_FILE) | $(STAMP) ## replay one trial: make replay-trial TRIAL=<trial_id>
 	@test -n "$(TRIAL)" || { echo "usage: make replay-trial TRIAL=<trial_id>" >&2; exit 2; }
-	$(PRESHAPE) replay $(TRIAL) --tables $(TABLES) --model $(MODEL) --out $(REPORT)/trials/$(TRIAL)
+	$(PRESHAPE) replay $(TRIAL) --tables $(TABLES) --model $(MODEL_FILE) --out $(REPORT)/trials/$(TRIAL) $(if $(SCENE),--scene $(SCENE),)
 
 # ---- the sensitivity analysis -------------------------------------------------------------------
 # Every operator parameter, the start poses, the arm's rate clamp and the study's tolerance and

@@ -19,7 +19,12 @@ __all__ = ["add_arguments", "run"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``preshape analyze``."""
     parser.add_argument("--tables", required=True, type=input_path, help="ingested tables folder")
-    parser.add_argument("--replay", required=True, type=input_path, help="replay run folder")
+    parser.add_argument(
+        "--replay",
+        type=input_path,
+        default=None,
+        help="replay run folder (without one: the report of what the tables alone allow)",
+    )
     parser.add_argument(
         "--out",
         required=True,
@@ -48,10 +53,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         # only complete tables and a complete replay run are read (never a killed run's mix)
         require_complete(args.tables, "ingest-tables")
-        require_complete(args.replay, "replay-run")
+        if args.replay is not None:
+            require_complete(args.replay, "replay-run")
         # a folder preshape did not make is refused; two runs into one folder take turns; the
         # report folder's manifest says incomplete until stats.json and every CSV are written
         with output_dir(args.out, "analysis-report"):
+            if _partial(args):  # a lab's own logs without what the study's analysis needs
+                return 0
             stats = analyze(
                 args.tables,
                 args.replay,
@@ -79,6 +87,26 @@ def run(args: argparse.Namespace) -> int:
     for line in left_out_lines(stats):
         print(f"analyze: {line}")
     return 0
+
+
+def _partial(args: argparse.Namespace) -> bool:
+    """When the tables (and the replay) cannot give the study's analysis (no comparison trials
+    with modes, no replay: :mod:`analysis.coverage`), write what they can give
+    (:func:`analysis.partial.analyze_partial`), say what is missing, and return True."""
+    from preshape.analysis.partial import analyze_partial, is_partial
+
+    if not is_partial(args.tables, args.replay):
+        return False
+    stats = analyze_partial(args.tables, args.replay, args.out, model_path=args.model)
+    missing = [c for c in stats["coverage"] if not c["computable"]]
+    done = [c["name"] for c in stats["coverage"] if c["computable"]]
+    print(
+        f"analyze: what these logs allow ({', '.join(done) or 'nothing'}) -> "
+        + for_terminal(str(args.out / "stats.json"))
+    )
+    for c in missing:
+        print(for_terminal(f"analyze: not computed: {c['name']}: needs {'; '.join(c['needs'])}"))
+    return True
 
 
 def left_out_lines(stats: dict[str, Any]) -> list[str]:

@@ -18,7 +18,13 @@ __all__ = ["add_arguments", "run"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``preshape report``."""
     parser.add_argument("--tables", required=True, type=input_path, help="ingested tables folder")
-    parser.add_argument("--replay", required=True, type=input_path, help="replay run folder")
+    parser.add_argument(
+        "--replay",
+        type=input_path,
+        default=None,
+        help="replay run folder (needed unless analyze wrote the report of what the tables "
+        "alone allow)",
+    )
     parser.add_argument(
         "--out",
         required=True,
@@ -48,6 +54,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _partial(args: argparse.Namespace) -> bool:
+    """The figures and the page of a report of what the tables allow (``stats.json`` of kind
+    ``partial``, :mod:`analysis.partial`); False for a study's report."""
+    import json
+
+    stats = json.loads((args.out / "stats.json").read_text(encoding="utf-8"))
+    if not isinstance(stats, dict) or stats.get("kind") != "partial":
+        return False
+    from preshape.analysis.partial import draw_partial_figures, write_partial_report
+
+    drawn = [] if args.no_figures else draw_partial_figures(args.out, args.replay)
+    if args.figures_only:
+        print(f"report: {len(drawn)} figures -> {for_terminal(str(args.out / 'figures'))}")
+        return True
+    md, page = write_partial_report(args.out)
+    print(f"report: {for_terminal(f'{md} and {page}')} written (what these logs allow)")
+    return True
+
+
 def run(args: argparse.Namespace) -> int:
     """Draw the figures and/or write the report; print a one-line summary."""
     try:  # before reading: a refused --out is a usage error (exit 2), named first
@@ -60,10 +85,15 @@ def run(args: argparse.Namespace) -> int:
         if not (args.tables / "trials.parquet").is_file():
             raise AnalysisError(f"{args.tables / 'trials.parquet'}: not found")
         require_complete(args.tables, "ingest-tables")
-        require_complete(args.replay, "replay-run")
+        if args.replay is not None:
+            require_complete(args.replay, "replay-run")
         # the folder analyze wrote (stats.json), complete; one run at a time
         require_complete(args.out, "analysis-report", ["stats.json"])
         with output_dir(args.out, "analysis-report"):
+            if _partial(args):  # analyze wrote what a lab's own logs allow
+                return 0
+            if args.replay is None:
+                raise AnalysisError("--replay: needed for a study's report (give the replay run)")
             drawn: list[FigureInfo] = []
             trials: list[str] = []
             if not args.no_figures:  # matplotlib only when drawing
