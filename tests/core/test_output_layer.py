@@ -347,7 +347,9 @@ def test_clean_data_refuses_the_root_home_parent_and_checkout(
     """Issue 29 class 4: ``DATA=/``, ``~``, ``..`` and the checkout are refused before
     anything is walked (``make clean-data`` and ``preshape clean``)."""
     value = {"root": "/", "home": "~", "dotdot": "..", "checkout": str(REPO)}[which]
-    monkeypatch.setattr(io, "_marked_folders", lambda root: pytest.fail(f"walked {root}"))
+    monkeypatch.setattr(
+        "preshape.outputs_clean._marked_folders", lambda root: pytest.fail(f"walked {root}")
+    )
     with pytest.raises(OutputPathError, match="refusing to clean"):
         io.clean([value])
     monkeypatch.chdir(REPO)  # make runs in the checkout: `..` is its parent
