@@ -127,9 +127,6 @@ def run(args: argparse.Namespace) -> int:
         if args.report_only:
             print(f"report: {_report(out, report_dir)}")
             return 0
-        if args.workers is not None and args.workers < 1:
-            print(f"{prog}: --workers must be >= 1", file=sys.stderr)
-            return 2
         # issue 12: a folder preshape did not make is refused; two runs of one sweep take turns
         with output_dir(out, "sweep"):
             plan = prepare(spec, out=out, log=lambda m: print(m, file=sys.stderr))

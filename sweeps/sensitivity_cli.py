@@ -100,9 +100,6 @@ def run(args: argparse.Namespace) -> int:
         if args.status:
             print(sweep_status(runs).summary())
             return 0
-        if args.workers is not None and args.workers < 1:
-            print(f"{prog}: --workers must be >= 1", file=sys.stderr)
-            return 2
         # issue 29: both folders go through the output layer; the report's is checked before
         # the runs (a user's report.md is refused, not found out about after the samples)
         check_output_dir(out, "sensitivity-report", in_place=True)
