@@ -127,15 +127,24 @@ def _needs(h: Holdings, name: str) -> list[str]:
         out = [] if "test" in h.targeted_phases else [
             f"test-phase trials (phase = test) with a target: {HOW_LABELS}"
         ]  # fmt: skip
-        return out + _needs(h, "replay")
+        return out + _needs(h, "replay") + _study_scene(h)
     if name == "savings":
         missing = sorted({"assisted", "unassisted"} - h.compare_modes)
         out = [] if not missing else [
             "comparison-phase trials (phase = compare) with a target and mode "
             f"{' and '.join(missing)}: {HOW_LABELS}"
         ]  # fmt: skip
-        return out + _needs(h, "replay")
+        return out + _needs(h, "replay") + _study_scene(h)
     raise KeyError(name)
+
+
+def _study_scene(h: Holdings) -> list[str]:
+    """The study's analysis reads the configurations from the tables (SCENE= serves the
+    replay, not the analysis of labelled trials)."""
+    return [] if h.configurations else [
+        "the scene's grasp configurations in the logs (the scene stream; SCENE= serves the "
+        "replay only)"
+    ]  # fmt: skip
 
 
 def what_can_be_computed(holdings: Holdings) -> list[Result]:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import hashlib
 import io
 import itertools
 from dataclasses import dataclass
@@ -32,7 +33,16 @@ from pathlib import Path, PurePosixPath
 from preshape.ingest.errors import IngestError
 from preshape.small_files import SmallFileError, read_small_text
 
-__all__ = ["COLUMNS", "LABELS_FILE", "REQUIRED", "TrialWindow", "read_windows", "windows_for"]
+__all__ = [
+    "COLUMNS",
+    "LABELS_FILE",
+    "REQUIRED",
+    "TrialWindow",
+    "labels_digest",
+    "read_windows",
+    "sidecar_path",
+    "windows_for",
+]
 
 #: the CSV's name, at the root of the folder ingest reads
 LABELS_FILE = "trials.csv"
@@ -216,6 +226,34 @@ def windows_for(log_path: Path, rel_source: str) -> list[TrialWindow] | None:
     return _cached(str(csv_path), st.st_mtime_ns, st.st_size).get(
         PurePosixPath(rel_source).as_posix()
     )
+
+
+def sidecar_path(path: Path) -> Path:
+    """The sidecar of a log: ``<log>.toml`` beside it (``run.bag`` -> ``run.bag.toml``)."""
+    return path.with_name(path.name + ".toml")
+
+
+def labels_digest(log_path: Path, rel_source: str) -> str:
+    """A digest of what labels a log besides its own events: its sidecar's text and the rows
+    ``trials.csv`` gives it (``""`` when neither: the log's cached part key is unchanged). A
+    changed label is a changed input, so ingest reads the log again instead of reusing the
+    part made with the old labels."""
+    pieces: list[str] = []
+    sidecar = sidecar_path(log_path)
+    if sidecar.is_file():
+        try:
+            pieces.append("sidecar:" + read_small_text(sidecar, "sidecar metadata"))
+        except SmallFileError as exc:
+            pieces.append(f"sidecar error: {exc}")
+    try:
+        windows = windows_for(log_path, rel_source)
+    except IngestError as exc:  # the log fails with it; its text keys the failure
+        windows, pieces = None, [*pieces, f"csv error: {exc}"]
+    if windows is not None:
+        pieces.append("csv:" + repr(windows))  # the rows' lines too: the events name them
+    if not pieces:
+        return ""
+    return hashlib.sha256("\0".join(pieces).encode()).hexdigest()[:16]
 
 
 @functools.lru_cache(maxsize=8)

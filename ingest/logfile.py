@@ -45,7 +45,7 @@ import numpy as np
 from preshape.ingest.errors import IngestError
 from preshape.ingest.fastpath import FieldPath, decode_fields, is_string_array, resolve_path
 from preshape.ingest.frames import AlignedStream
-from preshape.ingest.labels import LABELS_FILE, TrialWindow, windows_for
+from preshape.ingest.labels import LABELS_FILE, TrialWindow, sidecar_path, windows_for
 from preshape.ingest.parts import TrialMeta
 from preshape.ingest.quality import index_flags, order_and_flag, quaternion_norm, value_flags
 from preshape.ingest.readers.base import library_errors
@@ -306,11 +306,6 @@ SIDECAR_KEYS: dict[str, type] = {
     "start_kind": str,
     "seed": int,
 }
-
-
-def sidecar_path(path: Path) -> Path:
-    """The sidecar of a log: ``<log>.toml`` beside it (``run.bag`` -> ``run.bag.toml``)."""
-    return path.with_name(path.name + ".toml")
 
 
 def _sidecar_meta(path: Path, study: str | None) -> _SidecarMeta:

@@ -47,6 +47,7 @@ from preshape.executors import (
 )
 from preshape.ingest.detect import LogSource, Problem, discover
 from preshape.ingest.errors import IngestError
+from preshape.ingest.labels import labels_digest
 from preshape.ingest.limits import check_environment
 from preshape.ingest.logfile import LogResult, ingest_log
 from preshape.ingest.parts import PartFrames, PartWriter, is_complete_part, read_part_table
@@ -498,9 +499,9 @@ def _drop_duplicates(
 def _part_key(source: LogSource, rel: str, topic_map: TopicMap, study: str) -> tuple[str, str]:
     """The log's content hash and the name of its part (hash, topic map, study, version, path)."""
     sha = _content_hash(source)
-    key = hashlib.sha256(
-        f"{sha}|{topic_map.digest}|{study}|{INGEST_VERSION}|{rel}".encode()
-    ).hexdigest()[:32]
+    labels = labels_digest(source.path, rel)  # a sidecar or trials.csv rows: part of the input
+    text = f"{sha}|{topic_map.digest}|{study}|{INGEST_VERSION}|{rel}"
+    key = hashlib.sha256((text + (f"|{labels}" if labels else "")).encode()).hexdigest()[:32]
     return sha, key
 
 

@@ -51,8 +51,24 @@ def test_a_master_only_recording_with_a_model_and_a_scene_replays() -> None:
     assert got["intention"] == (True, ())
     assert not got["divergence"][0]  # no logged arm to diverge from
     assert not got["detection"][0]
-    assert got["detection"][1] == (got["detection"][1][0],)  # only the labels are missing
     assert "phase = test" in got["detection"][1][0]
+    assert "SCENE= serves the replay only" in got["detection"][1][1]
+
+
+def test_labelled_comparison_trials_without_the_scene_in_the_logs_are_not_analysed() -> None:
+    """The study's analysis reads the configurations from the tables: SCENE= replays a
+    master-only recording, but its labelled trials are not a study until the logs carry the
+    scene (the analysis would find no configuration names)."""
+    labelled = frozenset({"compare"})
+    h = Holdings(n_trials=2, streams=MASTER, phases=labelled, targeted_phases=labelled,
+                 compare_modes=frozenset({"assisted", "unassisted"}), model_given=True,
+                 scene_given=True)  # fmt: skip
+    got = _by_name(h)
+    assert got["completion"] == (True, ())
+    assert got["replay"] == (True, ())
+    assert got["savings"] == (False, (got["savings"][1][0],))
+    assert "grasp configurations in the logs" in got["savings"][1][0]
+    assert not full_analysis_possible(what_can_be_computed(h))
 
 
 def test_no_orientation_no_replay() -> None:

@@ -174,3 +174,29 @@ def test_a_log_labelled_by_a_sidecar_and_the_csv_is_refused(tmp_path: Path) -> N
     assert not _ingest(logs, tmp_path / "tables").all_ingested
     errors = pd.read_parquet(tmp_path / "tables" / "ingest_report.parquet")["error"].dropna()
     assert any("labelled twice, by a.mcap.toml and by trials.csv" in e for e in errors)
+
+
+def test_a_changed_label_is_a_changed_input_never_a_cached_part(tmp_path: Path) -> None:
+    """A second ingest reuses the part of an unchanged log; a changed sidecar or trials.csv
+    row is a changed input: the log is read again with its new labels."""
+    logs, out = tmp_path / "logs", tmp_path / "tables"
+    write_log(logs / "a.mcap", [TrialSpec("x", n_frames=60, t0_ns=T0)], events=False)
+    write_log(logs / "b.mcap", [TrialSpec("y", n_frames=20, t0_ns=T0)], events=False)
+    (logs / "b.mcap.toml").write_text('target = "knob"\n')
+    header = "log,trial_id,target,t_start_s,t_end_s\n"
+    (logs / LABELS_FILE).write_text(header + "a.mcap,a-1,knob,0,0.05\n")
+    assert _ingest(logs, out).all_ingested
+
+    def trials() -> pd.DataFrame:
+        return pd.read_parquet(out / "trials.parquet").set_index("trial_id")
+
+    assert trials().loc["a-1", "target"] == "knob"
+    (logs / LABELS_FILE).write_text(header + "a.mcap,a-1,plate,0,0.05\n")
+    (logs / "b.mcap.toml").write_text('target = "plate"\n')
+    summary = _ingest(logs, out)
+    assert summary.all_ingested
+    assert not [f.file for f in summary.files if f.status == "skipped"]  # both read again
+    assert trials().loc["a-1", "target"] == "plate"
+    assert trials().loc["b", "target"] == "plate"
+    summary = _ingest(logs, out)  # nothing changed: both parts reused
+    assert sorted(f.status for f in summary.files) == ["skipped", "skipped"]
