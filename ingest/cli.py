@@ -108,7 +108,34 @@ def run(args: argparse.Namespace) -> int:
         print(f"preshape ingest: {for_terminal(str(exc))}", file=sys.stderr)
         return 1
     _print_summary(summary, topic_map.name, verbose=args.verbose)
-    return 0 if summary.all_ingested else 1
+    unused = _unused_windows(args.paths, {f.file for f in summary.files})
+    for line in unused:  # labels that cut no trial: never silently
+        print(f"preshape ingest: {for_terminal(line)}", file=sys.stderr)
+    return 0 if summary.all_ingested and not unused else 1
+
+
+def _unused_windows(paths: list[str], logs: set[str]) -> list[str]:
+    """The rows of a given folder's ``trials.csv`` that name a log ingest did not find (a
+    mistyped name cuts no trial: said, and the exit is 1). A CSV that cannot be read is said
+    by each log it labels already."""
+    from preshape.ingest.labels import LABELS_FILE, read_windows
+
+    lines = []
+    for folder in (Path(p) for p in paths):
+        csv_path = folder / LABELS_FILE
+        if not (folder.is_dir() and csv_path.is_file()):
+            continue
+        try:
+            windows = read_windows(csv_path)
+        except IngestError:
+            continue
+        for log, rows in sorted(windows.items()):
+            if log not in logs:
+                lines.append(
+                    f"{csv_path}, row {rows[0].line}: log {log!r} is not among the logs read "
+                    f"({len(rows)} trial window(s) cut nothing)"
+                )
+    return lines
 
 
 def _check_paths(paths: list[str]) -> None:

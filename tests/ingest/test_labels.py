@@ -200,3 +200,20 @@ def test_a_changed_label_is_a_changed_input_never_a_cached_part(tmp_path: Path) 
     assert trials().loc["b", "target"] == "plate"
     summary = _ingest(logs, out)  # nothing changed: both parts reused
     assert sorted(f.status for f in summary.files) == ["skipped", "skipped"]
+
+
+def test_rows_naming_a_log_that_is_not_there_are_said_and_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from preshape.cli import main
+
+    logs = tmp_path / "logs"
+    write_log(logs / "a.mcap", [TrialSpec("x", n_frames=60, t0_ns=T0)], events=False)
+    (logs / LABELS_FILE).write_text(
+        "log,trial_id,t_start_s,t_end_s\na.mcap,a-1,0,0.05\nA.mcap,a-2,0,0.05\n"
+    )
+    assert main(["ingest", str(logs), "--out", str(tmp_path / "tables"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert f"{logs / LABELS_FILE}, row 3: log 'A.mcap' is not among the logs read" in err
+    trials = pd.read_parquet(tmp_path / "tables" / "trials.parquet")
+    assert trials["trial_id"].tolist() == ["a-1"]  # the good row still cut its trial
