@@ -157,10 +157,12 @@ def what_can_be_computed(holdings: Holdings) -> list[Result]:
 
 
 def full_analysis_possible(results: Sequence[Result]) -> bool:
-    """Whether the study's analysis (savings and detection, :mod:`analysis.analyze`) can run;
-    else the report says what could be computed (:mod:`analysis.partial`)."""
+    """Whether the study's analysis (savings and detection, :mod:`analysis.analyze`) can run:
+    a replay and at least one of its two results (a study without comparison trials still has
+    its detection results, one without test trials its savings); else the report says what
+    could be computed (:mod:`analysis.partial`)."""
     ok = {r.name for r in results if r.computable}
-    return {"savings", "replay"} <= ok
+    return "replay" in ok and bool({"savings", "detection"} & ok)
 
 
 def holdings_of(

@@ -102,6 +102,18 @@ def test_savings_name_the_missing_mode() -> None:
     assert not full_analysis_possible(what_can_be_computed(h))
 
 
+def test_a_study_with_one_of_its_two_results_gets_the_studys_analysis() -> None:
+    """Without comparison trials a study still has its detection results, and without test
+    trials its savings: either is the study's analysis, not the partial report."""
+    for phases in ({"train", "test"}, {"train", "compare"}):
+        h = Holdings(
+            n_trials=8, streams=FULL, phases=frozenset(phases), targeted_phases=frozenset(phases),
+            compare_modes=frozenset({"assisted", "unassisted"} if "compare" in phases else ()),
+            configurations=True,
+        )  # fmt: skip
+        assert full_analysis_possible(what_can_be_computed(h)), phases
+
+
 def test_holdings_of_trial_records_ignore_unlabelled_trials() -> None:
     nan = float("nan")
     h = holdings_of(
