@@ -167,7 +167,7 @@ def test_save_and_load_round_trip(tmp_path) -> None:
     path = tmp_path / "m" / "hmm.json"
     model.save(path)
     assert GaussianHMM.load(path).sha256() == model.sha256()
-    with pytest.raises(ModelError, match="cannot read"):
+    with pytest.raises(ModelError, match=r"missing\.json: model file not found"):
         GaussianHMM.load(tmp_path / "missing.json")
 
 
