@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -320,20 +321,57 @@ def _analysed(root: Path, hostile: bool = False) -> tuple[Path, Path, Path]:
     return w.tables, w.replay, report
 
 
+@dataclass(frozen=True)
+class _Reported:
+    tables: Path
+    replay: Path
+    report: Path
+    stderr: str
+
+
+@pytest.fixture(scope="module")
+def reported(tmp_path_factory: pytest.TempPathFactory) -> _Reported:
+    """A hostile-name study analysed and reported once, by ``preshape report`` in a process
+    of its own as a user runs it (warnings shown, none filtered), for the two tests below."""
+    import subprocess
+    import sys
+
+    tables, replay, report = _analysed(tmp_path_factory.mktemp("reported"), hostile=True)
+    cmd = [sys.executable, "-W", "default", "-m", "preshape.cli", "report", "--quiet"]
+    cmd += ["--tables", str(tables), "--replay", str(replay), "--out", str(report)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr
+    return _Reported(tables, replay, report, done.stderr)
+
+
+def test_the_report_commands_warnings_reach_the_terminal_without_raw_controls(
+    reported: _Reported,
+) -> None:
+    """Issue 29 class 23: ESC and BEL reached the terminal through matplotlib's warnings
+    ("Glyph 27 (<ESC>) missing ...", 93 lines for one report). ``preshape report`` on a
+    hostile-name study, run as a user runs it (a process of its own, warnings shown, none
+    filtered): no raw control character on stderr -- names are drawn as visible escapes
+    (no glyph warning), and any warning still shown goes through ``for_terminal``."""
+    raw = [c for c in reported.stderr if ord(c) < 0x20 and c not in "\n\t"]
+    assert raw == []
+    assert "\u202e" not in reported.stderr
+    assert "Glyph 27" not in reported.stderr  # drawn as "\x1b", not sent to the font
+
+
 def test_report_keeps_a_users_png_among_the_trial_figures_and_links_no_foreign_csv(
-    tmp_path: Path,
+    reported: _Reported,
 ) -> None:
     """Issue 29 classes 4 and 23: ``report`` removed every ``*.png`` in
     ``REPORT/figures/trials/`` that is not a selected trial, the user's too (now only the
     files the report folder's manifest lists go), and listed a CSV the user dropped into
     ``REPORT/tables/`` (``=cmd|calc``) under "Every number above comes from these files"
     (now only the files preshape wrote there are listed)."""
-    tables, replay, report = _analysed(tmp_path)
-    argv = ["report", "--tables", str(tables), "--replay", str(replay), "--out", str(report)]
-    assert main([*argv, "--quiet", "--trials", "all"]) == 0
+    report = reported.report
+    argv = ["report", "--tables", str(reported.tables), "--replay", str(reported.replay)]
+    argv += ["--out", str(report)]
     trials = report / "figures" / "trials"
     drawn = sorted(p.name for p in trials.glob("*.png"))
-    assert len(drawn) > 1
+    assert len(drawn) > 1  # the default selection: the flagged trials and an example
     (trials / "my-sketch.png").write_bytes(b"\x89PNG the user's")
     (report / "tables" / "evil.csv").write_text("=cmd|calc\n")
     assert main([*argv, "--quiet", "--trials", "none"]) == 0
@@ -345,28 +383,6 @@ def test_report_keeps_a_users_png_among_the_trial_figures_and_links_no_foreign_c
     assert "evil.csv" not in md
     assert "tables/stats_summary.csv" in md or "tables/" in md.split("Data files", 1)[1]
     assert (report / "tables" / "evil.csv").read_text() == "=cmd|calc\n"
-
-
-def test_the_report_commands_warnings_reach_the_terminal_without_raw_controls(
-    tmp_path: Path,
-) -> None:
-    """Issue 29 class 23: ESC and BEL reached the terminal through matplotlib's warnings
-    ("Glyph 27 (<ESC>) missing ...", 93 lines for one report). ``preshape report`` on a
-    hostile-name study, run as a user runs it (a process of its own, warnings shown, none
-    filtered): no raw control character on stderr -- names are drawn as visible escapes
-    (no glyph warning), and any warning still shown goes through ``for_terminal``."""
-    import subprocess
-    import sys
-
-    tables, replay, report = _analysed(tmp_path, hostile=True)
-    cmd = [sys.executable, "-W", "default", "-m", "preshape.cli", "report", "--quiet"]
-    cmd += ["--tables", str(tables), "--replay", str(replay), "--out", str(report)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
-    assert done.returncode == 0, done.stderr
-    raw = [c for c in done.stderr if ord(c) < 0x20 and c not in "\n\t"]
-    assert raw == []
-    assert "\u202e" not in done.stderr
-    assert "Glyph 27" not in done.stderr  # drawn as "\x1b", not sent to the font
 
 
 def test_a_warning_shown_by_a_command_is_made_visible(capsys: pytest.CaptureFixture[str]) -> None:
