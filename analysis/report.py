@@ -242,7 +242,11 @@ def _summary(stats: dict[str, Any], out_dir: Path | None = None) -> list[Block]:
             f"{PAPER_REPORTED_OVERALL_SAVING_PCT:.0f} %). "
             f"{n_done} of {n_compare} comparison trials completed within the time-out"
             + (
-                f"; the {n_compare - n_done} others are kept at their time-out duration"
+                (
+                    "; the other is kept at its time-out duration"
+                    if n_compare - n_done == 1
+                    else f"; the {n_compare - n_done} others are kept at their time-out duration"
+                )
                 if n_done < n_compare
                 else ""
             )
