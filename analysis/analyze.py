@@ -570,7 +570,7 @@ def _tidy_row(
 def tidy_stats(stats: Mapping[str, Any]) -> pd.DataFrame:
     """Every estimate of ``stats.json`` that has an estimate, interval or p, one row each.
 
-    Savings are fractions (0.25 = 25 % less time), the mixed model's ``log_ratio`` is β on log
+    Savings are fractions (0.2 = 20 % less time), the mixed model's ``log_ratio`` is β on log
     time; ``p`` is the estimator's own (None where it has no test: the paper's mean of ratios);
     the ``*_holm`` rows repeat the task estimate with the Holm-adjusted p (only where more than
     one task is adjusted); ``n`` is the number of subjects (trials for detection). Sections:
